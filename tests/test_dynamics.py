@@ -1,0 +1,130 @@
+"""The CasADi and torch forms of the nominal dynamics agree; basic physics holds."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+from torch.func import jacrev, vmap
+
+from mpc_pinn.dynamics import (
+    TorchDynamics,
+    ca_quat_to_rotmat,
+    casadi_function,
+    th_quat_to_rotmat,
+)
+from mpc_pinn.params import CRAZYFLIE, CrazyflieParams
+from mpc_pinn.state import make_state, quat_to_rotmat
+
+DT = 1.0 / 48.0
+N = 1000
+
+
+def random_states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random states over the flight envelope and thrusts in [0, F_max]."""
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    x = np.concatenate(
+        [
+            rng.uniform(-2, 2, (n, 3)),
+            q,
+            rng.uniform(-3, 3, (n, 3)),
+            rng.uniform(-8, 8, (n, 3)),
+        ],
+        axis=1,
+    )
+    u = rng.uniform(0.0, CRAZYFLIE.max_thrust, (n, 4))
+    return x, u
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+@pytest.mark.parametrize(("kind", "substeps"), [("continuous", 1), ("rk4", 1), ("plant", 5)])
+def test_casadi_and_torch_agree_in_value_and_jacobian(kind: str, substeps: int) -> None:
+    rng = np.random.default_rng(0)
+    x, u = random_states(rng, N)
+    f = casadi_function(CRAZYFLIE, kind, dt=DT, substeps=substeps)
+    xs, us = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    y = f(xs, us)
+    jac = ca.Function("j", [xs, us], [ca.jacobian(y, xs), ca.jacobian(y, us)]).map(N)
+    y_ca = np.asarray(f.map(N)(x.T, u.T)).T
+    jx_ca, ju_ca = (np.asarray(j) for j in jac(x.T, u.T))
+    jx_ca = jx_ca.reshape(13, N, 13).transpose(1, 0, 2)
+    ju_ca = ju_ca.reshape(13, N, 4).transpose(1, 0, 2)
+
+    dyn = TorchDynamics(CRAZYFLIE)
+
+    def step(xt: torch.Tensor, ut: torch.Tensor) -> torch.Tensor:
+        if kind == "continuous":
+            return dyn.continuous(xt, ut)
+        if kind == "rk4":
+            return dyn.rk4(xt, ut, DT)
+        return dyn.plant(xt, ut, DT, substeps)
+
+    xt = torch.tensor(x, dtype=torch.float64)
+    ut = torch.tensor(u, dtype=torch.float64)
+    y_th = step(xt, ut).numpy()
+    jx_th, ju_th = vmap(jacrev(step, argnums=(0, 1)))(xt, ut)
+
+    assert rel_err(y_th, y_ca) <= 1e-9
+    assert rel_err(jx_th.numpy(), jx_ca) <= 1e-9
+    assert rel_err(ju_th.numpy(), ju_ca) <= 1e-9
+
+
+def test_rotation_matrices_agree_across_backends() -> None:
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    qs = ca.SX.sym("q", 4)
+    f = ca.Function("r", [qs], [ca_quat_to_rotmat(qs)])
+    r_ca = np.stack([np.asarray(f(qi)) for qi in q])
+    r_th = th_quat_to_rotmat(torch.tensor(q)).numpy()
+    np.testing.assert_allclose(r_th, r_ca, atol=1e-14)
+    np.testing.assert_allclose(quat_to_rotmat(q), r_ca, atol=1e-14)
+
+
+def test_hover_is_an_equilibrium() -> None:
+    x = make_state(pos=[0.3, -0.2, 1.0])
+    u = CRAZYFLIE.hover_input()
+    f = casadi_function(CRAZYFLIE)
+    assert np.all(np.asarray(f(x, u)).ravel() == 0.0)
+    for kind in ("rk4", "plant"):
+        g = casadi_function(CRAZYFLIE, kind, dt=DT, substeps=5)
+        np.testing.assert_array_equal(np.asarray(g(x, u)).ravel(), x)
+    # A heavier vehicle is not at equilibrium at the default hover thrust: the test can fail.
+    heavy = casadi_function(CrazyflieParams(mass=0.03))
+    assert np.asarray(heavy(x, u)).ravel()[9] < -0.5
+
+
+def test_mixing_matrix_maps_known_torques() -> None:
+    m = CRAZYFLIE.mixing_matrix
+    f = np.array([0.0, 0.0, 1.0, 1.0])  # motors 2, 3 sit at +y: positive roll torque
+    assert m[1] @ f > 0 and abs(m[2] @ f) < 1e-15
+    f = np.array([0.0, 1.0, 1.0, 0.0])  # motors 1, 2 sit at -x: positive pitch torque
+    assert m[2] @ f > 0 and abs(m[1] @ f) < 1e-15
+    np.testing.assert_allclose(m[0], 1.0)
+
+
+def test_rk4_keeps_unit_quaternion_over_one_second() -> None:
+    x = make_state(pos=[0, 0, 1], omega=[3.0, -2.0, 1.5])
+    u = CRAZYFLIE.hover_input() + np.array([0.01, -0.01, 0.005, -0.002])
+    step = casadi_function(CRAZYFLIE, "rk4", dt=DT)
+    for _ in range(48):
+        x = np.asarray(step(x, u)).ravel()
+        assert abs(np.linalg.norm(x[3:7]) - 1.0) <= 1e-9
+
+
+def test_rk4_and_plant_steps_converge_to_each_other() -> None:
+    """Both discretisations approach the exact flow: their gap shrinks with the step."""
+    rng = np.random.default_rng(3)
+    x, u = random_states(rng, 1)
+    x, u = x[0], u[0]
+    gaps = []
+    for dt in (DT, DT / 4):
+        a = np.asarray(casadi_function(CRAZYFLIE, "rk4", dt=dt)(x, u)).ravel()
+        b = np.asarray(casadi_function(CRAZYFLIE, "plant", dt=dt, substeps=5)(x, u)).ravel()
+        gaps.append(np.max(np.abs(a - b)))
+    assert gaps[1] < gaps[0] / 3.0
