@@ -1,0 +1,788 @@
+"""Wind fields, a rotor-drag law and the paper's random-force disturbance.
+
+Conventions: SI units, world frame with z up, time ``t`` in seconds from the start of an
+episode. A wind component is a *velocity field* (m/s, world frame) that is uniform in space and
+depends on time only; :class:`LinearDrag` turns the resulting airspeed into a force on the
+vehicle. :class:`GaussianForce` is the source paper's disturbance, a random *force* applied
+directly, with no wind model behind it.
+
+Randomness: every stochastic component draws only from the ``numpy.random.Generator`` given to
+its ``reset(rng)``, so equal seeds give identical sequences. Random draws are consumed in a
+fixed order that does not depend on which times are queried, so a sample depends only on the
+seed and the time it belongs to, and querying the same time twice returns the same value.
+Query times must be non-decreasing between resets (the simulator asks at every 240 Hz physics
+substep); a time earlier than the previous one by more than 1e-12 s raises
+:class:`~mpc_pinn.errors.InputError` (a ``ValueError``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import scipy.linalg
+
+from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
+
+__all__ = [
+    "DEFAULT_DRAG_COEFFS",
+    "CompositeWind",
+    "ConstantWind",
+    "DrydenTurbulence",
+    "GaussianForce",
+    "Gust",
+    "LinearDrag",
+    "WindComponent",
+]
+
+#: Linear rotor-drag coefficients (x, y, z body axes) of the Crazyflie 2.0, N·s/m.
+#:
+#: gym-pybullet-drones models rotor drag as ``-k_i · Σω · v_body`` with
+#: k = (9.1785e-7, 9.1785e-7, 10.311e-7) N·s/m per rad/s of summed rotor speed Σω. At hover
+#: (mass 0.027 kg, kf = 3.16e-10 N/rpm²: four rotors at ≈14,468 rpm, Σω ≈ 6,060 rad/s) this gives
+#: (5.563e-3, 5.563e-3, 6.249e-3) N·s/m, truncated here to three significant figures. The
+#: coefficients are then held constant: the dependence on rotor speed is dropped.
+DEFAULT_DRAG_COEFFS: tuple[float, float, float] = (5.56e-3, 5.56e-3, 6.24e-3)
+
+# Slack for float rounding in query times, s.
+_TIME_TOL = 1e-12
+# Metres per foot: MIL-F-8785C gives heights and scale lengths in feet.
+_FT = 0.3048
+# Random normals are drawn in blocks of this many rows; the block size is fixed so that the
+# stream of samples is the same whatever the query pattern.
+_BLOCK = 512
+
+
+@runtime_checkable
+class WindComponent(Protocol):
+    """A spatially uniform wind velocity field that depends on time only."""
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start a new episode at t = 0, drawing all randomness from ``rng``.
+
+        Args:
+            rng: Generator owned by this component from now on.
+        """
+        ...
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Wind velocity at time ``t``.
+
+        Args:
+            t: Time since reset, s; non-decreasing across calls after a reset.
+
+        Returns:
+            Wind velocity in the world frame, shape (3,), m/s.
+        """
+        ...
+
+
+# --------------------------------------------------------------------------------------------
+# Validation helpers
+
+
+def _scalar(
+    owner: str,
+    name: str,
+    value: object,
+    *,
+    minimum: float | None = None,
+    strict: bool = False,
+    unit: str = "",
+) -> float:
+    """Convert ``value`` to a finite float, optionally bounded below, or raise ConfigError."""
+    rule = ""
+    if minimum is not None:
+        rule = f" and {'>' if strict else '>='} {minimum:g}"
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        x = math.nan
+    ok = math.isfinite(x)
+    if ok and minimum is not None:
+        ok = x > minimum if strict else x >= minimum
+    if not ok:
+        raise ConfigError(f"{owner}: {name} must be finite{rule}{unit}, got {value!r}")
+    return x
+
+
+def _vector3(
+    owner: str,
+    name: str,
+    value: object,
+    *,
+    nonnegative: bool = False,
+    positive: bool = False,
+    unit: str = "",
+) -> np.ndarray:
+    """Convert ``value`` to exactly three finite floats (optionally signed), or raise."""
+    rule = " > 0" if positive else " >= 0" if nonnegative else ""
+    try:
+        v = np.array(value, dtype=float)  # a copy: the read-only flag must not reach the caller
+    except (TypeError, ValueError):
+        v = np.full(0, np.nan)
+    ok = v.shape == (3,) and bool(np.all(np.isfinite(v)))
+    if ok and positive:
+        ok = bool(np.all(v > 0.0))
+    elif ok and nonnegative:
+        ok = bool(np.all(v >= 0.0))
+    if not ok:
+        raise ConfigError(
+            f"{owner}: {name} must be exactly 3 finite values{rule}{unit}, got {value!r}"
+        )
+    v.setflags(write=False)
+    return v
+
+
+def _query_time(owner: str, t: float, previous: float | None) -> float:
+    """Check a query time is finite and not earlier than ``previous``; return it as a float."""
+    try:
+        x = float(t)
+    except (TypeError, ValueError):
+        x = math.nan
+    if not math.isfinite(x):
+        raise InputError(f"{owner}: t must be a finite time in s, got {t!r}")
+    if previous is not None and x < previous - _TIME_TOL:
+        raise InputError(
+            f"{owner}: t went backwards: t={x!r} s is earlier than the previous t={previous!r} s "
+            "(times must be non-decreasing after reset)"
+        )
+    return x
+
+
+def _require_nonnegative_time(owner: str, t: float) -> None:
+    """Stateful components start at t = 0; earlier times have no sample."""
+    if t < -_TIME_TOL:
+        raise InputError(f"{owner}: t must be >= 0 s (time since reset), got {t!r}")
+
+
+def _psd_factor(cov: np.ndarray) -> np.ndarray:
+    """Return F with F Fᵀ = cov for a symmetric positive semi-definite ``cov``.
+
+    An eigen-decomposition is used instead of Cholesky because the one-step process-noise
+    covariance of a slow filter is nearly singular (its entries scale as dt, dt², dt³).
+    """
+    sym = 0.5 * (cov + cov.T)
+    eigval, eigvec = np.linalg.eigh(sym)
+    return eigvec * np.sqrt(np.clip(eigval, 0.0, None))
+
+
+class _NormalStream:
+    """An endless sequence of i.i.d. zero-mean normal rows, read strictly in order.
+
+    Rows are ``factor @ z`` with z standard normal, so their covariance is factor factorᵀ. The
+    transform is applied to whole fixed-size blocks: per-query products of different sizes can
+    differ in the last bit, which would make samples depend on the query pattern.
+    """
+
+    def __init__(
+        self, rng: np.random.Generator, dim: int, factor: np.ndarray | None = None
+    ) -> None:
+        self._rng = rng
+        self._dim = dim
+        self._factor_t = None if factor is None else np.ascontiguousarray(factor.T)
+        self._buf = np.empty((0, dim))
+        self._pos = 0
+
+    def take(self, n: int) -> np.ndarray:
+        """Return the next ``n`` rows, shape (n, dim)."""
+        parts: list[np.ndarray] = []
+        while n > 0:
+            if self._pos == self._buf.shape[0]:
+                self._buf = self._rng.standard_normal((_BLOCK, self._dim))
+                if self._factor_t is not None:
+                    self._buf = self._buf @ self._factor_t
+                self._pos = 0
+            k = min(n, self._buf.shape[0] - self._pos)
+            parts.append(self._buf[self._pos : self._pos + k])
+            self._pos += k
+            n -= k
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.empty((0, self._dim))
+
+
+# --------------------------------------------------------------------------------------------
+# Deterministic components
+
+
+class ConstantWind:
+    """Steady, uniform wind.
+
+    Args:
+        velocity: Wind velocity (x, y, z) in the world frame, m/s.
+
+    Raises:
+        ConfigError: If ``velocity`` is not exactly three finite values.
+    """
+
+    def __init__(self, velocity: Sequence[float]) -> None:
+        self._v = _vector3("ConstantWind", "velocity", velocity, unit=" (m/s)")
+        self._last_t: float | None = None
+
+    @property
+    def wind_velocity(self) -> np.ndarray:
+        """The steady wind velocity, world frame, shape (3,), m/s (read-only)."""
+        return self._v
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start a new episode; the wind is deterministic so ``rng`` is not used.
+
+        Args:
+            rng: Unused; accepted to satisfy :class:`WindComponent`.
+        """
+        del rng
+        self._last_t = None
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Wind velocity at time ``t``.
+
+        Args:
+            t: Time, s; non-decreasing across calls after a reset.
+
+        Returns:
+            The steady wind velocity, world frame, shape (3,), m/s.
+
+        Raises:
+            InputError: If ``t`` is not finite or goes backwards.
+        """
+        self._last_t = _query_time("ConstantWind.velocity", t, self._last_t)
+        return self._v.copy()
+
+
+class Gust:
+    """Discrete "1 − cos" gust.
+
+    v(t) = amplitude/2 · (1 − cos(2π (t − start_s)/duration_s)) for
+    start_s <= t <= start_s + duration_s, and zero elsewhere; the peak, ``amplitude``, is reached
+    at mid-gust.
+
+    Args:
+        start_s: Time the gust begins, s.
+        duration_s: Length of the gust, s; > 0.
+        amplitude: Peak wind velocity (x, y, z) in the world frame, m/s.
+
+    Raises:
+        ConfigError: If a parameter is not finite, ``duration_s <= 0``, or ``amplitude`` is not
+            exactly three values.
+    """
+
+    def __init__(self, start_s: float, duration_s: float, amplitude: Sequence[float]) -> None:
+        self._start = _scalar("Gust", "start_s", start_s, unit=" (s)")
+        self._duration = _scalar(
+            "Gust", "duration_s", duration_s, minimum=0.0, strict=True, unit=" (s)"
+        )
+        self._amp = _vector3("Gust", "amplitude", amplitude, unit=" (m/s)")
+        self._last_t: float | None = None
+
+    @property
+    def start_s(self) -> float:
+        """Time the gust begins, s."""
+        return self._start
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the gust, s."""
+        return self._duration
+
+    @property
+    def amplitude(self) -> np.ndarray:
+        """Peak wind velocity, world frame, shape (3,), m/s (read-only)."""
+        return self._amp
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start a new episode; the gust is deterministic so ``rng`` is not used.
+
+        Args:
+            rng: Unused; accepted to satisfy :class:`WindComponent`.
+        """
+        del rng
+        self._last_t = None
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Gust wind velocity at time ``t``.
+
+        Args:
+            t: Time, s; non-decreasing across calls after a reset.
+
+        Returns:
+            Wind velocity, world frame, shape (3,), m/s.
+
+        Raises:
+            InputError: If ``t`` is not finite or goes backwards.
+        """
+        t = _query_time("Gust.velocity", t, self._last_t)
+        self._last_t = t
+        phase = (t - self._start) / self._duration
+        if not 0.0 <= phase <= 1.0:
+            return np.zeros(3)
+        return 0.5 * (1.0 - math.cos(2.0 * math.pi * phase)) * self._amp
+
+
+# --------------------------------------------------------------------------------------------
+# Dryden turbulence
+
+
+def _dryden_channel(order: int, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous state-space (A, B, C) of one Dryden shaping filter, up to a gain.
+
+    Args:
+        order: 1 for the longitudinal filter 1/(1 + τs); 2 for the lateral/vertical filter
+            (1 + √3 τs)/(1 + τs)².
+        tau: Time constant L/V, s.
+    """
+    if order == 1:
+        return np.array([[-1.0 / tau]]), np.array([[1.0]]), np.array([[1.0]])
+    # (1 + √3 τs)/(1 + τs)² ∝ (s + b)/(s + a)² with a = 1/τ, b = 1/(√3 τ); controllable
+    # canonical form of the proper rational function.
+    a = 1.0 / tau
+    b = 1.0 / (math.sqrt(3.0) * tau)
+    A = np.array([[0.0, 1.0], [-a * a, -2.0 * a]])
+    B = np.array([[0.0], [1.0]])
+    C = np.array([[b, 1.0]])
+    return A, B, C
+
+
+def _discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of dx = A x dt + B dW (unit-intensity white noise) at step dt.
+
+    Van Loan's method: expm([[-A, BBᵀ], [0, Aᵀ]] h) = [[·, F12], [0, F22]] gives the transition
+    Ad = F22ᵀ and the one-step process-noise covariance Qd = Ad F12 over a step h. The
+    exp(-A h) block overflows when h is many time constants long, so h = dt/2^m is chosen with
+    ‖A‖h <= 1 and the step is then doubled exactly: Ad ← Ad², Qd ← Ad Qd Adᵀ + Qd.
+
+    Returns:
+        (Ad, Qd), each (n, n).
+    """
+    n = A.shape[0]
+    scale = float(np.linalg.norm(A, 1)) * dt
+    doublings = max(0, math.ceil(math.log2(scale))) if scale > 1.0 else 0
+    h = dt / 2.0**doublings
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = B @ B.T
+    M[n:, n:] = A.T
+    F = scipy.linalg.expm(M * h)
+    Ad = F[n:, n:].T
+    Qd = Ad @ F[:n, n:]
+    for _ in range(doublings):
+        Qd = Ad @ Qd @ Ad.T + Qd
+        Ad = Ad @ Ad
+    return Ad, 0.5 * (Qd + Qd.T)
+
+
+class DrydenTurbulence:
+    """Dryden turbulence (MIL-F-8785C form) as three independent wind-velocity channels.
+
+    The channels u, v, w are the world x, y, z wind components. With τ = L/V, where V is the
+    speed advecting the frozen turbulence field past the vehicle (Taylor's hypothesis), the
+    shaping filters driven by white noise are::
+
+        H_u(s) ∝ 1 / (1 + τ_u s)
+        H_v(s) ∝ (1 + √3 τ_v s) / (1 + τ_v s)²      (H_w: same form with τ_w)
+
+    These are MIL-F-8785C's filters for its scale lengths (low altitude: L_u = L_v, L_w = h).
+    MIL-HDBK-1797 writes the same spectra as (1 + 2√3 (L/V) s)/(1 + 2 (L/V) s)² with lengths
+    half as long; ``length_scale`` here always uses the MIL-F-8785C convention. The u channel's
+    autocorrelation is exp(−|Δt|/τ_u); the v and w channels' is (1 − |Δt|/(2τ)) exp(−|Δt|/τ).
+
+    Each filter is a continuous state-space model discretised exactly at step ``dt`` (matrix
+    exponential; process-noise covariance by Van Loan's method). Its output is scaled so that
+    the standard deviation of the sampled process is exactly ``sigma``, using the stationary
+    covariance from the discrete Lyapunov equation, and the state starts from that stationary
+    distribution on reset, so there is no start-up transient. The state advances in whole steps
+    of ``dt``; :meth:`velocity` snaps ``t`` to the nearest point of the grid k·dt.
+
+    Args:
+        sigma: Turbulence intensities (σ_u, σ_v, σ_w), m/s; >= 0 (0 switches a channel off).
+        length_scale: Scale lengths (L_u, L_v, L_w), MIL-F-8785C convention, m; > 0.
+        airspeed: Speed V advecting the turbulence, m/s; > 0. For a hovering quadrotor use the
+            mean wind speed, with a floor (e.g. 0.5 m/s) chosen by the caller: τ = L/V grows
+            without bound as V -> 0.
+        dt: Filter step, s; > 0 (normally the physics step, 1/240 s).
+
+    Raises:
+        ConfigError: If a parameter is not finite, has the wrong sign, or a vector is not exactly
+            three values, or the filter cannot be discretised at ``dt``.
+    """
+
+    def __init__(
+        self, sigma: Sequence[float], length_scale: Sequence[float], airspeed: float, dt: float
+    ) -> None:
+        owner = "DrydenTurbulence"
+        self._sigma = _vector3(owner, "sigma", sigma, nonnegative=True, unit=" (m/s)")
+        self._length = _vector3(owner, "length_scale", length_scale, positive=True, unit=" (m)")
+        self._airspeed = _scalar(
+            owner, "airspeed", airspeed, minimum=0.0, strict=True, unit=" (m/s)"
+        )
+        self._dt = _scalar(owner, "dt", dt, minimum=0.0, strict=True, unit=" (s)")
+
+        # Stack the three channels (1 + 2 + 2 states) into one block-diagonal system so that a
+        # step is a single small matrix product.
+        ads: list[np.ndarray] = []
+        noise_factors: list[np.ndarray] = []
+        stationary_factors: list[np.ndarray] = []
+        outputs: list[np.ndarray] = []
+        for axis, order in enumerate((1, 2, 2)):
+            tau = float(self._length[axis]) / self._airspeed
+            A, B, C = _dryden_channel(order, tau)
+            Ad, Qd = _discretise(A, B, self._dt)
+            var = math.nan
+            if np.all(np.isfinite(Ad)) and np.all(np.isfinite(Qd)):
+                P = scipy.linalg.solve_discrete_lyapunov(Ad, Qd)
+                var = float((C @ P @ C.T)[0, 0])
+            if not (math.isfinite(var) and var > 0.0):
+                raise ConfigError(
+                    f"{owner}: cannot discretise channel {'uvw'[axis]} with "
+                    f"L/V = {tau!r} s at dt = {self._dt!r} s (dt·V/L too large or too small)"
+                )
+            ads.append(Ad)
+            noise_factors.append(_psd_factor(Qd))
+            stationary_factors.append(_psd_factor(P))
+            outputs.append(C * (float(self._sigma[axis]) / math.sqrt(var)))
+        self._ad = scipy.linalg.block_diag(*ads)
+        self._noise_factor = scipy.linalg.block_diag(*noise_factors)
+        self._stationary_factor = scipy.linalg.block_diag(*stationary_factors)
+        self._c = scipy.linalg.block_diag(*outputs)  # (3, 5): state -> wind velocity, m/s
+        self._nx = self._ad.shape[0]
+
+        self._stream: _NormalStream | None = None
+        self._x = np.zeros(self._nx)
+        self._k = 0  # grid index of the current state (time k·dt)
+        self._y = np.zeros(3)
+        self._last_t: float | None = None
+
+    @classmethod
+    def mil_f_8785c(
+        cls, w20: float, altitude_m: float, airspeed: float, dt: float
+    ) -> DrydenTurbulence:
+        """Dryden turbulence with MIL-F-8785C low-altitude intensities and scale lengths.
+
+        With h the altitude in feet (clamped to >= 10 ft, where the model's formulas are still
+        defined; the specification covers h <= 1000 ft)::
+
+            L_u = L_v = h / (0.177 + 0.000823 h)^1.2 ft,   L_w = h ft,
+            σ_w = 0.1 · w20,   σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4.
+
+        Args:
+            w20: Mean wind speed 20 ft (6.1 m) above ground, m/s; >= 0. 15 knots (7.7 m/s) is
+                light, 30 knots moderate and 45 knots severe turbulence in the specification.
+            altitude_m: Height above ground, m; 0 <= altitude_m <= 304.8 (1000 ft). Heights below
+                10 ft (3.048 m) are evaluated at 10 ft.
+            airspeed: Speed V advecting the turbulence, m/s; > 0 (for a hovering vehicle, the
+                mean wind speed with a caller-chosen floor such as 0.5 m/s).
+            dt: Filter step, s; > 0.
+
+        Returns:
+            The turbulence model; scale lengths are converted to metres.
+
+        Raises:
+            ConfigError: If a parameter is not finite or out of range.
+        """
+        owner = "DrydenTurbulence.mil_f_8785c"
+        w20 = _scalar(owner, "w20", w20, minimum=0.0, unit=" (m/s)")
+        alt = _scalar(owner, "altitude_m", altitude_m, minimum=0.0, unit=" (m)")
+        if alt > 1000.0 * _FT:
+            raise ConfigError(
+                f"{owner}: altitude_m must be <= 304.8 m (the low-altitude model covers "
+                f"h <= 1000 ft), got {altitude_m!r}"
+            )
+        h_ft = max(alt / _FT, 10.0)
+        denom = 0.177 + 0.000823 * h_ft
+        l_uv = h_ft / denom**1.2 * _FT
+        l_w = h_ft * _FT
+        sigma_w = 0.1 * w20
+        sigma_uv = sigma_w / denom**0.4
+        return cls((sigma_uv, sigma_uv, sigma_w), (l_uv, l_uv, l_w), airspeed, dt)
+
+    @property
+    def sigma(self) -> tuple[float, float, float]:
+        """Turbulence intensities (σ_u, σ_v, σ_w), m/s."""
+        return (float(self._sigma[0]), float(self._sigma[1]), float(self._sigma[2]))
+
+    @property
+    def length_scale(self) -> tuple[float, float, float]:
+        """Scale lengths (L_u, L_v, L_w), MIL-F-8785C convention, m."""
+        return (float(self._length[0]), float(self._length[1]), float(self._length[2]))
+
+    @property
+    def airspeed(self) -> float:
+        """Speed advecting the turbulence, m/s."""
+        return self._airspeed
+
+    @property
+    def dt(self) -> float:
+        """Filter step, s."""
+        return self._dt
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Restart at t = 0 with the filter state drawn from its stationary distribution.
+
+        Args:
+            rng: Generator owned by this component from now on.
+        """
+        self._x = self._stationary_factor @ rng.standard_normal(self._nx)
+        self._stream = _NormalStream(rng, self._nx, self._noise_factor)
+        self._k = 0
+        self._y = self._c @ self._x
+        self._last_t = None
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Turbulent wind velocity at the grid point nearest ``t``.
+
+        Args:
+            t: Time since reset, s; >= 0 and non-decreasing across calls.
+
+        Returns:
+            Wind velocity (u, v, w) in the world frame, shape (3,), m/s.
+
+        Raises:
+            InputError: If ``t`` is not finite, negative, or goes backwards.
+            MpcPinnError: If called before :meth:`reset`.
+        """
+        owner = "DrydenTurbulence.velocity"
+        if self._stream is None:
+            raise MpcPinnError(f"{owner}: call reset(rng) before velocity(t)")
+        t = _query_time(owner, t, self._last_t)
+        _require_nonnegative_time(owner, t)
+        self._last_t = t
+        target = math.floor(t / self._dt + 0.5)
+        steps = target - self._k
+        if steps > 0:
+            x = self._x
+            ad = self._ad
+            # Chunked so a long jump does not allocate all its noise at once.
+            while steps > 0:
+                n = min(steps, 1 << 16)
+                for row in self._stream.take(n):
+                    x = ad @ x + row
+                steps -= n
+            self._x = x
+            self._k = target
+            self._y = self._c @ x
+        return self._y.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Composition
+
+
+class CompositeWind:
+    """Sum of wind components.
+
+    On reset each component receives its own child generator, spawned from ``rng`` in component
+    order, so appending a component does not change the samples of the ones before it.
+
+    Args:
+        components: The wind components to add up (may be empty: no wind).
+
+    Raises:
+        ConfigError: If an element does not implement :class:`WindComponent`.
+    """
+
+    def __init__(self, components: Sequence[WindComponent]) -> None:
+        comps = tuple(components)
+        for i, c in enumerate(comps):
+            if not isinstance(c, WindComponent):
+                raise ConfigError(
+                    f"CompositeWind: components[{i}] must have reset(rng) and velocity(t), "
+                    f"got {c!r}"
+                )
+        self._components = comps
+
+    @property
+    def components(self) -> tuple[WindComponent, ...]:
+        """The summed components, in order."""
+        return self._components
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Reset every component with an independent child generator of ``rng``.
+
+        Args:
+            rng: Parent generator; children are spawned from it in component order.
+        """
+        for component, child in zip(
+            self._components, rng.spawn(len(self._components)), strict=True
+        ):
+            component.reset(child)
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Sum of the components' wind velocities at time ``t``.
+
+        Args:
+            t: Time since reset, s; non-decreasing across calls.
+
+        Returns:
+            Wind velocity in the world frame, shape (3,), m/s.
+
+        Raises:
+            InputError: If ``t`` is not finite or goes backwards (raised by a component).
+        """
+        total = np.zeros(3)
+        for component in self._components:
+            total += component.velocity(t)
+        return total
+
+
+# --------------------------------------------------------------------------------------------
+# Direct force disturbance (source paper)
+
+
+class GaussianForce:
+    """The source paper's disturbance: a random force held constant over each control period.
+
+    The force during period k = floor(t/period_s + 1e-9) is drawn from N(mean_n, sigma_n²)
+    independently on each world axis; the 1e-9 slack puts every physics substep of one control
+    step in the same period despite float rounding. Periods are drawn in order, including
+    periods skipped by the queries, so the force of period k depends only on the seed and k.
+
+    Args:
+        sigma_n: Standard deviation per axis, N; >= 0.
+        period_s: Hold period, s; > 0 (default one 48 Hz control step).
+        mean_n: Mean force (x, y, z) in the world frame, N.
+
+    Raises:
+        ConfigError: If a parameter is not finite, has the wrong sign, or ``mean_n`` is not
+            exactly three values.
+    """
+
+    def __init__(
+        self,
+        sigma_n: float = 0.006,
+        period_s: float = 1.0 / 48.0,
+        mean_n: Sequence[float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        owner = "GaussianForce"
+        self._sigma = _scalar(owner, "sigma_n", sigma_n, minimum=0.0, unit=" (N)")
+        self._period = _scalar(owner, "period_s", period_s, minimum=0.0, strict=True, unit=" (s)")
+        self._mean = _vector3(owner, "mean_n", mean_n, unit=" (N)")
+        self._stream: _NormalStream | None = None
+        self._k = -1  # period of the current force; -1: none drawn yet
+        self._f = np.zeros(3)
+        self._last_t: float | None = None
+
+    @property
+    def sigma_n(self) -> float:
+        """Standard deviation per axis, N."""
+        return self._sigma
+
+    @property
+    def period_s(self) -> float:
+        """Hold period, s."""
+        return self._period
+
+    @property
+    def mean_n(self) -> np.ndarray:
+        """Mean force, world frame, shape (3,), N (read-only)."""
+        return self._mean
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Restart at t = 0.
+
+        Args:
+            rng: Generator owned by this component from now on.
+        """
+        self._stream = _NormalStream(rng, 3)
+        self._k = -1
+        self._f = np.zeros(3)
+        self._last_t = None
+
+    def force(self, t: float) -> np.ndarray:
+        """Disturbance force at time ``t``.
+
+        Args:
+            t: Time since reset, s; >= 0 and non-decreasing across calls.
+
+        Returns:
+            Force on the vehicle in the world frame, shape (3,), N.
+
+        Raises:
+            InputError: If ``t`` is not finite, negative, or goes backwards.
+            MpcPinnError: If called before :meth:`reset`.
+        """
+        owner = "GaussianForce.force"
+        if self._stream is None:
+            raise MpcPinnError(f"{owner}: call reset(rng) before force(t)")
+        t = _query_time(owner, t, self._last_t)
+        _require_nonnegative_time(owner, t)
+        self._last_t = t
+        k = math.floor(t / self._period + 1e-9)
+        while k > self._k:
+            n = min(k - self._k, 1 << 16)
+            z = self._stream.take(n)[-1]
+            self._k += n
+            if self._k == k:
+                self._f = self._mean + self._sigma * z
+        return self._f.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Drag law
+
+
+class LinearDrag:
+    """Rotor drag: linear in the body frame, plus an optional isotropic quadratic term.
+
+    F = R · diag(coeffs) · Rᵀ · v_rel + quadratic · |v_rel| · v_rel, where v_rel is the airspeed
+    (wind velocity − vehicle velocity) in the world frame, so a wind pushes the vehicle along
+    the wind.
+
+    Args:
+        coeffs: Linear drag coefficients along the body x, y, z axes, N·s/m; >= 0. The default
+            is :data:`DEFAULT_DRAG_COEFFS` (Crazyflie 2.0 at hover).
+        quadratic: Quadratic drag coefficient, N·s²/m²; >= 0.
+
+    Raises:
+        ConfigError: If a coefficient is negative or not finite, or ``coeffs`` is not exactly
+            three values.
+    """
+
+    def __init__(
+        self, coeffs: Sequence[float] = DEFAULT_DRAG_COEFFS, quadratic: float = 0.0
+    ) -> None:
+        self._coeffs = _vector3("LinearDrag", "coeffs", coeffs, nonnegative=True, unit=" (N·s/m)")
+        self._quadratic = _scalar(
+            "LinearDrag", "quadratic", quadratic, minimum=0.0, unit=" (N·s²/m²)"
+        )
+
+    @property
+    def coeffs(self) -> np.ndarray:
+        """Linear drag coefficients along the body axes, shape (3,), N·s/m (read-only)."""
+        return self._coeffs
+
+    @property
+    def quadratic(self) -> float:
+        """Quadratic drag coefficient, N·s²/m²."""
+        return self._quadratic
+
+    def force(self, rotation: np.ndarray, airspeed_world: np.ndarray) -> np.ndarray:
+        """Aerodynamic force on the vehicle.
+
+        Args:
+            rotation: Rotation matrix from body to world frame, shape (3, 3). Orthonormality is
+                not checked.
+            airspeed_world: Wind velocity minus vehicle velocity, world frame, shape (3,), m/s.
+
+        Returns:
+            Drag force in the world frame, shape (3,), N.
+
+        Raises:
+            InputError: If an argument has the wrong shape or is not finite.
+        """
+        R = np.asarray(rotation, dtype=float)
+        v = np.asarray(airspeed_world, dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise InputError(
+                f"LinearDrag.force: rotation must be a finite (3, 3) matrix, got {rotation!r}"
+            )
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise InputError(
+                "LinearDrag.force: airspeed_world must be 3 finite values (m/s), "
+                f"got {airspeed_world!r}"
+            )
+        f = R @ (self._coeffs * (R.T @ v))
+        if self._quadratic > 0.0:
+            f = f + self._quadratic * float(np.linalg.norm(v)) * v
+        return f
