@@ -346,9 +346,9 @@ class QuadSim:
         if not np.all(np.isfinite(x)):
             return "non-finite state"
         if x[2] < self.config.floor_z:
-            return f"below the floor (z = {x[2]:.3f} m < {self.config.floor_z} m)"
+            return f"hit the ground (z = {x[2]:.3f} m below the floor at {self.config.floor_z} m)"
         if pb.getContactPoints(self._body, self._plane, physicsClientId=self._client):
-            return f"hit the ground (z = {x[2]:.3f} m)"
+            return f"hit the ground (contact at z = {x[2]:.3f} m)"
         # R[2, 2] = cos(tilt) = 1 - 2 (qx² + qy²).
         cos_tilt = 1.0 - 2.0 * (x[4] ** 2 + x[5] ** 2)
         if cos_tilt < math.cos(math.radians(self.config.max_tilt_deg)):

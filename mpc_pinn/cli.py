@@ -1,0 +1,113 @@
+"""The ``mpc-pinn`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from mpc_pinn.controllers import CONTROLLERS, make_controller
+from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.metrics import summarize
+from mpc_pinn.params import CRAZYFLIE
+from mpc_pinn.plots import save_run_plots
+from mpc_pinn.runner import run
+from mpc_pinn.scenario import SIMS_DIR, load_scenario
+
+
+def _fly(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    changes: dict[str, Any] = {}
+    if args.duration is not None:
+        changes["duration_s"] = args.duration
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if changes:
+        scenario = scenario.with_overrides(**changes)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def factory(traj, params, dt):
+        return make_controller(args.controller, traj, params, dt)
+
+    progress = None
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=scenario.n_steps,
+            desc=f"{scenario.name}/{args.controller}",
+            unit="step",
+            file=sys.stderr,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} steps "
+            "[{elapsed}<{remaining}]",
+        )
+
+        def progress(k: int, n: int, t: float) -> None:
+            bar.update(k - bar.n)
+
+    try:
+        log = run(scenario, factory, CRAZYFLIE, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    log_path = log.save(out / "log.npz")
+    summary = summarize(log)
+    summary["log_file"] = str(log_path)
+    summary["plots"] = [] if args.no_plots else [str(p) for p in save_run_plots(log, out)]
+    summary["scenario_file"] = scenario.source
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    status = f"CRASHED ({log.crash_reason})" if log.crashed else "ok"
+    print(
+        f"{scenario.name} / {args.controller}: {status}; "
+        f"position RMSE {100 * summary['pos_rmse_m']:.2f} cm, "
+        f"max {100 * summary['pos_max_m']:.2f} cm "
+        f"(t >= {scenario.metric_start_s:g} s); {summary['sim_time_s']:.1f} s flown in "
+        f"{summary['wall_time_s']:.1f} s (x{summary['realtime_factor']:.1f} real time)\n"
+        f"wrote {out / 'summary.json'}, {log_path.name}"
+        + "".join(f", {Path(p).name}" for p in summary["plots"])
+    )
+    return 1 if log.crashed else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mpc-pinn``."""
+    parser = argparse.ArgumentParser(
+        prog="mpc-pinn",
+        description="Fly a simulated Crazyflie 2.0 through wind with PID or MPC controllers.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+    fly = sub.add_parser("fly", help="fly one scenario with one controller")
+    known = ", ".join(sorted(p.stem for p in SIMS_DIR.glob("*.toml")))
+    fly.add_argument("scenario", help=f"scenario TOML file, or a shipped name ({known})")
+    fly.add_argument("--controller", default="pid", choices=sorted(CONTROLLERS))
+    fly.add_argument("--out", required=True, help="output folder (created)")
+    fly.add_argument("--duration", type=float, help="override the scenario's duration, s")
+    fly.add_argument("--seed", type=int, help="override the scenario's seed")
+    fly.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    fly.add_argument("--quiet", action="store_true", help="no progress bar")
+    fly.set_defaults(func=_fly)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``mpc-pinn`` console script."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return args.func(args)
+    except MpcPinnError as err:
+        print(f"mpc-pinn: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

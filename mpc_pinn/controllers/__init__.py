@@ -1,0 +1,35 @@
+"""Controllers behind one interface (:class:`~mpc_pinn.controllers.base.Controller`)."""
+
+from __future__ import annotations
+
+from mpc_pinn.controllers.base import Controller, Transition
+from mpc_pinn.controllers.pid import PIDController, PIDGains
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.params import CrazyflieParams
+from mpc_pinn.trajectories import Trajectory
+
+#: Controller name -> class, for ``--controller NAME``.
+CONTROLLERS: dict[str, type[Controller]] = {PIDController.name: PIDController}
+
+
+def make_controller(
+    name: str, trajectory: Trajectory, params: CrazyflieParams, dt: float
+) -> Controller:
+    """Build the registered controller ``name`` with its default settings."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}"
+        ) from None
+    return cls(trajectory, params, dt)
+
+
+__all__ = [
+    "CONTROLLERS",
+    "Controller",
+    "PIDController",
+    "PIDGains",
+    "Transition",
+    "make_controller",
+]

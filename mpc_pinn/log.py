@@ -1,0 +1,144 @@
+"""The Log: a plain, saved record of one closed-loop run. Metrics and plots read only this."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpc_pinn.errors import MpcPinnError
+
+LOG_VERSION = 1
+_ARRAYS = (
+    "t", "x", "x_ref", "u", "u_ff", "external_force", "wind_velocity", "applied_thrust",
+    "step_time_s", "clipped",
+)  # fmt: skip
+
+
+@dataclass
+class Log:
+    """Record of a run of ``n`` control steps (``n + 1`` states).
+
+    Attributes:
+        scenario: Scenario name.
+        controller: Controller name.
+        seed: Seed of the run.
+        dt: Control period, s.
+        metric_start_s: Metrics ignore samples before this time, s.
+        t: Times of the states, s, (n + 1,).
+        x: Measured states, (n + 1, 13).
+        x_ref: Reference states at the same times, (n + 1, 13).
+        u: Commanded thrusts, N, (n, 4).
+        u_ff: Feed-forward (flatness) thrusts of the reference, N, (n, 4).
+        external_force: True mean disturbance force per step, world, N, (n, 3).
+        wind_velocity: Wind velocity at the end of each step, world, m/s, (n, 3).
+        applied_thrust: Mean thrust the motors produced per step, N, (n, 4).
+        step_time_s: Wall time of each ``controller.step`` call, s, (n,).
+        clipped: Motors clipped by the simulator per step, (n,).
+        info: Per-step numbers the controller reported, name -> (n,).
+        crashed: Whether the run ended in a crash.
+        crash_reason: Why it crashed.
+        wall_time_s: Wall time of the whole closed loop, s.
+        controller_summary: The controller's own run totals.
+    """
+
+    scenario: str
+    controller: str
+    seed: int
+    dt: float
+    metric_start_s: float
+    t: np.ndarray
+    x: np.ndarray
+    x_ref: np.ndarray
+    u: np.ndarray
+    u_ff: np.ndarray
+    external_force: np.ndarray
+    wind_velocity: np.ndarray
+    applied_thrust: np.ndarray
+    step_time_s: np.ndarray
+    clipped: np.ndarray
+    info: dict[str, np.ndarray] = field(default_factory=dict)
+    crashed: bool = False
+    crash_reason: str = ""
+    wall_time_s: float = 0.0
+    controller_summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps flown."""
+        return int(self.u.shape[0])
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated time flown, s."""
+        return self.n_steps * self.dt
+
+    def save(self, path: str | Path) -> Path:
+        """Write the log as a compressed ``.npz`` (arrays + JSON metadata); returns the path."""
+        path = Path(path)
+        meta = {
+            "version": LOG_VERSION,
+            "scenario": self.scenario,
+            "controller": self.controller,
+            "seed": self.seed,
+            "dt": self.dt,
+            "metric_start_s": self.metric_start_s,
+            "crashed": self.crashed,
+            "crash_reason": self.crash_reason,
+            "wall_time_s": self.wall_time_s,
+            "controller_summary": self.controller_summary,
+            "info_keys": sorted(self.info),
+        }
+        arrays = {name: getattr(self, name) for name in _ARRAYS}
+        arrays.update({f"info__{k}": v for k, v in self.info.items()})
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Log:
+        """Read a log written by :meth:`save`."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                if meta.get("version") != LOG_VERSION:
+                    raise MpcPinnError(
+                        f"{path}: log version {meta.get('version')!r}, expected {LOG_VERSION}"
+                    )
+                arrays = {name: data[name] for name in _ARRAYS}
+                info = {k: data[f"info__{k}"] for k in meta["info_keys"]}
+        except (OSError, KeyError, ValueError) as err:
+            raise MpcPinnError(f"{path}: not a readable mpc_pinn log ({err})") from err
+        del meta["version"], meta["info_keys"]
+        return cls(**meta, **arrays, info=info)
+
+
+class LogBuilder:
+    """Preallocated arrays filled step by step; :meth:`finish` truncates at a crash."""
+
+    def __init__(self, n_steps: int, info_keys: tuple[str, ...] = ()) -> None:
+        n = n_steps
+        self.k = 0
+        self.t = np.zeros(n + 1)
+        self.x = np.zeros((n + 1, 13))
+        self.x_ref = np.zeros((n + 1, 13))
+        self.u = np.zeros((n, 4))
+        self.u_ff = np.zeros((n, 4))
+        self.external_force = np.zeros((n, 3))
+        self.wind_velocity = np.zeros((n, 3))
+        self.applied_thrust = np.zeros((n, 4))
+        self.step_time_s = np.zeros(n)
+        self.clipped = np.zeros(n, dtype=np.int64)
+        self.info: dict[str, np.ndarray] = {key: np.zeros(n) for key in info_keys}
+
+    def finish(self, **meta: Any) -> Log:
+        """The :class:`Log` of the ``k`` steps recorded so far."""
+        k = self.k
+        arrays = {
+            name: getattr(self, name)[: k + 1 if name in ("t", "x", "x_ref") else k].copy()
+            for name in _ARRAYS
+        }
+        info = {key: v[:k].copy() for key, v in self.info.items()}
+        return Log(**meta, **arrays, info=info)

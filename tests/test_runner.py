@@ -1,0 +1,122 @@
+"""Closed loop with the PID: it flies, logs, survives crashes, and is reproducible."""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpc_pinn.cli import main
+from mpc_pinn.controllers import Controller, PIDController, PIDGains
+from mpc_pinn.log import Log
+from mpc_pinn.metrics import summarize
+from mpc_pinn.runner import run
+from mpc_pinn.scenario import Scenario, TrajectoryConfig, load_scenario
+
+
+def test_pid_holds_hover_within_a_millimetre() -> None:
+    sc = Scenario(name="hover", duration_s=5.0, trajectory=TrajectoryConfig("hover"))
+    log = run(sc, PIDController)
+    err = np.linalg.norm(log.x[:, 0:3] - log.x_ref[:, 0:3], axis=1)
+    assert not log.crashed and err.max() < 1e-3
+
+
+@pytest.mark.parametrize(("name", "limit_m"), [("square_calm", 0.03), ("lemniscate_calm", 0.03)])
+def test_pid_tracks_default_paths(name: str, limit_m: float) -> None:
+    log = run(load_scenario(name).with_overrides(duration_s=10.0), PIDController)
+    s = summarize(log)
+    assert not s["crashed"]
+    assert s["pos_rmse_m"] < limit_m and s["pos_max_m"] < 2 * limit_m
+
+
+def test_steady_wind_pushes_an_uncompensated_controller_off_the_path() -> None:
+    """Without integral action the wind scenario's steady push leaves a visible offset."""
+    no_integral = partial(PIDController, gains=PIDGains(ki_pos=(0.0, 0.0, 0.0)))
+    sc = load_scenario("square_wind").with_overrides(duration_s=8.0)
+    calm = load_scenario("square_calm").with_overrides(duration_s=8.0)
+    windy, still = run(sc, no_integral), run(calm, no_integral)
+    wind_dir = np.asarray(sc.wind.steady) / np.linalg.norm(sc.wind.steady)
+    along = lambda log: np.mean((log.x[96:, 0:3] - log.x_ref[96:, 0:3]) @ wind_dir)  # noqa: E731
+    assert along(windy) > 0.02  # pushed downwind by more than 2 cm on average
+    assert abs(along(still)) < 0.005
+    assert summarize(windy)["pos_rmse_m"] > 3 * summarize(still)["pos_rmse_m"]
+
+
+def test_same_seed_same_run_and_log_round_trip(tmp_path: Path) -> None:
+    sc = load_scenario("square_wind").with_overrides(duration_s=3.0)
+    a, b = run(sc, PIDController), run(sc, PIDController)
+    np.testing.assert_array_equal(a.x, b.x)
+    c = run(sc.with_overrides(seed=1), PIDController)
+    assert np.max(np.abs(c.x - a.x)) > 1e-6
+    path = a.save(tmp_path / "log.npz")
+    back = Log.load(path)
+    for name in ("t", "x", "x_ref", "u", "external_force", "wind_velocity", "step_time_s"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(a, name))
+    assert back.scenario == a.scenario and back.controller == "pid"
+    assert np.linalg.norm(a.wind_velocity.mean(axis=0)) > 2.0  # the wind was logged
+
+
+class _Dropper(Controller):
+    name = "dropper"
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        return np.zeros(4)
+
+
+class _Broken(Controller):
+    name = "broken"
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        return np.array([0.07, 0.07, np.nan, 0.07]) if t > 0.5 else self.params.hover_input()
+
+
+def test_a_crash_keeps_everything_logged(tmp_path: Path) -> None:
+    sc = load_scenario("square_calm").with_overrides(duration_s=5.0)
+    log = run(sc, _Dropper)
+    assert log.crashed and "ground" in log.crash_reason
+    assert 10 < log.n_steps < sc.n_steps and log.x.shape == (log.n_steps + 1, 13)
+    assert log.x[-1, 2] < 0.1 and np.all(np.isfinite(log.x))
+    assert Log.load(log.save(tmp_path / "c.npz")).crashed
+
+
+def test_an_invalid_command_stops_the_run_with_a_reason() -> None:
+    log = run(load_scenario("square_calm").with_overrides(duration_s=3.0), _Broken)
+    assert (
+        log.crashed and "invalid command" in log.crash_reason and "non-finite" in log.crash_reason
+    )
+    assert log.n_steps == 25  # steps 0..24 flew (t <= 0.5 s); step 25 was refused
+    assert np.all(np.isfinite(log.u))
+
+
+def test_cli_fly_writes_summary_log_and_plots(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["fly", "square_wind", "--controller", "pid", "--out", str(out), "--duration", "3"]
+    code = main([*args, "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    keys = ("pos_rmse_m", "pos_max_m", "crashed", "sim_time_s", "wall_time_s", "realtime_factor")
+    assert set(keys) <= set(summary)
+    assert summary["sim_time_s"] == pytest.approx(3.0) and summary["crashed"] is False
+    assert (out / "log.npz").is_file() and (out / "path.png").stat().st_size > 10_000
+    assert (out / "error.png").is_file()
+
+
+def test_cli_crashed_run_still_writes_summary(tmp_path: Path) -> None:
+    scenario = tmp_path / "fragile.toml"
+    scenario.write_text('[trajectory]\nkind = "square"\n[sim]\nmax_tilt_deg = 0.5\n')
+    out = tmp_path / "crash"
+    assert main(["fly", str(scenario), "--out", str(out), "--quiet", "--no-plots"]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["crashed"] is True and "tilt" in summary["crash_reason"]
+    assert Log.load(out / "log.npz").n_steps == summary["steps"]
+
+
+def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[wind]\nsteady = [1.0]\n")
+    assert main(["fly", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "wind.steady" in err and str(bad) in err
