@@ -27,7 +27,7 @@ def _fly(args: argparse.Namespace) -> int:
         changes["seed"] = args.seed
     if changes:
         scenario = scenario.with_overrides(**changes)
-    out = Path(args.out)
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_{args.controller}"
     out.mkdir(parents=True, exist_ok=True)
 
     def factory(traj, params, dt):
@@ -84,9 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     fly = sub.add_parser("fly", help="fly one scenario with one controller")
     known = ", ".join(sorted(p.stem for p in SIMS_DIR.glob("*.toml")))
-    fly.add_argument("scenario", help=f"scenario TOML file, or a shipped name ({known})")
+    fly.add_argument(
+        "scenario",
+        nargs="?",
+        default="square_wind",
+        help=f"scenario TOML file, or a shipped name ({known}); default square_wind",
+    )
     fly.add_argument("--controller", default="pid", choices=sorted(CONTROLLERS))
-    fly.add_argument("--out", required=True, help="output folder (created)")
+    fly.add_argument("--out", help="output folder (created); default runs/SCENARIO_CONTROLLER")
     fly.add_argument("--duration", type=float, help="override the scenario's duration, s")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG figures")

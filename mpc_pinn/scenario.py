@@ -20,7 +20,7 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     duration_s = 1.0
     amplitude = [0.0, 1.0, 0.0]
     [drag]
-    coeffs = [5.56e-3, 5.56e-3, 6.24e-3]
+    coeffs = [5.56e-3, 5.56e-3, 6.25e-3]
     [force]                  # the paper's per-step Gaussian force
     sigma_n = 0.006
 """

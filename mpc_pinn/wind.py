@@ -42,9 +42,9 @@ __all__ = [
 #: gym-pybullet-drones models rotor drag as ``-k_i · Σω · v_body`` with
 #: k = (9.1785e-7, 9.1785e-7, 10.311e-7) N·s/m per rad/s of summed rotor speed Σω. At hover
 #: (mass 0.027 kg, kf = 3.16e-10 N/rpm²: four rotors at ≈14,468 rpm, Σω ≈ 6,060 rad/s) this gives
-#: (5.563e-3, 5.563e-3, 6.249e-3) N·s/m, truncated here to three significant figures. The
+#: (5.563e-3, 5.563e-3, 6.249e-3) N·s/m, rounded here to three significant figures. The
 #: coefficients are then held constant: the dependence on rotor speed is dropped.
-DEFAULT_DRAG_COEFFS: tuple[float, float, float] = (5.56e-3, 5.56e-3, 6.24e-3)
+DEFAULT_DRAG_COEFFS: tuple[float, float, float] = (5.56e-3, 5.56e-3, 6.25e-3)
 
 # Slack for float rounding in query times, s.
 _TIME_TOL = 1e-12

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.params import CRAZYFLIE
 from mpc_pinn.wind import (
     DEFAULT_DRAG_COEFFS,
     CompositeWind,
@@ -304,7 +305,7 @@ def test_gaussian_force_zero_sigma_is_the_mean() -> None:
 
 def test_default_drag_coeffs_match_hover_rotor_drag() -> None:
     # gym-pybullet-drones: k * sum(omega) with 4 rotors at the hover speed of a 27 g Crazyflie.
-    hover_rpm = math.sqrt(0.027 * 9.8 / (4 * 3.16e-10))
+    hover_rpm = math.sqrt(CRAZYFLIE.hover_thrust / CRAZYFLIE.kf)
     sum_omega = 4 * hover_rpm * 2 * math.pi / 60
     expected = np.array([9.1785e-7, 9.1785e-7, 10.311e-7]) * sum_omega
     np.testing.assert_allclose(DEFAULT_DRAG_COEFFS, expected, rtol=3e-3)

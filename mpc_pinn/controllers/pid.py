@@ -41,6 +41,8 @@ class PIDGains:
         kp_att: Attitude gain per body axis, 1/s² (rad/s² per rad).
         kd_att: Body-rate gain per body axis, 1/s.
         max_tilt_deg: Largest tilt of the commanded thrust vector, deg.
+        feedforward: Feed the reference's acceleration and body rates forward; without it the
+            law is a pure feedback PID like ``DSLPIDControl``.
     """
 
     kp_pos: Vec3 = (14.0, 14.0, 30.0)
@@ -50,6 +52,7 @@ class PIDGains:
     kp_att: Vec3 = (250.0, 250.0, 100.0)
     kd_att: Vec3 = (25.0, 25.0, 16.0)
     max_tilt_deg: float = 40.0
+    feedforward: bool = True
 
     def __post_init__(self) -> None:
         for name in ("kp_pos", "kd_pos", "ki_pos", "integral_limit", "kp_att", "kd_att"):
@@ -105,7 +108,8 @@ class PIDController(Controller):
         e_p = x_ref[POS] - x[POS]
         e_v = x_ref[VEL] - x[VEL]
         self._integral = np.clip(self._integral + e_p * self.dt, -self._ilim, self._ilim)
-        a_cmd = flat.acc[0] + self._kp * e_p + self._kd * e_v + self._ki * self._integral
+        a_ff = flat.acc[0] if self.gains.feedforward else np.zeros(3)
+        a_cmd = a_ff + self._kp * e_p + self._kd * e_v + self._ki * self._integral
         f = p.mass * (a_cmd + np.array([0.0, 0.0, p.gravity]))
         f[2] = max(f[2], 0.1 * p.weight)
         horiz = math.hypot(f[0], f[1])
@@ -117,7 +121,8 @@ class PIDController(Controller):
         e_rm = rot_d.T @ rot - rot.T @ rot_d
         e_r = 0.5 * np.array([e_rm[2, 1], e_rm[0, 2], e_rm[1, 0]])
         w = x[OMEGA]
-        e_w = w - rot.T @ rot_d @ x_ref[OMEGA]
+        w_d = x_ref[OMEGA] if self.gains.feedforward else np.zeros(3)
+        e_w = w - rot.T @ rot_d @ w_d
         torque = self._inertia * (-self._kr * e_r - self._kw * e_w) + np.cross(w, self._inertia * w)
         u = self._mix_inv @ np.concatenate([[thrust], torque])
         u_clip = np.clip(u, 0.0, p.max_thrust)
