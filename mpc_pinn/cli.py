@@ -74,6 +74,22 @@ def _fly(args: argparse.Namespace) -> int:
     return 1 if log.crashed else 0
 
 
+def _modelcheck(args: argparse.Namespace) -> int:
+    from mpc_pinn.validation import plant_model_gap
+
+    gaps = plant_model_gap(n=args.samples, seed=args.seed)
+    print(f"max gap over {args.samples} random brisk states, one 1/48 s control step:")
+    header = (("position m", 12), ("quaternion", 12), ("velocity m/s", 14), ("rate rad/s", 12))
+    print(f"{'model step':<28}" + "".join(f"{h:>{w}}" for h, w in header))
+    labels = {"plant": "plant (5 semi-impl. Euler)", "rk4": "rk4 (one step)"}
+    for name, g in gaps.items():
+        print(
+            f"{labels[name]:<28}{g.pos_m:>12.2e}{g.quat:>12.2e}{g.vel_mps:>14.2e}"
+            f"{g.omega_radps:>12.2e}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-pinn``."""
     parser = argparse.ArgumentParser(
@@ -97,6 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     fly.add_argument("--quiet", action="store_true", help="no progress bar")
     fly.set_defaults(func=_fly)
+    check = sub.add_parser(
+        "modelcheck", help="compare one plant step with the nominal model's discrete steps"
+    )
+    check.add_argument("--samples", type=int, default=200)
+    check.add_argument("--seed", type=int, default=0)
+    check.set_defaults(func=_modelcheck)
     return parser
 
 

@@ -6,11 +6,11 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from mpc_pinn.dynamics import casadi_function
 from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.params import CRAZYFLIE
 from mpc_pinn.sim import QuadSim, SimConfig, pybullet_from_state, state_from_pybullet
 from mpc_pinn.state import make_state, quat_to_rotmat
+from mpc_pinn.validation import plant_model_gap
 
 DT = 1.0 / 48.0
 
@@ -22,38 +22,14 @@ def sim() -> QuadSim:
     s.close()
 
 
-def random_near_hover(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    q = np.concatenate([[1.0], rng.normal(scale=0.2, size=3)])
-    q /= np.linalg.norm(q)
-    x0 = make_state(
-        pos=rng.uniform(-1, 1, 3) + [0, 0, 2],
-        quat=q,
-        vel=rng.uniform(-1, 1, 3),
-        omega=rng.uniform(-3, 3, 3),
-    )
-    u = CRAZYFLIE.hover_input() + rng.uniform(-0.01, 0.01, 4)
-    return x0, u
-
-
-def test_one_control_step_equals_nominal_semi_implicit_euler(sim: QuadSim) -> None:
+def test_one_control_step_equals_nominal_semi_implicit_euler() -> None:
     """Same physics: a gap here would mean a frame, sign or order bug."""
-    plant = casadi_function(CRAZYFLIE, "plant", dt=DT, substeps=5)
-    rk4 = casadi_function(CRAZYFLIE, "rk4", dt=DT)
-    rng = np.random.default_rng(7)
-    rk4_gap = []
-    for _ in range(20):
-        x0, u = random_near_hover(rng)
-        sim.reset(0, x0)
-        x1, info = sim.step(u)
-        assert not info.crashed
-        xp = np.asarray(plant(x0, u)).ravel()
-        assert np.max(np.abs(x1[0:3] - xp[0:3])) <= 1e-8
-        assert np.max(np.abs(x1[7:10] - xp[7:10])) <= 1e-6
-        assert np.max(np.abs(x1[10:13] - xp[10:13])) <= 1e-6
-        assert np.max(np.abs(x1[3:7] - xp[3:7])) <= 1e-8
-        rk4_gap.append(np.max(np.abs(x1[7:10] - np.asarray(rk4(x0, u)).ravel()[7:10])))
+    gaps = plant_model_gap(n=30, seed=7)
+    plant, rk4 = gaps["plant"], gaps["rk4"]
+    assert plant.pos_m <= 1e-8 and plant.quat <= 1e-8
+    assert plant.vel_mps <= 1e-6 and plant.omega_radps <= 1e-6
     # RK4 at the control period is a different discretisation: visibly off (~1e-3 m/s).
-    assert 1e-4 < np.median(rk4_gap) < 1e-2
+    assert 1e-4 < rk4.vel_mps < 1e-2
 
 
 def test_state_conversion_round_trip_and_frames() -> None:
