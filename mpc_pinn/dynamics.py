@@ -10,7 +10,7 @@ Continuous model (state layout in :mod:`mpc_pinn.state`)::
 Two discrete steps exist, each in both backends:
 
 * ``rk4``: one classic RK4 step over the control period, quaternion renormalised after the
-  step (without renormalisation |q| drifts by ~1e-7 per second on brisk states).
+  step (without renormalisation |q| drifts by ~1e-4 per second at ~8 rad/s).
 * ``plant``: what PyBullet does, ``n`` semi-implicit Euler substeps: velocities first from the
   current accelerations, then position from the new velocity and the attitude by the exact
   exponential map of the new body rate, q ← q ⊗ exp(ω h / 2). Five such substeps reproduce a
@@ -81,8 +81,8 @@ def ca_quat_exp(phi: ca.SX) -> ca.SX:
     return ca.vertcat(ca.cos(theta / 2), half_sinc * phi)
 
 
-def ca_continuous(x: ca.SX, u: ca.SX, params: CrazyflieParams) -> ca.SX:
-    """Continuous dynamics ẋ = f̄(x, u) as a CasADi expression (column vectors)."""
+def ca_continuous(x: ca.SX, u: ca.SX, params: CrazyflieParams, accel: ca.SX | None = None) -> ca.SX:
+    """Continuous dynamics ẋ = f̄(x, u) (+ external acceleration ``accel`` on v̇, m/s²)."""
     q, v, w = x[3:7], x[7:10], x[10:13]
     wrench = ca.mtimes(ca.DM(params.mixing_matrix), u)
     thrust, torque = wrench[0], wrench[1:4]
@@ -93,25 +93,39 @@ def ca_continuous(x: ca.SX, u: ca.SX, params: CrazyflieParams) -> ca.SX:
         [0, 0, params.gravity]
     )
     w_dot = ca.mtimes(jinv, torque - ca.cross(w, ca.mtimes(jm, w)))
+    if accel is not None:
+        v_dot = v_dot + accel
     return ca.vertcat(v, q_dot, v_dot, w_dot)
 
 
-def ca_rk4(x: ca.SX, u: ca.SX, params: CrazyflieParams, dt: float) -> ca.SX:
-    """One RK4 step of length ``dt`` (s), quaternion renormalised."""
-    k1 = ca_continuous(x, u, params)
-    k2 = ca_continuous(x + dt / 2 * k1, u, params)
-    k3 = ca_continuous(x + dt / 2 * k2, u, params)
-    k4 = ca_continuous(x + dt * k3, u, params)
+def ca_rk4(
+    x: ca.SX, u: ca.SX, params: CrazyflieParams, dt: float, accel: ca.SX | None = None
+) -> ca.SX:
+    """One RK4 step of length ``dt`` (s), quaternion renormalised; ``accel`` held (m/s²)."""
+    k1 = ca_continuous(x, u, params, accel)
+    k2 = ca_continuous(x + dt / 2 * k1, u, params, accel)
+    k3 = ca_continuous(x + dt / 2 * k2, u, params, accel)
+    k4 = ca_continuous(x + dt * k3, u, params, accel)
     xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     q = xn[3:7] / ca.norm_2(xn[3:7])
     return ca.vertcat(xn[0:3], q, xn[7:13])
 
 
-def ca_plant(x: ca.SX, u: ca.SX, params: CrazyflieParams, dt: float, substeps: int) -> ca.SX:
-    """``substeps`` semi-implicit Euler steps of ``dt / substeps`` each, as PyBullet integrates."""
+def ca_plant(
+    x: ca.SX,
+    u: ca.SX,
+    params: CrazyflieParams,
+    dt: float,
+    substeps: int,
+    accel: ca.SX | None = None,
+) -> ca.SX:
+    """``substeps`` semi-implicit Euler steps of ``dt / substeps``, as PyBullet integrates.
+
+    ``accel`` is an external acceleration (m/s², world) held over the step.
+    """
     h = dt / substeps
     for _ in range(substeps):
-        xd = ca_continuous(x, u, params)
+        xd = ca_continuous(x, u, params, accel)
         v = x[7:10] + h * xd[7:10]
         w = x[10:13] + h * xd[10:13]
         p = x[0:3] + h * v

@@ -13,6 +13,7 @@ from mpc_pinn.errors import InputError
 from mpc_pinn.log import Log, LogBuilder
 from mpc_pinn.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.scenario import Scenario
+from mpc_pinn.state import check_input
 from mpc_pinn.trajectories import flatness_reference
 
 log = logging.getLogger(__name__)
@@ -47,8 +48,7 @@ def run(
     t_grid = np.arange(n + 1) * dt
     x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
     controller = controller_factory(traj, params, dt)
-    x0 = x_ref_all[0].copy()
-    x0[0:3] += scenario.initial_offset
+    x0 = initial_state(scenario, params)
     info_keys = tuple(controller.step_info())
     rec = LogBuilder(n, info_keys)
     rec.t[:] = t_grid
@@ -64,14 +64,18 @@ def run(
         for k in range(n):
             t = k * dt
             tic = time.perf_counter()
-            u = controller.step(t, x)
-            rec.step_time_s[k] = time.perf_counter() - tic
             try:
-                x_next, info = sim.step(u)
+                u = check_input(controller.step(t, x))
             except InputError as err:
                 crash_reason = f"controller {controller.name!r} sent an invalid command: {err}"
                 log.error("t = %.3f s: %s", t, crash_reason)
                 break
+            except Exception as err:  # the run ends, but everything logged so far is kept
+                crash_reason = f"controller {controller.name!r} failed: {type(err).__name__}: {err}"
+                log.exception("t = %.3f s: %s", t, crash_reason)
+                break
+            rec.step_time_s[k] = time.perf_counter() - tic
+            x_next, info = sim.step(u)
             controller.observe(Transition(t, x, np.asarray(u, float), x_next, info.external_force))
             rec.u[k] = u
             rec.external_force[k] = info.external_force

@@ -32,13 +32,15 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.sim import QuadSim, SimConfig
 from mpc_pinn.trajectories import TRAJECTORIES, Trajectory, make_trajectory
@@ -172,6 +174,13 @@ class Scenario:
         where = f" in {self.source}" if self.source else ""
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"duration_s must be > 0 s{where}, got {self.duration_s!r}")
+        if self.duration_s < self.sim.dt:
+            raise ConfigError(
+                f"duration_s{where} must cover at least one control step "
+                f"({self.sim.dt:.4g} s), got {self.duration_s!r}"
+            )
+        if self.seed < 0:
+            raise ConfigError(f"seed{where} must be >= 0, got {self.seed!r}")
         if not (0 <= self.metric_start_s < self.duration_s):
             raise ConfigError(
                 f"metric_start_s must be in [0, duration_s){where}, got {self.metric_start_s!r}"
@@ -199,22 +208,40 @@ class Scenario:
             where = f" ({self.source})" if self.source else ""
             raise ConfigError(f"[trajectory]{where}: {err}") from err
 
+    def build_disturbances(
+        self,
+    ) -> tuple[CompositeWind | None, LinearDrag | None, GaussianForce | None]:
+        """Fresh wind field, drag law and direct force of this scenario (None where absent).
+
+        Raises:
+            ConfigError: A value is impossible; the message names the file and the table.
+        """
+        where = f"{self.source}: " if self.source else ""
+        w = self.wind
+        wind_parts: list[Any] = []
+        with _table(f"{where}[wind]"):
+            if any(w.steady):
+                wind_parts.append(ConstantWind(w.steady))
+        if w.dryden is not None:
+            with _table(f"{where}[wind.dryden]"):
+                wind_parts.append(self._dryden())
+        for i, g in enumerate(w.gusts):
+            with _table(f"{where}[[wind.gusts]] #{i + 1}"):
+                wind_parts.append(Gust(g.start_s, g.duration_s, g.amplitude))
+        wind = CompositeWind(wind_parts) if wind_parts else None
+        drag = None
+        if self.drag.enabled:
+            with _table(f"{where}[drag]"):
+                drag = LinearDrag(self.drag.coeffs, self.drag.quadratic)
+        force = None
+        if self.force is not None:
+            with _table(f"{where}[force]"):
+                force = GaussianForce(self.force.sigma_n, self.sim.dt, self.force.mean_n)
+        return wind, drag, force
+
     def build_sim(self, params: CrazyflieParams = CRAZYFLIE) -> QuadSim:
         """A fresh simulator with this scenario's wind, drag and force disturbance."""
-        wind_parts: list[Any] = []
-        w = self.wind
-        if any(w.steady):
-            wind_parts.append(ConstantWind(w.steady))
-        if w.dryden is not None:
-            wind_parts.append(self._dryden())
-        wind_parts.extend(Gust(g.start_s, g.duration_s, g.amplitude) for g in w.gusts)
-        wind = CompositeWind(wind_parts) if wind_parts else None
-        drag = LinearDrag(self.drag.coeffs, self.drag.quadratic) if self.drag.enabled else None
-        force = (
-            GaussianForce(self.force.sigma_n, self.sim.dt, self.force.mean_n)
-            if self.force is not None
-            else None
-        )
+        wind, drag, force = self.build_disturbances()
         return QuadSim(self.sim, params, wind=wind, drag=drag, force_disturbance=force)
 
     def _dryden(self) -> DrydenTurbulence:
@@ -225,17 +252,20 @@ class Scenario:
         )
         if d.w20 is not None:
             if d.sigma is not None or d.length_scale is not None:
-                raise ConfigError(
-                    f"[wind.dryden] in {self.source or 'scenario'}: give either w20 or "
-                    "sigma + length_scale, not both"
-                )
+                raise ConfigError("give either w20 or sigma + length_scale, not both")
             return DrydenTurbulence.mil_f_8785c(d.w20, d.altitude_m, airspeed, self.sim.physics_dt)
         if d.sigma is None or d.length_scale is None:
-            raise ConfigError(
-                f"[wind.dryden] in {self.source or 'scenario'}: needs w20, or sigma and "
-                "length_scale"
-            )
+            raise ConfigError("needs w20, or sigma and length_scale")
         return DrydenTurbulence(d.sigma, d.length_scale, airspeed, self.sim.physics_dt)
+
+
+@contextmanager
+def _table(where: str) -> Iterator[None]:
+    """Re-raise a component's ConfigError / InputError prefixed with the file and table."""
+    try:
+        yield
+    except (ConfigError, InputError) as err:
+        raise ConfigError(f"{where} {err}") from err
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,10 +310,14 @@ def scenario_from_dict(
     data.setdefault("name", default_name)
     fields = _build(Scenario, data, "", source, skip={"trajectory", "source"})
     try:
-        return Scenario(**fields, trajectory=TrajectoryConfig(kind, traj), source=source)
+        scenario = Scenario(**fields, trajectory=TrajectoryConfig(kind, traj), source=source)
     except ConfigError as err:
         msg = str(err)
         raise ConfigError(msg if source in msg else f"{source}: {msg}") from err
+    # Build the parts once so that a bad value is refused at load, naming file and table.
+    scenario.build_trajectory()
+    scenario.build_disturbances()
+    return scenario
 
 
 def _build(cls: type, table: Any, prefix: str, source: str, skip: set[str] = frozenset()) -> Any:

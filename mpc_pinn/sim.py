@@ -33,11 +33,12 @@ import pybullet as pb
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.params import CRAZYFLIE, YAW_SIGNS, CrazyflieParams
-from mpc_pinn.state import OMEGA, QUAT, check_input, check_state, quat_to_rotmat
+from mpc_pinn.state import OMEGA, QUAT, check_input, check_state, quat_to_rotmat, tilt_angle
 
 log = logging.getLogger(__name__)
 
 _PYBULLET_DEFAULT_DAMPING = 0.04
+_PYBULLET_SPEED_CAP = 99.9
 
 
 class WindVelocity(Protocol):
@@ -215,6 +216,8 @@ class QuadSim:
         The motors start at the thrust that balances gravity (so a motor lag has no transient).
         """
         x0 = check_state(x0, "initial state x0")
+        if not (isinstance(seed, int | np.integer) and seed >= 0):
+            raise ConfigError(f"QuadSim.reset seed must be an integer >= 0, got {seed!r}")
         c = self._client
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -self.params.gravity, physicsClientId=c)
@@ -276,6 +279,7 @@ class QuadSim:
         thrust_sum = np.zeros(4)
         wind_v = np.zeros(3)
         x = self._x
+        done = 0
         for _ in range(cfg.substeps):
             self._thrust = self._thrust + alpha * (u_cmd - self._thrust)
             f_ext, wind_v = self._disturbance(x)
@@ -294,6 +298,7 @@ class QuadSim:
             self.t += h
             f_ext_sum += f_ext
             thrust_sum += self._thrust
+            done += 1
             x = self._read_state()
             reason = self._crash_check(x)
             if reason:
@@ -301,7 +306,7 @@ class QuadSim:
                 log.warning("crash at t = %.3f s: %s", self.t, reason)
                 break
         self._x = x
-        n = cfg.substeps
+        n = done  # fewer than substeps if it crashed mid-step
         info = StepInfo(
             external_force=f_ext_sum / n,
             wind_velocity=np.asarray(wind_v, dtype=float),
@@ -349,11 +354,16 @@ class QuadSim:
             return f"hit the ground (z = {x[2]:.3f} m below the floor at {self.config.floor_z} m)"
         if pb.getContactPoints(self._body, self._plane, physicsClientId=self._client):
             return f"hit the ground (contact at z = {x[2]:.3f} m)"
-        # R[2, 2] = cos(tilt) = 1 - 2 (qx² + qy²).
-        cos_tilt = 1.0 - 2.0 * (x[4] ** 2 + x[5] ** 2)
-        if cos_tilt < math.cos(math.radians(self.config.max_tilt_deg)):
-            tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
+        tilt = math.degrees(float(tilt_angle(x[QUAT])))
+        if tilt > self.config.max_tilt_deg:
             return f"tilt {tilt:.1f} deg over {self.config.max_tilt_deg} deg"
+        # PyBullet silently caps base speeds at 100 m/s and 100 rad/s: past that it is not
+        # physics any more.
+        if (
+            np.abs(x[7:10]).max() >= _PYBULLET_SPEED_CAP
+            or np.abs(x[OMEGA]).max() >= _PYBULLET_SPEED_CAP
+        ):
+            return "speed at PyBullet's 100 m/s / 100 rad/s cap"
         return ""
 
 

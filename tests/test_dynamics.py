@@ -10,6 +10,7 @@ from torch.func import jacrev, vmap
 
 from mpc_pinn.dynamics import (
     TorchDynamics,
+    ca_continuous,
     ca_quat_to_rotmat,
     casadi_function,
     th_quat_to_rotmat,
@@ -109,12 +110,24 @@ def test_mixing_matrix_maps_known_torques() -> None:
 
 
 def test_rk4_keeps_unit_quaternion_over_one_second() -> None:
-    x = make_state(pos=[0, 0, 1], omega=[3.0, -2.0, 1.5])
+    """Renormalised RK4 keeps |q| = 1; plain RK4 drifts measurably, so renormalising matters."""
+    x0 = make_state(pos=[0, 0, 1], omega=[6.0, -4.0, 3.0])
     u = CRAZYFLIE.hover_input() + np.array([0.01, -0.01, 0.005, -0.002])
     step = casadi_function(CRAZYFLIE, "rk4", dt=DT)
+    xs, us = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    h = DT
+    k1 = ca_continuous(xs, us, CRAZYFLIE)
+    k2 = ca_continuous(xs + h / 2 * k1, us, CRAZYFLIE)
+    k3 = ca_continuous(xs + h / 2 * k2, us, CRAZYFLIE)
+    k4 = ca_continuous(xs + h * k3, us, CRAZYFLIE)
+    raw = ca.Function("raw", [xs, us], [xs + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    x, y = x0, x0
     for _ in range(48):
         x = np.asarray(step(x, u)).ravel()
+        y = np.asarray(raw(y, u)).ravel()
         assert abs(np.linalg.norm(x[3:7]) - 1.0) <= 1e-9
+    drift = abs(np.linalg.norm(y[3:7]) - 1.0)
+    assert 1e-6 < drift < 1e-3  # 1.4e-4 here
 
 
 def test_rk4_and_plant_steps_converge_to_each_other() -> None:

@@ -73,6 +73,21 @@ class _Broken(Controller):
         return np.array([0.07, 0.07, np.nan, 0.07]) if t > 0.5 else self.params.hover_input()
 
 
+class _Raiser(Controller):
+    name = "raiser"
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        if t > 0.5:
+            raise FloatingPointError("solver blew up")
+        return self.params.hover_input()
+
+
+def test_a_controller_exception_ends_the_run_but_keeps_the_log() -> None:
+    log = run(load_scenario("square_calm").with_overrides(duration_s=3.0), _Raiser)
+    assert log.crashed and "FloatingPointError: solver blew up" in log.crash_reason
+    assert log.n_steps == 25 and np.all(np.isfinite(log.x))
+
+
 def test_a_crash_keeps_everything_logged(tmp_path: Path) -> None:
     sc = load_scenario("square_calm").with_overrides(duration_s=5.0)
     log = run(sc, _Dropper)

@@ -74,6 +74,15 @@ def write(tmp_path: Path, text: str) -> Path:
         ("[wind.dryden]\nw20 = 3.0\nsigma = [1.0, 1.0, 1.0]\n", "not both"),
         ("[[wind.gusts]]\nstart_s = 1.0\n", "wind.gusts"),
         ("duration_s = \n", "not valid TOML"),
+        ("[drag]\ncoeffs = [-1.0, 0.0, 0.0]\n", "[drag]"),
+        ("[force]\nsigma_n = -1.0\n", "[force]"),
+        ("[wind.dryden]\nw20 = -3.0\n", "[wind.dryden]"),
+        (
+            "[[wind.gusts]]\nstart_s = 1.0\nduration_s = -1.0\namplitude = [1.0, 0.0, 0.0]\n",
+            "gusts",
+        ),
+        ("seed = -1\n", "seed"),
+        ("duration_s = 0.001\n", "duration_s"),
     ],
 )
 def test_bad_scenario_is_refused_naming_key_and_file(
@@ -81,9 +90,7 @@ def test_bad_scenario_is_refused_naming_key_and_file(
 ) -> None:
     path = write(tmp_path, text)
     with pytest.raises(ConfigError) as err:
-        sc = load_scenario(path)
-        sc.build_trajectory()
-        sc.build_sim().close()
+        load_scenario(path)  # refused at load, before any simulator is built
     assert fragment in str(err.value)
     assert str(path) in str(err.value)
 
