@@ -90,6 +90,51 @@ def _modelcheck(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from mpc_pinn.bench import bench_controllers, bench_qp_backends
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    result: dict[str, Any] = {
+        "scenario": args.scenario,
+        "duration_s": args.duration,
+        "controllers": bench_controllers(
+            args.controllers.split(","), args.scenario, args.duration, progress=say
+        ),
+    }
+    say("QP back-ends: OSQP direct vs CasADi conic")
+    result["qp_backends"] = bench_qp_backends(args.scenario, args.duration)
+    (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"{'controller':<10}{'step p50':>10}{'p99':>8}{'max':>8}{'lin p50':>9}{'p99':>7}"
+          f"{'QP p50':>8}{'p99':>7}{'iter':>6}{'misses':>8}{'fallb.':>8}   (ms)")  # fmt: skip
+    for name, e in result["controllers"].items():
+        lin, qp = e.get("lin_ms"), e.get("qp_ms")
+        cells = [e["step_ms"]["p50"], e["step_ms"]["p99"], e["step_ms"]["max"]]
+        line = f"{name:<10}" + "".join(
+            f"{v:>{w}.2f}" for v, w in zip(cells, (10, 8, 8), strict=True)
+        )
+        if lin and qp:
+            line += f"{lin['p50']:>9.3f}{lin['p99']:>7.3f}{qp['p50']:>8.3f}{qp['p99']:>7.3f}"
+            line += f"{e['qp_iter_p50']:>6.0f}"
+        else:
+            line += " " * 37
+        line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}"
+        print(line)
+    qb = result["qp_backends"]
+    d, c = qb["osqp_direct_ms"], qb["casadi_conic_osqp_ms"]
+    print(
+        f"QP over {qb['qps']} closed-loop problems: OSQP direct p50 {d['p50']:.3f} / p99 "
+        f"{d['p99']:.3f} ms; CasADi conic(osqp) p50 {c['p50']:.3f} / p99 {c['p99']:.3f} ms"
+    )
+    print(f"wrote {out / 'bench.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-pinn``."""
     parser = argparse.ArgumentParser(
@@ -113,6 +158,15 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     fly.add_argument("--quiet", action="store_true", help="no progress bar")
     fly.set_defaults(func=_fly)
+    bench = sub.add_parser("bench", help="time the controllers' steps in closed loop")
+    bench.add_argument("--out", required=True, help="output folder for bench.json")
+    bench.add_argument("--scenario", default="lemniscate_wind")
+    bench.add_argument(
+        "--duration", type=float, default=12.0, help="seconds flown per controller (576 steps)"
+    )
+    bench.add_argument("--controllers", default="pid,nominal,dob,oracle")
+    bench.add_argument("--quiet", action="store_true")
+    bench.set_defaults(func=_bench)
     check = sub.add_parser(
         "modelcheck", help="compare one plant step with the nominal model's discrete steps"
     )

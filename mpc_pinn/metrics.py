@@ -41,8 +41,17 @@ def summarize(log: Log) -> dict[str, Any]:
         "step_ms_p50": _pct(step_ms, 50),
         "step_ms_p99": _pct(step_ms, 99),
         "step_ms_max": float(step_ms.max()) if step_ms.size else float("nan"),
+        "deadline_misses": int(np.count_nonzero(log.step_time_s > log.dt)),
         "motor_clips": int(log.clipped.sum()),
     }
+    for key, name in (("lin_ms", "lin_ms"), ("qp_ms", "qp_ms")):
+        if key in log.info:
+            out[f"{name}_p50"] = _pct(log.info[key], 50)
+            out[f"{name}_p99"] = _pct(log.info[key], 99)
+    if "qp_iter" in log.info:
+        out["qp_iter_p50"] = _pct(log.info["qp_iter"], 50)
+        out["qp_iter_max"] = float(log.info["qp_iter"].max()) if log.n_steps else float("nan")
+    out.setdefault("fallbacks", 0)
     out.update(log.controller_summary)
     return out
 

@@ -135,3 +135,28 @@ def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path, capsys: pytest.Captur
     assert main(["fly", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "wind.steady" in err and str(bad) in err
+
+
+@pytest.mark.parametrize("controller", ["nominal", "dob", "oracle"])
+def test_cli_fly_mpc_controllers_report_solver_numbers(tmp_path: Path, controller: str) -> None:
+    out = tmp_path / controller
+    args = ["fly", "lemniscate_wind", "--controller", controller, "--out", str(out)]
+    assert main([*args, "--duration", "3", "--quiet", "--no-plots"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("step_ms_p50", "step_ms_p99", "step_ms_max", "qp_iter_p50", "fallbacks"):
+        assert s[key] >= 0, key
+    assert s["deadline_misses"] >= 0 and s["qp_iter_p50"] > 0 and s["controller"] == controller
+
+
+def test_cli_bench_writes_split_step_times(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    argv = ["bench", "--out", str(out), "--duration", "3", "--controllers", "pid,nominal"]
+    assert main([*argv, "--quiet"]) == 0
+    b = json.loads((out / "bench.json").read_text())
+    nominal = b["controllers"]["nominal"]
+    assert nominal["steps"] == 144
+    assert 0 < nominal["lin_ms"]["p50"] < nominal["step_ms"]["p50"]
+    assert 0 < nominal["qp_ms"]["p50"] < nominal["step_ms"]["p50"]
+    assert "lin_ms" not in b["controllers"]["pid"]
+    qb = b["qp_backends"]
+    assert qb["qps"] == 144 and qb["max_first_input_difference_n"] < 1e-4

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from mpc_pinn.controllers.base import Controller, Transition
+from mpc_pinn.controllers.mpc import DOBController, MPCController, OracleController
 from mpc_pinn.controllers.pid import PIDController, PIDGains
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.params import CrazyflieParams
 from mpc_pinn.trajectories import Trajectory
 
 #: Controller name -> class, for ``--controller NAME``.
-CONTROLLERS: dict[str, type[Controller]] = {PIDController.name: PIDController}
+CONTROLLERS: dict[str, type[Controller]] = {
+    cls.name: cls for cls in (PIDController, MPCController, DOBController, OracleController)
+}
 
 
 def make_controller(
@@ -28,6 +31,9 @@ def make_controller(
 __all__ = [
     "CONTROLLERS",
     "Controller",
+    "DOBController",
+    "MPCController",
+    "OracleController",
     "PIDController",
     "PIDGains",
     "Transition",

@@ -19,7 +19,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.params import CrazyflieParams
-from mpc_pinn.trajectories import Trajectory
+from mpc_pinn.trajectories import Trajectory, flatness_reference
+
+#: Reference samples computed at once by :class:`ReferenceWindow` (10 s at 48 Hz).
+_CHUNK = 480
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,41 @@ class Transition:
     u: np.ndarray
     x_next: np.ndarray
     external_force: np.ndarray
+
+
+class ReferenceWindow:
+    """Full-state reference and feed-forward thrusts on the control grid, computed in chunks.
+
+    Evaluating the flatness map costs ~0.2 ms per call whatever the number of samples, so
+    controllers ask for windows of the grid t_k = k·dt and the samples are computed
+    ``_CHUNK`` at a time. Times off the grid are evaluated directly.
+
+    Args:
+        trajectory: Reference trajectory.
+        params: Vehicle parameters.
+        dt: Grid step (control period), s.
+    """
+
+    def __init__(self, trajectory: Trajectory, params: CrazyflieParams, dt: float) -> None:
+        self.trajectory = trajectory
+        self.params = params
+        self.dt = dt
+        self._start = 0
+        self._x = np.empty((0, 13))
+        self._u = np.empty((0, 4))
+
+    def window(self, t: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref (n, 13) and u_ff (n, 4) at t, t + dt, …, t + (n − 1) dt (t in s)."""
+        k = round(t / self.dt)
+        if abs(k * self.dt - t) > 1e-9 or k < 0:
+            times = t + np.arange(n) * self.dt
+            return flatness_reference(self.trajectory.flat(times), self.params)
+        if k < self._start or k + n > self._start + len(self._x):
+            grid = (k + np.arange(max(n, _CHUNK))) * self.dt
+            self._x, self._u = flatness_reference(self.trajectory.flat(grid), self.params)
+            self._start = k
+        i = k - self._start
+        return self._x[i : i + n], self._u[i : i + n]
 
 
 class Controller(ABC):

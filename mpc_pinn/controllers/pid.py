@@ -20,11 +20,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mpc_pinn.controllers.base import Controller
+from mpc_pinn.controllers.base import Controller, ReferenceWindow
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.params import CrazyflieParams
 from mpc_pinn.state import OMEGA, POS, QUAT, VEL, quat_to_rotmat
-from mpc_pinn.trajectories import Trajectory, flatness_reference
+from mpc_pinn.trajectories import Trajectory
 
 Vec3 = tuple[float, float, float]
 
@@ -93,6 +93,7 @@ class PIDController(Controller):
         self._tan_tilt = math.tan(math.radians(g.max_tilt_deg))
         self._integral = np.zeros(3)
         self._saturated = 0
+        self._ref = ReferenceWindow(trajectory, params, dt)
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
         """Zero the integrator."""
@@ -103,8 +104,7 @@ class PIDController(Controller):
         """Motor thrusts (N) for state ``x`` at time ``t`` (s)."""
         p = self.params
         flat = self.trajectory.flat(t)
-        x_ref, _ = flatness_reference(flat, p)
-        x_ref = x_ref[0]
+        x_ref = self._ref.window(t, 1)[0][0]
         e_p = x_ref[POS] - x[POS]
         e_v = x_ref[VEL] - x[VEL]
         self._integral = np.clip(self._integral + e_p * self.dt, -self._ilim, self._ilim)
