@@ -200,7 +200,8 @@ def test_a_forced_solver_failure_takes_the_fallback_path() -> None:
 
     class Flaky(MPCController):
         def __init__(self, *args, **kw) -> None:
-            super().__init__(*args, **kw)
+            # No time limit: a machine hiccup must not add a fallback of its own here.
+            super().__init__(*args, config=MPCConfig(osqp=OSQPSettings(time_limit_s=0.0)), **kw)
             self.qp.solve = _failing(self.qp.solve, fail_steps)
 
     log = run(load_scenario("lemniscate_calm").with_overrides(duration_s=3.0), Flaky)
