@@ -1,0 +1,379 @@
+"""Tests of mpc_pinn.cbp: replacement invariants, optimiser-state reset, rates, utility, seeding."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from mpc_pinn.cbp import ContinualBackprop, dead_unit_fraction
+from mpc_pinn.errors import ConfigError, InputError
+
+
+class MLP(nn.Module):
+    def __init__(self, sizes: tuple[int, ...] = (5, 16, 16, 3), dtype=torch.float64) -> None:
+        super().__init__()
+        self.linears = nn.ModuleList(
+            nn.Linear(a, b, dtype=dtype) for a, b in itertools.pairwise(sizes)
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        hidden = []
+        for lin in self.linears[:-1]:
+            x = torch.relu(lin(x))
+            hidden.append(x)
+        return self.linears[-1](x), hidden
+
+
+def _target(x: torch.Tensor) -> torch.Tensor:
+    return torch.stack([x[:, 0] * x[:, 1], torch.sin(x[:, 2]), x[:, 3] - x[:, 4] ** 2], dim=1)
+
+
+def _setup(
+    seed: int = 0,
+    dtype=torch.float64,
+    opt_cls=torch.optim.Adam,
+    gen_seed: int = 1,
+    **cbp_kw,
+):
+    torch.manual_seed(seed)
+    net = MLP(dtype=dtype)
+    opt = opt_cls(net.parameters(), lr=1e-2, **cbp_kw.pop("opt_kw", {}))
+    gen = torch.Generator().manual_seed(gen_seed)
+    kw = {"replacement_rate": 1e-2, "maturity": 10, "decay": 0.99} | cbp_kw
+    cbp = ContinualBackprop(list(net.linears), opt, generator=gen, **kw)
+    return net, opt, cbp
+
+
+def _train_step(net, opt, x):
+    out, hidden = net(x)
+    loss = ((out - _target(x)) ** 2).mean()
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    return [h.detach() for h in hidden]
+
+
+def _batch(n: int = 32, dtype=torch.float64, seed: int = 123) -> torch.Tensor:
+    return torch.randn(n, 5, dtype=dtype, generator=torch.Generator().manual_seed(seed))
+
+
+# ------------------------------------------------------------------ replacement invariants
+
+
+def test_replacing_dead_units_leaves_output_exactly_unchanged() -> None:
+    net, opt, cbp = _setup(replacement_rate=3 / 16, maturity=0)
+    x = _batch()
+    with torch.no_grad():
+        # Kill units 2, 7, 11 of both hidden layers on this batch: zero utility, lowest û.
+        for lin in net.linears[:-1]:
+            lin.bias[[2, 7, 11]] = -1e3
+    before, hidden = net(x)
+    before = before.detach()
+    old_w = [lin.weight.detach().clone() for lin in net.linears]
+    n = cbp.step([h.detach() for h in hidden])  # optimiser has no state yet
+    assert n == 6
+    assert len(opt.state) == 0  # no state entries created as a side effect
+    after, _ = net(x)
+    assert torch.equal(after.detach(), before)
+    for li, h in enumerate(hidden):
+        replaced = (cbp.age(li) == 0).nonzero().squeeze(1)
+        assert replaced.numel() == 3
+        assert torch.all(h[:, replaced] == 0)  # only dead units were taken
+        # ...and they really were re-drawn.
+        assert not torch.equal(net.linears[li].weight[replaced], old_w[li][replaced])
+
+
+def test_replacement_changes_output_only_by_removed_units() -> None:
+    net, opt, cbp = _setup(replacement_rate=0.25, maturity=0)
+    x = _batch()
+    for _ in range(20):
+        hidden = _train_step(net, opt, x)
+    # Ablated reference: the same network with the replaced units' outgoing weights zeroed.
+    ref = copy.deepcopy(net)
+    before, _ = net(x)
+    n = cbp.step(hidden)
+    assert n == 8  # 0.25 · 16 per layer, the first replacements of this CBP
+    with torch.no_grad():
+        for li in range(2):
+            rows = (cbp.age(li) == 0).nonzero().squeeze(1)
+            ref.linears[li + 1].weight[:, rows] = 0.0
+        after, _ = net(x)
+        expected, _ = ref(x)
+    assert torch.equal(after, expected)
+    assert not torch.equal(after, before.detach())  # live units were removed
+
+
+def test_ties_go_to_lowest_index_and_lowest_utility_first() -> None:
+    torch.manual_seed(0)
+    net = MLP(sizes=(2, 6, 2))
+    opt = torch.optim.Adam(net.parameters())
+    cbp = ContinualBackprop(list(net.linears), opt, replacement_rate=0.5, maturity=0, decay=0.5)
+    with torch.no_grad():
+        net.linears[1].weight.fill_(1.0)
+    h = torch.tensor([[3.0, 0.0, 2.0, 0.0, 1.0, 5.0]], dtype=torch.float64)
+    assert cbp.step([h]) == 3
+    # Utilities 3, 0, 2, 0, 1, 5 (×2): the two zeros (1, 3), then the 1 (4).
+    assert (cbp.age(0) == 0).nonzero().squeeze(1).tolist() == [1, 3, 4]
+
+
+@pytest.mark.parametrize(
+    ("dtype", "opt_cls", "opt_kw"),
+    [
+        (torch.float64, torch.optim.Adam, {}),
+        (torch.float32, torch.optim.Adam, {}),
+        (torch.float32, torch.optim.AdamW, {"amsgrad": True}),
+    ],
+)
+def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
+    net, opt, cbp = _setup(
+        dtype=dtype, opt_cls=opt_cls, opt_kw=opt_kw, replacement_rate=0.25, maturity=5
+    )
+    x = _batch(dtype=dtype)
+    keys = ["exp_avg", "exp_avg_sq"] + (["max_exp_avg_sq"] if opt_kw.get("amsgrad") else [])
+    for _ in range(5):  # ages 1..5: nothing is mature yet
+        assert cbp.step(_train_step(net, opt, x)) == 0
+    hidden = _train_step(net, opt, x)
+    params = [p for lin in net.linears for p in (lin.weight, lin.bias)]
+    old_p = [p.detach().clone() for p in params]
+    with torch.no_grad():  # dead units have zero moments: make every entry distinguishable
+        for p in params:
+            for k in keys:
+                opt.state[p][k].uniform_(0.5, 1.0)
+    old_s = [{k: opt.state[p][k].clone() for k in [*keys, "step"]} for p in params]
+
+    assert cbp.step(hidden) == 8
+    assert cbp.replaced_per_layer == [4, 4] and cbp.replaced_total == 8
+    rows = [(cbp.age(li) == 0).nonzero().squeeze(1) for li in range(2)]
+    assert [r.numel() for r in rows] == [4, 4]
+
+    # Masks of the entries each replacement touches, per parameter (W0, b0, W1, b1, W2, b2).
+    masks = [torch.zeros_like(p, dtype=torch.bool) for p in params]
+    for li, r in enumerate(rows):
+        masks[2 * li][r, :] = True
+        masks[2 * li + 1][r] = True
+        masks[2 * li + 2][:, r] = True
+    for p, m, op, os in zip(params, masks, old_p, old_s, strict=True):
+        state = opt.state[p]
+        for k in keys:
+            assert torch.all(state[k][m] == 0), k
+            assert torch.equal(state[k][~m], os[k][~m]), k
+        assert torch.equal(state["step"], os["step"])  # per-tensor counter stays
+        assert torch.equal(p.detach()[~m], op[~m])  # untouched parameters
+
+    for li, r in enumerate(rows):
+        lin, nxt = net.linears[li], net.linears[li + 1]
+        fresh = lin.weight.detach()[r]
+        assert torch.all(fresh != old_p[2 * li][r])
+        assert fresh.abs().max() <= 1.0 / math.sqrt(lin.in_features)
+        assert torch.all(lin.bias[r] == 0)
+        # Outgoing columns are 0, except entries that are also a fresh input row of a unit
+        # replaced in the next hidden layer (those belong to that unit's new input weights).
+        keep = torch.ones(nxt.out_features, dtype=torch.bool)
+        if li + 1 < len(rows):
+            keep[rows[li + 1]] = False
+            assert torch.all(nxt.weight[~keep][:, r] != 0)
+        assert torch.all(nxt.weight[keep][:, r] == 0)
+        assert torch.all(cbp.utility(li)[r] == 0)
+        assert cbp.age(li)[r].tolist() == [0] * 4
+        others = torch.ones(16, dtype=torch.bool)
+        others[r] = False
+        assert torch.all(cbp.age(li)[others] == 6)
+
+
+# ------------------------------------------------------------------ rates and utilities
+
+
+def test_replacement_count_matches_rate() -> None:
+    rho, m = 1e-2, 10
+    net, opt, cbp = _setup(replacement_rate=rho, maturity=m)
+    gen = torch.Generator().manual_seed(7)
+    expected = [0.0, 0.0]
+    for _ in range(3000):
+        x = torch.randn(16, 5, dtype=torch.float64, generator=gen)
+        ages = [cbp.age(li) for li in range(2)]
+        for li in range(2):
+            expected[li] += rho * int((ages[li] + 1 > m).sum())
+        cbp.step(_train_step(net, opt, x))
+    for li in range(2):
+        assert expected[li] > 400  # many replacements happened, and ages were reset by them
+        assert abs(cbp.replaced_per_layer[li] - expected[li]) <= 1.0
+    assert cbp.replaced_total == sum(cbp.replaced_per_layer)
+
+
+def test_utility_matches_hand_computation() -> None:
+    eta = 0.9
+    torch.manual_seed(0)
+    net = MLP(sizes=(2, 3, 2))
+    opt = torch.optim.Adam(net.parameters())
+    cbp = ContinualBackprop(list(net.linears), opt, replacement_rate=0.0, maturity=0, decay=eta)
+    w1 = torch.tensor([[1.0, -2.0, 0.5], [-3.0, 0.0, 0.25]], dtype=torch.float64)
+    w2 = torch.tensor([[0.5, 1.0, -1.0], [0.5, -4.0, 0.0]], dtype=torch.float64)
+    h1 = torch.tensor([[1.0, 0.0, 2.0], [3.0, 4.0, 0.0]], dtype=torch.float64)
+    h2 = torch.tensor([[0.0, 2.0, 6.0]], dtype=torch.float64)
+    with torch.no_grad():
+        net.linears[1].weight.copy_(w1)
+    cbp.step([h1])
+    # mean |h| = (2, 2, 1); Σ|w| over outputs = (4, 2, 0.75) -> contribution (8, 4, 0.75).
+    u1 = (1 - eta) * torch.tensor([8.0, 4.0, 0.75], dtype=torch.float64)
+    torch.testing.assert_close(cbp.utility(0), u1 / (1 - eta), rtol=1e-12, atol=0)
+    with torch.no_grad():  # "after the optimiser step": the new weights must be used
+        net.linears[1].weight.copy_(w2)
+    cbp.step([h2])
+    # mean |h| = (0, 2, 6); Σ|w| = (1, 5, 1) -> contribution (0, 10, 6).
+    u2 = eta * u1 + (1 - eta) * torch.tensor([0.0, 10.0, 6.0], dtype=torch.float64)
+    torch.testing.assert_close(cbp.utility(0), u2 / (1 - eta**2), rtol=1e-12, atol=0)
+    assert cbp.age(0).tolist() == [2, 2, 2]
+
+
+def test_bias_correction_restarts_for_a_replaced_unit() -> None:
+    eta = 0.9
+    torch.manual_seed(0)
+    net = MLP(sizes=(2, 3, 2))
+    opt = torch.optim.Adam(net.parameters())
+    cbp = ContinualBackprop(list(net.linears), opt, replacement_rate=1 / 3, maturity=1, decay=eta)
+    with torch.no_grad():
+        net.linears[1].weight.fill_(1.0)
+    h = torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+    assert cbp.step([h]) == 0  # age 1: not mature
+    assert cbp.step([h]) == 1  # unit 0 has the smallest utility
+    assert cbp.age(0).tolist() == [0, 2, 2]
+    with torch.no_grad():
+        net.linears[1].weight.fill_(1.0)
+    cbp.step([h])  # count 2/3: no replacement
+    # Contribution per step is |h|·2 = (2, 4, 6); a constant input gives û = contribution once
+    # the correction uses each unit's own age (unit 0 at age 1, the others at age 3).
+    torch.testing.assert_close(
+        cbp.utility(0), torch.tensor([2.0, 4.0, 6.0], dtype=torch.float64), rtol=1e-12, atol=0
+    )
+
+
+# ------------------------------------------------------------------ seeding and checkpoints
+
+
+def _run(gen_seed: int, steps: int = 60) -> list[torch.Tensor]:
+    net, opt, cbp = _setup(gen_seed=gen_seed, replacement_rate=0.1, maturity=2)
+    x = _batch()
+    for _ in range(steps):
+        cbp.step(_train_step(net, opt, x))
+    assert cbp.replaced_total > 50
+    return [p.detach().clone() for p in net.parameters()]
+
+
+def test_seeded_generator_reproduces_weights() -> None:
+    a, b, c = _run(1), _run(1), _run(2)
+    assert all(torch.equal(p, q) for p, q in zip(a, b, strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(a, c, strict=True))
+
+
+def test_default_init_bound() -> None:
+    torch.manual_seed(0)
+    net = MLP(sizes=(400, 50, 2))
+    opt = torch.optim.Adam(net.parameters())
+    gen = torch.Generator().manual_seed(3)
+    cbp = ContinualBackprop(
+        list(net.linears), opt, replacement_rate=1.0, maturity=0, decay=0.9, generator=gen
+    )
+    cbp.step([torch.ones(1, 50, dtype=torch.float64)])
+    w = net.linears[0].weight.detach()
+    bound = 1.0 / math.sqrt(400)
+    assert w.abs().max() <= bound and w.abs().max() > 0.99 * bound
+    assert abs(float(w.mean())) < 0.02 * bound
+
+
+def test_custom_init_is_used() -> None:
+    torch.manual_seed(0)
+    net = MLP(sizes=(3, 4, 2))
+    opt = torch.optim.Adam(net.parameters())
+
+    def init(layer: nn.Linear, rows: torch.Tensor) -> None:
+        layer.weight[rows] = 7.0
+        layer.bias[rows] = 5.0  # must be overridden: the bias of a new unit is 0
+
+    with torch.no_grad():
+        net.linears[1].weight.fill_(1.0)
+    cbp = ContinualBackprop(
+        list(net.linears), opt, replacement_rate=0.5, maturity=0, decay=0.9, init=init
+    )
+    cbp.step([torch.tensor([[1.0, 2.0, 3.0, 4.0]], dtype=torch.float64)])
+    rows = (cbp.age(0) == 0).nonzero().squeeze(1)
+    assert rows.tolist() == [0, 1]
+    assert torch.all(net.linears[0].weight[rows] == 7.0)
+    assert torch.all(net.linears[0].bias[rows] == 0.0)
+
+
+def test_state_dict_round_trip() -> None:
+    net, opt, cbp = _setup(replacement_rate=0.05, maturity=3)
+    x = _batch()
+    for _ in range(30):
+        cbp.step(_train_step(net, opt, x))
+    state = cbp.state_dict()
+    assert 0 < sum(state["count"]) < 2  # a fractional count is carried
+    other = ContinualBackprop(list(net.linears), opt, replacement_rate=0.05, maturity=3, decay=0.99)
+    other.load_state_dict(state)
+    state["age"][0].fill_(-5)  # the loaded state is a copy
+    for li in range(2):
+        assert torch.equal(other.utility(li), cbp.utility(li))
+        assert torch.equal(other.age(li), cbp.age(li))
+    assert other.replaced_per_layer == cbp.replaced_per_layer
+    assert other.state_dict()["count"] == cbp.state_dict()["count"]
+    with pytest.raises(ConfigError, match="age"):
+        other.load_state_dict(cbp.state_dict() | {"age": [torch.zeros(3), torch.zeros(16)]})
+
+
+# ------------------------------------------------------------------ validation and metric
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"replacement_rate": -0.1}, "replacement_rate"),
+        ({"replacement_rate": 1.5}, "replacement_rate"),
+        ({"replacement_rate": float("nan")}, "replacement_rate"),
+        ({"maturity": -1}, "maturity"),
+        ({"maturity": 2.5}, "maturity"),
+        ({"decay": 1.0}, "decay"),
+        ({"decay": -0.01}, "decay"),
+        ({"init": 3}, "init"),
+        ({"generator": "seed"}, "generator"),
+    ],
+)
+def test_bad_arguments_raise(kwargs, name) -> None:
+    net = MLP()
+    opt = torch.optim.Adam(net.parameters())
+    kw = {"replacement_rate": 1e-2, "maturity": 10, "decay": 0.99} | kwargs
+    with pytest.raises(ConfigError, match=name):
+        ContinualBackprop(list(net.linears), opt, **kw)
+
+
+def test_bad_layers_and_optimizer_raise() -> None:
+    net = MLP()
+    opt = torch.optim.Adam(net.parameters())
+    kw = {"replacement_rate": 1e-2, "maturity": 10, "decay": 0.99}
+    with pytest.raises(ConfigError, match="linears"):
+        ContinualBackprop([net.linears[0]], opt, **kw)
+    with pytest.raises(ConfigError, match=r"linears\[1\].in_features"):
+        ContinualBackprop([net.linears[0], net.linears[0]], opt, **kw)
+    with pytest.raises(ConfigError, match="optimizer"):
+        ContinualBackprop(list(net.linears), torch.optim.Adam(MLP().parameters()), **kw)
+
+
+def test_step_rejects_bad_hidden() -> None:
+    _, _, cbp = _setup()
+    with pytest.raises(InputError, match="2 tensors"):
+        cbp.step([torch.zeros(4, 16)])
+    with pytest.raises(InputError, match=r"hidden\[1\]"):
+        cbp.step([torch.zeros(4, 16), torch.zeros(4, 15)])
+
+
+def test_dead_unit_fraction() -> None:
+    h0 = torch.tensor([[0.0, 1.0, 0.0], [0.0, 2.0, 0.0]])
+    h1 = torch.tensor([[0.0, 0.0], [3.0, 0.0]])
+    assert dead_unit_fraction([h0, h1]) == pytest.approx(3 / 5)
+    assert dead_unit_fraction([torch.ones(2, 4)]) == 0.0
+    with pytest.raises(InputError):
+        dead_unit_fraction([])
