@@ -89,7 +89,7 @@ class NominalModel:
         u = ca.SX.sym("u", NU)
         d = ca.SX.sym("d", 3)
         xd = self._discrete(x, u, d)
-        self._step = ca.Function("step", [x, u, d], [xd])
+        self._step = FastFunction(ca.Function("step", [x, u, d], [xd]))
         a_mat, b_mat = ca.jacobian(xd, x), ca.jacobian(xd, u)
         c_vec = xd - ca.mtimes(a_mat, x) - ca.mtimes(b_mat, u)
         zero = ca.DM.zeros(3)
@@ -97,6 +97,7 @@ class NominalModel:
         lin = ca.Function("lin", [x, u], [ca.densify(e) for e in lin_out])
         self._lin1 = compile_function(lin, jit)
         self._lin_maps: dict[int, FastFunction] = {}
+        self._zero3 = np.zeros(3)
         self._linearize_fn(horizon)
         # E is exactly constant: d enters the velocity update linearly and nothing else.
         e_fn = ca.Function("E", [x, u, d], [ca.jacobian(xd, d)])
@@ -120,8 +121,8 @@ class NominalModel:
 
     def step(self, x: np.ndarray, u: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
         """Next state from ``x`` (13,), thrusts ``u`` (4,, N) and external acceleration (m/s²)."""
-        d = np.zeros(3) if accel is None else accel
-        return np.asarray(self._step(x, u, d)).ravel()
+        d = self._zero3 if accel is None else accel
+        return self._step(x, u, d)[0]
 
     def linearize(
         self, xs: np.ndarray, us: np.ndarray
