@@ -1,0 +1,437 @@
+"""Online learning from streaming (x, u, x_next) samples, with continual backprop and a gate.
+
+Cadence (the source paper's): every ``batch_samples`` new samples (D_on = 100, ~2 s at 48 Hz)
+the learner runs ``iterations`` Adam steps (200, lr 2e-3) on the new batch mixed with replay
+from a bounded reservoir of older data and with the physics loss, continual backprop
+(ρ = 1e-4, m = 100, η = 0.99) after every step.
+
+Two networks: the *live* one answers predictions; a *training* copy learns. When an update
+finishes, the candidate weights replace the live ones only if they are not worse on a held-out
+slice of recent data (every ``holdout_every``-th sample, never trained on); otherwise they are
+discarded and the training copy returns to the live weights. Every rejection is logged and
+counted. The swap is one reference assignment under a lock, so a reader sees the old or the new
+network, never a mix.
+
+Modes: ``sync`` trains inside :meth:`OnlineLearner.push` (deterministic under a seed; for tests
+and the paper's experiments); ``background`` trains in a worker thread, and ``push`` never waits
+for it (a batch that completes while an update runs is merged into the next one).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpc_pinn.cbp import ContinualBackprop, dead_unit_fraction
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.models import NominalModel
+from mpc_pinn.pinn.losses import (
+    CollocationPool,
+    Disturbance,
+    Envelope,
+    data_loss,
+    physics_targets,
+    sample_collocation,
+)
+from mpc_pinn.pinn.network import PINN, Structure
+
+log = logging.getLogger(__name__)
+
+
+class Mode(StrEnum):
+    """Where training runs."""
+
+    SYNC = "sync"
+    """Inside ``push``: deterministic."""
+    BACKGROUND = "background"
+    """In a worker thread; ``push`` never waits."""
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Online learning settings.
+
+    Attributes:
+        batch_samples: New samples per update (D_on).
+        iterations: Adam steps per update.
+        lr: Adam learning rate.
+        cbp: Use continual backprop (False: plain Adam).
+        replacement_rate: CBP replacement rate ρ per eligible unit and step.
+        maturity: CBP maturity m, steps.
+        decay: CBP utility decay η.
+        replay_capacity: Size of the reservoir of older samples.
+        replay_per_iteration: Replay samples mixed into each step.
+        collocation_per_iteration: Collocation points of the physics loss per step.
+        physics_weight: Weight of the physics loss.
+        disturbance: Disturbance model f̂ of the physics loss.
+        holdout_every: Every this-many-th sample is held out for the acceptance gate.
+        holdout_capacity: Recent held-out samples the gate evaluates on.
+        gate_tolerance: Accept if the candidate's held-out loss <= live loss · (1 + tolerance).
+        max_speed: Samples with |v| above this (m/s) are refused as absurd.
+        max_step_change: Samples whose position changes more than this in one step (m) are
+            refused as absurd.
+        mode: ``"sync"`` or ``"background"``.
+        seed: Seed of batch sampling, f̂ draws and CBP re-initialisation.
+    """
+
+    batch_samples: int = 100
+    iterations: int = 200
+    lr: float = 2e-3
+    cbp: bool = True
+    replacement_rate: float = 1e-4
+    maturity: int = 100
+    decay: float = 0.99
+    replay_capacity: int = 5000
+    replay_per_iteration: int = 40
+    collocation_per_iteration: int = 40
+    physics_weight: float = 1.0
+    disturbance: Disturbance = field(default_factory=Disturbance)
+    holdout_every: int = 5
+    holdout_capacity: int = 200
+    gate_tolerance: float = 0.0
+    max_speed: float = 20.0
+    max_step_change: float = 1.0
+    mode: str = Mode.SYNC
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("batch_samples", "iterations", "holdout_every", "holdout_capacity"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"LearnerConfig.lr must be > 0, got {self.lr!r}")
+        if self.gate_tolerance < 0:
+            raise ConfigError(
+                f"LearnerConfig.gate_tolerance must be >= 0, got {self.gate_tolerance}"
+            )
+        try:
+            Mode(self.mode)
+        except ValueError:
+            raise ConfigError(
+                f"LearnerConfig.mode must be sync or background, got {self.mode!r}"
+            ) from None
+
+
+class _Samples:
+    """Growable float64 arrays of (x, u, y)."""
+
+    def __init__(self) -> None:
+        self.x: list[np.ndarray] = []
+        self.u: list[np.ndarray] = []
+        self.y: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def add(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+        self.x.append(x)
+        self.u.append(u)
+        self.y.append(y)
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return tuple(
+            torch.as_tensor(np.asarray(a), dtype=torch.float64) for a in (self.x, self.u, self.y)
+        )
+
+
+class Reservoir:
+    """Bounded uniform sample of everything offered (reservoir sampling), as tensors."""
+
+    def __init__(self, capacity: int, rng: np.random.Generator) -> None:
+        self.capacity = capacity
+        self.rng = rng
+        self.seen = 0
+        self.x = torch.empty(0, 13, dtype=torch.float64)
+        self.u = torch.empty(0, 4, dtype=torch.float64)
+        self.y = torch.empty(0, 13, dtype=torch.float64)
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def extend(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
+        """Offer samples; each of the ``seen`` so far stays with probability capacity/seen."""
+        for i in range(x.shape[0]):
+            self.seen += 1
+            if len(self) < self.capacity:
+                self.x = torch.cat((self.x, x[i : i + 1]))
+                self.u = torch.cat((self.u, u[i : i + 1]))
+                self.y = torch.cat((self.y, y[i : i + 1]))
+            else:
+                j = int(self.rng.integers(self.seen))
+                if j < self.capacity:
+                    self.x[j], self.u[j], self.y[j] = x[i], u[i], y[i]
+
+
+class OnlineLearner:
+    """Streams samples in, trains a copy of the network, swaps accepted weights in.
+
+    Args:
+        net: The starting network (e.g. the offline checkpoint); it becomes the live network.
+        config: Settings.
+        replay_seed: Samples (x, u, y) to seed the replay reservoir with (e.g. offline data).
+    """
+
+    def __init__(
+        self,
+        net: PINN,
+        config: LearnerConfig | None = None,
+        replay_seed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        self.config = config or LearnerConfig()
+        c = self.config
+        self._lock = threading.Lock()
+        self._live = net
+        self._train = copy.deepcopy(net)
+        self._gen = torch.Generator().manual_seed(c.seed)
+        self._rng = np.random.default_rng(c.seed)
+        self._opt = torch.optim.Adam(self._train.parameters(), lr=c.lr, fused=True)
+        self._cbp = (
+            ContinualBackprop(
+                self._train.hidden_linears, self._opt, c.replacement_rate, c.maturity, c.decay,
+                generator=torch.Generator().manual_seed(c.seed + 1),
+            )
+            if c.cbp
+            else None
+        )  # fmt: skip
+        self._replay = Reservoir(c.replay_capacity, self._rng)
+        empty = tuple(torch.empty(0, n, dtype=torch.float64) for n in (13, 4, 13))
+        self._add_replay(*(
+            (torch.as_tensor(a, dtype=torch.float64) for a in replay_seed) if replay_seed else empty
+        ))  # fmt: skip
+        self._pending = _Samples()
+        self._holdout: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(
+            maxlen=c.holdout_capacity
+        )
+        self._count = 0
+        self.stats: dict[str, Any] = {
+            "samples": 0, "refused": 0, "updates": 0, "accepted": 0, "rejected": 0,
+            "update_s": [], "replaced_units": 0, "last_gate": {},
+        }  # fmt: skip
+        self._nominal = NominalModel(net.params, net.dt, "plant", net.substeps, 1, jit=False)
+        self._worker: threading.Thread | None = None
+        self._queue_lock = threading.Lock()
+        self._running = False
+        self._queued: _Samples | None = None
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def net(self) -> PINN:
+        """The live network (the last accepted weights)."""
+        with self._lock:
+            return self._live
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next state of one sample from the live network; x (13,), u (4,)."""
+        net = self.net
+        nominal = None
+        if net.structure is Structure.RESIDUAL:
+            # The CasADi twin of the nominal step takes ~10 µs; torch's ~1.4 ms for one sample.
+            nominal = torch.as_tensor(self._nominal.step(x, u))
+        x_t = torch.as_tensor(x, dtype=torch.float64)
+        u_t = torch.as_tensor(u, dtype=torch.float64)
+        with torch.inference_mode():
+            out = net(x_t, u_t, nominal_next=nominal)
+        return out.numpy()
+
+    def push(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
+        """Offer one measured sample; returns False if it was refused as NaN or absurd.
+
+        Triggers an update once ``batch_samples`` new training samples have arrived.
+        """
+        c = self.config
+        x, u, x_next = (np.asarray(a, dtype=float) for a in (x, u, x_next))
+        reason = self._refusal(x, u, x_next)
+        if reason:
+            self.stats["refused"] += 1
+            log.warning(
+                "refused sample %d: %s", self.stats["samples"] + self.stats["refused"], reason
+            )
+            return False
+        self.stats["samples"] += 1
+        self._count += 1
+        if self._count % c.holdout_every == 0:
+            self._holdout.append((x, u, x_next))
+            return True
+        self._pending.add(x, u, x_next)
+        if len(self._pending) >= c.batch_samples:
+            batch, self._pending = self._pending, _Samples()
+            if Mode(c.mode) is Mode.SYNC:
+                self._update(batch)
+            else:
+                self._submit(batch)
+        return True
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until background training (including a queued batch) has finished."""
+        worker = self._worker
+        if worker is not None:
+            worker.join(timeout)
+
+    def plasticity(self, x: np.ndarray, u: np.ndarray) -> dict[str, float]:
+        """Dead-unit fraction on a probe batch, mean |weight|, units replaced so far."""
+        net = self.net
+        with torch.no_grad():
+            _, hidden = net(
+                torch.as_tensor(x, dtype=torch.float64),
+                torch.as_tensor(u, dtype=torch.float64),
+                return_hidden=True,
+            )
+            weights = torch.cat([lin.weight.abs().flatten() for lin in net.linears])
+        return {
+            "dead_unit_fraction": dead_unit_fraction(hidden),
+            "mean_abs_weight": float(weights.mean()),
+            "units_replaced": int(self._cbp.replaced_total) if self._cbp else 0,
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and update-time percentiles."""
+        t = np.asarray(self.stats["update_s"])
+        return {k: v for k, v in self.stats.items() if k not in ("update_s", "last_gate")} | {
+            "update_s_p50": float(np.percentile(t, 50)) if t.size else float("nan"),
+            "update_s_p99": float(np.percentile(t, 99)) if t.size else float("nan"),
+        }
+
+    # ------------------------------------------------------------------------------------------
+    def _refusal(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> str:
+        if x.shape != (13,) or y.shape != (13,) or u.shape != (4,):
+            return f"bad shapes {x.shape}, {u.shape}, {y.shape}"
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+            return "non-finite values"
+        c = self.config
+        if max(np.abs(x[7:10]).max(), np.abs(y[7:10]).max()) > c.max_speed:
+            return f"speed over {c.max_speed} m/s"
+        if np.abs(y[0:3] - x[0:3]).max() > c.max_step_change:
+            return f"position jumped by more than {c.max_step_change} m in one step"
+        if abs(np.linalg.norm(y[3:7]) - 1.0) > 1e-3:
+            return "next quaternion not of unit norm"
+        return ""
+
+    def _submit(self, batch: _Samples) -> None:
+        """Hand a batch to the worker thread, or queue it (merged) if one is training."""
+        with self._queue_lock:
+            if self._running:
+                if self._queued is None:
+                    self._queued = batch
+                else:
+                    for xi, ui, yi in zip(batch.x, batch.u, batch.y, strict=True):
+                        self._queued.add(xi, ui, yi)
+                return
+            self._running = True
+
+        def work(first: _Samples = batch) -> None:
+            b: _Samples | None = first
+            while b is not None:
+                try:
+                    self._update(b)
+                except Exception:  # a failed update must not kill learning silently
+                    self.stats["failed_updates"] = self.stats.get("failed_updates", 0) + 1
+                    log.exception("background update failed; live weights kept")
+                with self._queue_lock:
+                    b, self._queued = self._queued, None
+                    if b is None:
+                        self._running = False
+
+        self._worker = threading.Thread(target=work, name="mpc-pinn-learner", daemon=True)
+        self._worker.start()
+
+    def _update(self, batch: _Samples) -> None:
+        """One update: ``iterations`` steps, then the acceptance gate.
+
+        Each step is one forward pass over [new batch; replay sample; collocation points]
+        against their derivative targets (see :func:`~mpc_pinn.pinn.losses.derivative_loss`).
+        """
+        c = self.config
+        tic = time.perf_counter()
+        net, opt, gen = self._train, self._opt, self._gen
+        xb, ub, yb = batch.tensors()
+        with torch.no_grad():
+            nom_b = net.nominal_derivative(xb, ub)
+        tgt_b = (yb - xb) / net.dt
+        anchors = (torch.cat((xb, self._replay.x)), torch.cat((ub, self._replay.u)))
+        n_pool = max(10 * c.collocation_per_iteration, 500)
+        pool = CollocationPool(
+            net, *sample_collocation(n_pool, gen, Envelope(), net.params, anchors, 0.8)
+        )
+        nb, nr = xb.shape[0], min(c.replay_per_iteration, len(self._replay))
+        w_data = torch.ones(nb + nr, 1, dtype=torch.float64)
+        use_physics = c.physics_weight > 0 and c.collocation_per_iteration > 0
+        nc = c.collocation_per_iteration if use_physics else 0
+        weights = torch.cat((w_data, torch.full((nc, 1), c.physics_weight, dtype=torch.float64)))
+        weights = weights / weights.sum()
+        losses = []
+        for _ in range(c.iterations):
+            xs, us, tg, nm = [xb], [ub], [tgt_b], [nom_b]
+            if nr:
+                idx = torch.randint(0, len(self._replay), (nr,), generator=gen)
+                xs.append(self._replay.x[idx])
+                us.append(self._replay.u[idx])
+                tg.append(self._replay_target[idx])
+                nm.append(self._replay_nominal[idx])
+            if nc:
+                xc, uc, fc = pool.sample(nc, gen)
+                xs.append(xc)
+                us.append(uc)
+                tg.append(physics_targets(net, fc, c.disturbance, gen))
+                nm.append(fc)
+            x, u, target, nom = (torch.cat(v) for v in (xs, us, tg, nm))
+            pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nom)
+            per_sample = (((pred - target) / net.out_std) ** 2).mean(dim=1, keepdim=True)
+            loss = (weights * per_sample).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if self._cbp is not None:
+                self._cbp.step([h.detach() for h in hidden])
+            losses.append(loss.detach())
+        self._add_replay(xb, ub, yb)
+        self._gate([float(v) for v in losses[-1:]])
+        self.stats["update_s"].append(time.perf_counter() - tic)
+        if self._cbp is not None:
+            self.stats["replaced_units"] = int(self._cbp.replaced_total)
+
+    def _add_replay(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
+        """Offer samples to the reservoir and refresh its cached derivative targets."""
+        self._replay.extend(x, u, y)
+        with torch.no_grad():
+            self._replay_nominal = self._train.nominal_derivative(self._replay.x, self._replay.u)
+        self._replay_target = (self._replay.y - self._replay.x) / self._train.dt
+
+    def _gate(self, losses: list[float]) -> None:
+        self.stats["updates"] += 1
+        if not self._holdout:
+            accept, cand, live = True, float("nan"), float("nan")
+        else:
+            xh, uh, yh = (
+                torch.as_tensor(np.asarray(a), dtype=torch.float64)
+                for a in zip(*self._holdout, strict=True)
+            )
+            with torch.no_grad():
+                cand = float(data_loss(self._train, xh, uh, yh))
+                live = float(data_loss(self._live, xh, uh, yh))
+            accept = math.isfinite(cand) and cand <= live * (1.0 + self.config.gate_tolerance)
+        self.stats["last_gate"] = {"candidate": cand, "live": live, "final_train_loss": losses[-1]}
+        if accept:
+            new_live = copy.deepcopy(self._train)
+            with self._lock:
+                self._live = new_live
+            self.stats["accepted"] += 1
+        else:
+            self.stats["rejected"] += 1
+            log.info(
+                "update %d rejected: held-out loss %.3g > live %.3g",
+                self.stats["updates"],
+                cand,
+                live,
+            )
+            self._train.load_state_dict(self._live.state_dict())
+            self._opt.state.clear()  # the discarded steps' moments go with them

@@ -1,0 +1,119 @@
+"""The online learner: cadence, refusals, the acceptance gate, determinism, background mode."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from mpc_pinn.controllers.pid import PIDController
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.learner import LearnerConfig, OnlineLearner
+from mpc_pinn.pinn.data import Dataset, fly
+from mpc_pinn.pinn.network import PINN
+from mpc_pinn.scenario import load_scenario
+
+FAST = {"iterations": 20, "batch_samples": 50}
+
+
+@pytest.fixture(scope="module")
+def windy() -> Dataset:
+    return fly(load_scenario("square_wind").with_overrides(duration_s=6.0), PIDController)
+
+
+def stream(learner: OnlineLearner, data: Dataset, n: int | None = None) -> None:
+    for i in range(n or len(data)):
+        learner.push(data.x[i], data.u[i], data.y[i])
+
+
+def test_updates_come_every_batch_and_holdout_samples_are_not_trained_on(windy: Dataset) -> None:
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, holdout_every=5))
+    stream(learner, windy, 250)
+    # 250 samples: 50 held out, 200 for training -> 4 updates of 50.
+    assert learner.stats["updates"] == 4 and len(learner._holdout) == 50
+    s = learner.summary()
+    assert s["accepted"] + s["rejected"] == 4 and s["update_s_p50"] > 0
+
+
+def test_absurd_and_nan_samples_are_refused_and_counted(windy: Dataset) -> None:
+    learner = OnlineLearner(PINN("full"), LearnerConfig(**FAST))
+    x, u, y = windy.x[0], windy.u[0], windy.y[0]
+    assert learner.push(x, u, y)
+    bad_nan = y.copy()
+    bad_nan[8] = np.nan
+    jump = y.copy()
+    jump[0] += 5.0
+    fast = y.copy()
+    fast[7] = 50.0
+    assert not learner.push(x, u, bad_nan)
+    assert not learner.push(x, u, jump)
+    assert not learner.push(x, u, fast)
+    assert not learner.push(x, np.ones(3), y)
+    assert learner.stats["refused"] == 4 and learner.stats["samples"] == 1
+
+
+def test_learning_removes_the_steady_wind_error(windy: Dataset) -> None:
+    net = PINN("residual")
+    learner = OnlineLearner(net, LearnerConfig(iterations=100, batch_samples=50))
+    before = np.abs(learner.predict(windy.x[-1], windy.u[-1]) - windy.y[-1])[7:9].max()
+    stream(learner, windy)
+    assert learner.stats["accepted"] >= 1
+    x, u, y = windy.tensors()
+    with torch.no_grad():
+        err_live = (learner.net(x[-96:], u[-96:]) - y[-96:])[:, 7:10].numpy()
+        err_nominal = (net(x[-96:], u[-96:]) - y[-96:])[:, 7:10].numpy()
+    # The residual learned most of the wind's mean effect on the velocity.
+    assert np.sqrt((err_live**2).mean()) < 0.7 * np.sqrt((err_nominal**2).mean())
+    assert before > 0
+
+
+def test_the_gate_rejects_worse_weights_and_keeps_the_live_ones(windy: Dataset) -> None:
+    # A learning rate this large wrecks the network: every candidate must be refused.
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, lr=5.0))
+    live_before = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    stream(learner, windy, 200)
+    assert learner.stats["rejected"] == learner.stats["updates"] >= 2
+    for k, v in learner.net.state_dict().items():
+        assert torch.equal(v, live_before[k])
+
+
+def test_sync_mode_is_deterministic_under_a_seed(windy: Dataset) -> None:
+    def go(seed: int) -> dict[str, torch.Tensor]:
+        lrn = OnlineLearner(PINN("full"), LearnerConfig(**FAST, seed=seed, gate_tolerance=1.0))
+        torch.manual_seed(123)  # the initial weights
+        stream(lrn, windy, 130)
+        return lrn._train.state_dict()
+
+    torch.manual_seed(0)
+    a = go(1)
+    torch.manual_seed(0)
+    b = go(1)
+    torch.manual_seed(0)
+    c = go(2)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_background_mode_never_blocks_push_and_swaps_weights_in(windy: Dataset) -> None:
+    cfg = LearnerConfig(iterations=200, batch_samples=50, mode="background", gate_tolerance=10.0)
+    learner = OnlineLearner(PINN("residual"), cfg)
+    first = learner.net
+    push_s = []
+    for i in range(len(windy)):
+        tic = time.perf_counter()
+        learner.push(windy.x[i], windy.u[i], windy.y[i])
+        push_s.append(time.perf_counter() - tic)
+    learner.wait()
+    assert learner.stats["updates"] >= 2 and learner.stats["accepted"] >= 1
+    assert learner.net is not first  # a new network object, swapped in whole
+    # An update of 200 iterations takes far longer than any push: push did not wait for it.
+    assert max(push_s) < 0.5 * min(learner.stats["update_s"])
+
+
+def test_bad_config_is_refused() -> None:
+    with pytest.raises(ConfigError, match="mode"):
+        LearnerConfig(mode="async")
+    with pytest.raises(ConfigError, match="batch_samples"):
+        LearnerConfig(batch_samples=0)
