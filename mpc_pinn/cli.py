@@ -135,6 +135,118 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress_bar(total: int, desc: str, quiet: bool):
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, dynamic_ncols=True)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from mpc_pinn.pinn.checkpoint import save_checkpoint
+    from mpc_pinn.pinn.data import offline_flights
+    from mpc_pinn.pinn.figures import plot_training
+    from mpc_pinn.pinn.train import TrainConfig, train_offline
+
+    torch.set_num_threads(1)  # a 64-wide network trains faster on one thread here
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    structures = ["full", "residual"] if args.structure == "both" else [args.structure]
+    if not args.quiet:
+        print(
+            "flying the offline data: line, circle, square, lemniscate (20 s each)", file=sys.stderr
+        )
+    data = offline_flights(seed=args.seed)
+    histories = {}
+    for structure in structures:
+        config = TrainConfig(
+            structure=structure, max_iterations=args.max_iterations, seed=args.seed
+        )
+        bar = _progress_bar(config.max_iterations, f"train {structure}", args.quiet)
+
+        def progress(it: int, n: int, rec: dict[str, float], bar=bar) -> None:
+            if bar is not None:
+                bar.update(it - bar.n)
+                bar.set_postfix(
+                    held_out_vmax=f"{1e3 * rec['val_vel_max_err_mps']:.2f} mm/s",
+                    lr=f"{rec['lr']:.0e}",
+                )
+
+        try:
+            net, info = train_offline(data, config, progress=progress)
+        finally:
+            if bar is not None:
+                bar.close()
+        histories[structure] = info["history"]
+        ckpt = save_checkpoint(
+            net,
+            out / f"pinn_offline_{structure}.pt",
+            info,  # with the loss history (a few kB), for the figures of `estimate`
+        )
+        (out / f"train_{structure}.json").write_text(json.dumps(info, indent=1) + "\n")
+        e = info["val_errors"]
+        print(
+            f"{structure}: {info['iterations']} iterations ({info['stopped']}, best at "
+            f"{info['best_iteration']}) in {info['wall_time_s']:.0f} s; held-out one-step velocity "
+            f"error max {1e3 * max(e['vel_max_err_mps']):.2f} mm/s, RMSE per axis "
+            + ", ".join(f"{1e3 * v:.2f}" for v in e["vel_rmse_mps"])
+            + f" mm/s -> {ckpt}"
+        )
+    plot_training(histories, out / "training.png")
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    import torch
+
+    from mpc_pinn.estimate import run_estimate
+    from mpc_pinn.pinn.checkpoint import shipped_checkpoint
+
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    ckpts = {
+        "full": args.checkpoint_full or shipped_checkpoint("full"),
+        "residual": args.checkpoint_residual or shipped_checkpoint("residual"),
+    }
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    summary = run_estimate(out, ckpts, online_s=args.online_s, seed=args.seed, progress=say)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    mm = lambda v: "/".join(f"{1e3 * x:.1f}" for x in v)  # noqa: E731
+    print("one-step velocity error of the offline models, still air (max | RMSE per axis, mm/s)")
+    for structure, per in summary["offline_one_step"].items():
+        a = per["all"]
+        print(f"  {structure:<9} max {mm(a['vel_max_err_mps'])} | RMSE {mm(a['vel_rmse_mps'])}")
+    print(
+        "online phase (prequential; max | RMSE per axis, mm/s; forgetting = still-air RMSE after)"
+    )
+    for r in summary["runs"]:
+        extra = ""
+        if "update_s_p50" in r:
+            extra = (f"  upd {r['update_s_p50']:.3f} s, acc/rej {r['accepted']}/{r['rejected']}, "
+                     f"replaced {r['plasticity']['units_replaced']}, dead "
+                     f"{100 * r['plasticity']['dead_unit_fraction']:.0f}%")  # fmt: skip
+        print(
+            f"  {r['wind']:<15}{r['structure']:<9}{r['variant']:<12} max {mm(r['vel_max_err_mps'])}"
+            f" | RMSE {mm(r['vel_rmse_mps'])} | floor {mm(r['noise_floor_vel_rmse_mps'])}"
+            f" | forget {mm(r['forgetting']['vel_rmse_mps'])}{extra}"
+        )
+    if "inference_ms_p50" in summary:
+        print(
+            f"update {summary['update_s_p50']:.3f} s p50 / {summary['update_s_p99']:.3f} s p99 per "
+            f"batch; inference {summary['inference_ms_p50']:.3f} ms p50 / "
+            f"{summary['inference_ms_p99']:.3f} ms p99 per step (full PINN)"
+        )
+    print(f"wrote {out / 'summary.json'} and figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-pinn``."""
     parser = argparse.ArgumentParser(
@@ -167,6 +279,21 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--controllers", default="pid,nominal,dob,oracle")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_bench)
+    train = sub.add_parser("train", help="train the PINN offline from physics and flown data")
+    train.add_argument("--out", required=True, help="output folder for checkpoints and curves")
+    train.add_argument("--structure", choices=["full", "residual", "both"], default="both")
+    train.add_argument("--max-iterations", type=int, default=100_000)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--quiet", action="store_true")
+    train.set_defaults(func=_train)
+    est = sub.add_parser("estimate", help="the paper's estimation experiments, and more")
+    est.add_argument("--out", required=True, help="output folder for summary.json and figures")
+    est.add_argument("--checkpoint-full", help="full-structure checkpoint (default: shipped)")
+    est.add_argument("--checkpoint-residual", help="residual checkpoint (default: shipped)")
+    est.add_argument("--online-s", type=float, default=48.0, help="online flight length, s")
+    est.add_argument("--seed", type=int, default=0)
+    est.add_argument("--quiet", action="store_true")
+    est.set_defaults(func=_estimate)
     check = sub.add_parser(
         "modelcheck", help="compare one plant step with the nominal model's discrete steps"
     )
