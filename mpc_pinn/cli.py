@@ -234,7 +234,8 @@ def _estimate(args: argparse.Namespace) -> int:
                      f"{100 * r['plasticity']['dead_unit_fraction']:.0f}%")  # fmt: skip
         print(
             f"  {r['wind']:<15}{r['structure']:<9}{r['variant']:<12} max {mm(r['vel_max_err_mps'])}"
-            f" | RMSE {mm(r['vel_rmse_mps'])} | floor {mm(r['noise_floor_vel_rmse_mps'])}"
+            f" | RMSE {mm(r['vel_rmse_mps'])} (2nd half {mm(r['vel_rmse_second_half_mps'])})"
+            f" | floor {mm(r['noise_floor_vel_rmse_mps'])}"
             f" | forget {mm(r['forgetting']['vel_rmse_mps'])}{extra}"
         )
     if "inference_ms_p50" in summary:

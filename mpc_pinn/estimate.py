@@ -47,9 +47,12 @@ VARIANTS = ("offline", "online_cbp", "online_adam")
 
 
 def _errors(err: np.ndarray) -> dict[str, list[float]]:
+    """Per-axis max |e| and RMSE over all samples, and RMSE over the second half (m/s)."""
+    late = err[len(err) // 2 :]
     return {
         "vel_max_err_mps": np.abs(err).max(axis=0).tolist(),
         "vel_rmse_mps": np.sqrt((err**2).mean(axis=0)).tolist(),
+        "vel_rmse_second_half_mps": np.sqrt((late**2).mean(axis=0)).tolist(),
     }
 
 
@@ -208,7 +211,8 @@ def _headline(summary: dict[str, Any]) -> None:
     """Top-level keys: the paper's setting (full PINN, Gaussian force) per variant."""
     for r in summary["runs"]:
         if r["structure"] == "full" and r["wind"] == "paper_gaussian":
-            summary[r["variant"]] = {k: r[k] for k in ("vel_max_err_mps", "vel_rmse_mps")}
+            keys = ("vel_max_err_mps", "vel_rmse_mps", "vel_rmse_second_half_mps")
+            summary[r["variant"]] = {k: r[k] for k in keys}
             summary["noise_floor_vel_rmse_mps"] = r["noise_floor_vel_rmse_mps"]
             if r["variant"] == "online_cbp":
                 summary["update_s_p50"] = r["update_s_p50"]
