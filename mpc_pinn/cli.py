@@ -307,6 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mpc-pinn`` console script."""
     args = build_parser().parse_args(argv)
+    import torch
+
+    # Small networks run faster on one thread, and a second thread would compete with the
+    # simulator and the QP on a 2-core machine.
+    torch.set_num_threads(1)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",

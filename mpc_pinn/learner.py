@@ -20,8 +20,10 @@ for it (a batch that completes while an update runs is merged into the next one)
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 import math
+import queue
 import threading
 import time
 from collections import deque
@@ -33,7 +35,7 @@ import numpy as np
 import torch
 
 from mpc_pinn.cbp import ContinualBackprop, dead_unit_fraction
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.models import NominalModel
 from mpc_pinn.pinn.losses import (
     CollocationPool,
@@ -55,6 +57,8 @@ class Mode(StrEnum):
     """Inside ``push``: deterministic."""
     BACKGROUND = "background"
     """In a worker thread; ``push`` never waits."""
+    PROCESS = "process"
+    """In a child process (:class:`ProcessLearner`); ``push`` never waits."""
 
 
 @dataclass(frozen=True)
@@ -435,3 +439,136 @@ class OnlineLearner:
             )
             self._train.load_state_dict(self._live.state_dict())
             self._opt.state.clear()  # the discarded steps' moments go with them
+
+
+# ----------------------------------------------------------------------------------------------
+# Learning in a separate process
+# ----------------------------------------------------------------------------------------------
+
+
+def _learner_process(net: PINN, config: LearnerConfig, inbox: Any, outbox: Any) -> None:
+    """Child process: a synchronous learner fed from ``inbox``; accepted weights to ``outbox``."""
+    torch.set_num_threads(1)
+    learner = OnlineLearner(net, dataclasses.replace(config, mode=Mode.SYNC))
+    sent = 0
+    while True:
+        msg = inbox.get()
+        kind = msg[0]
+        if kind == "samples":
+            for x, u, y in msg[1]:
+                learner.push(x, u, y)
+            if learner.stats["accepted"] > sent:
+                sent = learner.stats["accepted"]
+                outbox.put(("weights", learner.net.state_dict(), learner.summary()))
+        elif kind == "flush":
+            outbox.put(("flushed", None, learner.summary()))
+        elif kind == "stop":
+            outbox.put(("stopped", None, learner.summary()))
+            return
+
+
+class ProcessLearner:
+    """An :class:`OnlineLearner` in a child process: training never competes for the GIL.
+
+    On a 2-core machine a training thread shares the interpreter with the control loop and
+    slows both (an update took ~1 s in a thread next to the MPC against ~0.3 s alone). Here the
+    samples go to a child process in small chunks; the child runs the synchronous learner and
+    sends back each accepted network's weights, which :attr:`net` swaps in when asked.
+
+    The child is started with ``spawn`` (forking a process that holds PyBullet and torch
+    threads is unsafe), so, as with any ``multiprocessing`` use, a script that builds one must
+    keep its top-level code under ``if __name__ == "__main__":``.
+
+    Args:
+        net: The starting network.
+        config: Learner settings (its ``mode`` is ignored: the child learns synchronously).
+        chunk: Samples per message to the child.
+    """
+
+    def __init__(self, net: PINN, config: LearnerConfig | None = None, chunk: int = 5) -> None:
+        import multiprocessing as mp
+
+        self.config = config or LearnerConfig()
+        self._live = net
+        self._chunk = chunk
+        self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        ctx = mp.get_context("spawn")  # no fork of a process holding PyBullet and torch threads
+        self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(
+            target=_learner_process,
+            args=(copy.deepcopy(net), self.config, self._inbox, self._outbox),
+            daemon=True,
+            name="mpc-pinn-learner",
+        )
+        self._proc.start()
+        self._stats: dict[str, Any] = {}
+        self.swaps = 0
+
+    @property
+    def net(self) -> PINN:
+        """The newest accepted network the child has sent (polled without blocking)."""
+        latest = None
+        while True:
+            try:
+                kind, state, stats = self._outbox.get_nowait()
+            except queue.Empty:
+                break
+            self._stats = stats
+            if kind == "weights":
+                latest = state
+        if latest is not None:
+            fresh = copy.deepcopy(self._live)
+            fresh.load_state_dict(latest)
+            self._live = fresh
+            self.swaps += 1
+        return self._live
+
+    def push(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
+        """Queue a sample for the child (checked there); never blocks on training."""
+        self._buffer.append((np.asarray(x, float), np.asarray(u, float), np.asarray(x_next, float)))
+        if len(self._buffer) >= self._chunk:
+            self._inbox.put(("samples", self._buffer))
+            self._buffer = []
+        return True
+
+    def wait(self, timeout: float | None = 60.0) -> None:
+        """Send what is buffered and wait until the child has processed everything."""
+        if self._buffer:
+            self._inbox.put(("samples", self._buffer))
+            self._buffer = []
+        self._inbox.put(("flush",))
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                kind, state, stats = self._outbox.get(timeout=0.5)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    raise MpcPinnError(
+                        f"the learner process died (exit code {self._proc.exitcode}); a script "
+                        "that starts one needs an `if __name__ == '__main__':` guard"
+                    ) from None
+                if deadline is not None and time.monotonic() > deadline:
+                    raise MpcPinnError(
+                        f"the learner process did not answer in {timeout} s"
+                    ) from None
+                continue
+            self._stats = stats
+            if kind == "weights":
+                fresh = copy.deepcopy(self._live)
+                fresh.load_state_dict(state)
+                self._live = fresh
+                self.swaps += 1
+            if kind == "flushed":
+                return
+
+    def summary(self) -> dict[str, Any]:
+        """The child's counts and update times (as of its last message)."""
+        return dict(self._stats)
+
+    def close(self) -> None:
+        """Stop the child process."""
+        if self._proc.is_alive():
+            self._inbox.put(("stop",))
+            self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.terminate()

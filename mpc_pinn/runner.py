@@ -95,6 +95,8 @@ def run(
         wall = time.perf_counter() - wall0
     finally:
         sim.close()
+    summary = controller.summary()
+    controller.close()
     return rec.finish(
         scenario=scenario.name,
         controller=controller.name,
@@ -104,5 +106,5 @@ def run(
         crashed=bool(crash_reason),
         crash_reason=crash_reason,
         wall_time_s=wall,
-        controller_summary=controller.summary(),
+        controller_summary=summary,
     )

@@ -117,3 +117,29 @@ def test_bad_config_is_refused() -> None:
         LearnerConfig(mode="async")
     with pytest.raises(ConfigError, match="batch_samples"):
         LearnerConfig(batch_samples=0)
+
+
+def test_process_learner_learns_exactly_what_the_sync_learner_learns(windy: Dataset) -> None:
+    from mpc_pinn.learner import ProcessLearner
+
+    cfg = LearnerConfig(**FAST)
+    torch.manual_seed(0)
+    net = PINN("residual")
+    sync = OnlineLearner(copy_of(net), cfg)
+    proc = ProcessLearner(copy_of(net), cfg)
+    try:
+        for i in range(200):
+            sync.push(windy.x[i], windy.u[i], windy.y[i])
+            assert proc.push(windy.x[i], windy.u[i], windy.y[i])
+        proc.wait()
+        assert proc.summary()["updates"] == sync.stats["updates"] >= 2
+        a, b = sync.net.state_dict(), proc.net.state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    finally:
+        proc.close()
+
+
+def copy_of(net: PINN) -> PINN:
+    import copy
+
+    return copy.deepcopy(net)

@@ -5,14 +5,24 @@ from __future__ import annotations
 from mpc_pinn.controllers.base import Controller, Transition
 from mpc_pinn.controllers.mpc import DOBController, MPCController, OracleController
 from mpc_pinn.controllers.pid import PIDController, PIDGains
+from mpc_pinn.controllers.pinn import (
+    PINNController,
+    PINNOnlineAdamController,
+    PINNOnlineController,
+    PINNOnlineDOBController,
+)
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.params import CrazyflieParams
 from mpc_pinn.trajectories import Trajectory
 
 #: Controller name -> class, for ``--controller NAME``.
 CONTROLLERS: dict[str, type[Controller]] = {
-    cls.name: cls for cls in (PIDController, MPCController, DOBController, OracleController)
-}
+    cls.name: cls
+    for cls in (
+        PIDController, MPCController, DOBController, OracleController, PINNController,
+        PINNOnlineController, PINNOnlineAdamController, PINNOnlineDOBController,
+    )
+}  # fmt: skip
 
 
 def make_controller(
@@ -36,6 +46,10 @@ __all__ = [
     "OracleController",
     "PIDController",
     "PIDGains",
+    "PINNController",
+    "PINNOnlineAdamController",
+    "PINNOnlineController",
+    "PINNOnlineDOBController",
     "Transition",
     "make_controller",
 ]

@@ -114,3 +114,6 @@ class Controller(ABC):
     def summary(self) -> dict[str, Any]:
         """Totals over the run so far, for the run summary."""
         return {}
+
+    def close(self) -> None:
+        """Release what the controller holds (worker processes); called when the run ends."""

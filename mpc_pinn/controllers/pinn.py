@@ -1,0 +1,244 @@
+"""Learned-model MPCs: the same QP as the nominal MPC, with a PINN as the prediction model.
+
+* ``pinn-offline`` — the shipped offline checkpoint, frozen;
+* ``pinn-online`` — learning online from the closed loop with continual backprop;
+* ``pinn-online-adam`` — learning online with plain Adam;
+* ``pinn-online-dob`` — the learning PINN plus the disturbance observer of ``dob``, which then
+  estimates only what the PINN still mispredicts.
+
+The learner sees only what a real vehicle would: the measured states and the commands sent
+(never the simulator's force). It trains in a background thread by default; the model in use
+changes only at the start of a control step, to the learner's last accepted network.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mpc_pinn.controllers.base import Transition
+from mpc_pinn.controllers.mpc import DOBController, MPCController
+from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.learner import LearnerConfig, OnlineLearner, ProcessLearner
+from mpc_pinn.mpc import MPCConfig
+from mpc_pinn.params import CrazyflieParams
+from mpc_pinn.pinn.checkpoint import load_checkpoint, shipped_checkpoint
+from mpc_pinn.pinn.model import PINNModel
+from mpc_pinn.trajectories import Trajectory
+
+log = logging.getLogger(__name__)
+
+#: Structure of the shipped checkpoint the PINN controllers start from. The residual one starts
+#: as the nominal model plus a small learned drag correction, so the controller starts as good as
+#: the nominal MPC; the full one's Jacobians come from the network alone.
+DEFAULT_STRUCTURE = "residual"
+
+
+def default_learner_config(cbp: bool = True) -> LearnerConfig:
+    """The closed loop's learning cadence: 25 samples (~0.5 s) per update, 50 iterations each.
+
+    Chosen from ``mpc-pinn cadence`` on ``square_wind``: the paper's 100 / 200 cadence updates
+    every ~2 s, slower than the turbulence; see the README's cadence table.
+
+    The default ``sync`` learner is *emulated background learning* (see
+    :class:`_PINNMixin`): it trains between control steps, outside the timed control step, and
+    its accepted weights reach the controller only as many steps later as the update took wall
+    time, as a background learner at real time would. ``mode="process"`` trains truly in
+    parallel; faster than real time, its latency in simulated time is inflated by the
+    real-time factor.
+    """
+    return LearnerConfig(batch_samples=25, iterations=50, cbp=cbp, mode="sync")
+
+
+class _PINNMixin:
+    """Shared by the PINN controllers: builds the PINN model and an optional learner.
+
+    With a synchronous learner the update runs in ``observe`` (after the timed control step)
+    and an accepted network is applied ``ceil(update wall time / dt)`` control steps after the
+    step that completed its batch: the latency a learner running beside the controller in real
+    time would have, without the simulator's faster-than-real-time clock distorting it.
+    """
+
+    learn: ClassVar[bool] = False
+    cbp: ClassVar[bool] = True
+
+    def _setup_pinn(
+        self,
+        config: MPCConfig,
+        checkpoint: str | Path | None,
+        learner: LearnerConfig | None,
+    ) -> PINNModel:
+        path = checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
+        net, _ = load_checkpoint(path)
+        self.checkpoint = str(path)
+        model = PINNModel(net, config.horizon, config.jit)
+        self.learner: OnlineLearner | ProcessLearner | None = None
+        self._k = 0
+        self._scheduled: list[tuple[int, Any]] = []
+        self.applied_updates = 0
+        if self.learn:
+            cfg = learner or default_learner_config(self.cbp)
+            if cfg.mode == "process":
+                self.learner = ProcessLearner(net, cfg)
+            else:
+                self.learner = OnlineLearner(net, cfg)
+        return model
+
+    def _swap_network(self) -> None:
+        # Between control steps only: the QP of this step sees one network throughout.
+        if self.learner is None:
+            return
+        if isinstance(self.learner, ProcessLearner):
+            self.model.set_network(self.learner.net)  # type: ignore[attr-defined]
+            return
+        while self._scheduled and self._scheduled[0][0] <= self._k:
+            _, net = self._scheduled.pop(0)
+            self.model.set_network(net)  # type: ignore[attr-defined]
+            self.applied_updates += 1
+
+    def _learn(self, transition: Transition) -> None:
+        self._k += 1
+        if self.learner is None:
+            return
+        if isinstance(self.learner, ProcessLearner):
+            self.learner.push(transition.x, transition.u, transition.x_next)
+            return
+        accepted = self.learner.stats["accepted"]
+        self.learner.push(transition.x, transition.u, transition.x_next)
+        if self.learner.stats["accepted"] > accepted:
+            took = self.learner.stats["update_s"][-1]
+            delay = self.latency_steps or max(1, math.ceil(took / self.dt))  # type: ignore[attr-defined]
+            self._scheduled.append((self._k + delay, self.learner.net))
+
+    def _learner_summary(self) -> dict[str, Any]:
+        if self.learner is None:
+            return {}
+        try:
+            self.learner.wait()
+        except MpcPinnError as err:  # the flight is over; report the learner's failure
+            log.error("%s", err)
+            return {"learner_error": str(err)}
+        s = self.learner.summary()
+        out = {f"learner_{k}": v for k, v in s.items()}
+        if not isinstance(self.learner, ProcessLearner):
+            out["learner_applied"] = self.applied_updates
+        return out
+
+    def close(self) -> None:
+        """Stop a learner process."""
+        if isinstance(self.learner, ProcessLearner):
+            self.learner.close()
+
+
+class PINNController(_PINNMixin, MPCController):
+    """MPC with a PINN prediction model (registry name ``pinn-offline``: frozen).
+
+    Args:
+        trajectory: Reference trajectory.
+        params: Vehicle parameters.
+        dt: Control period, s.
+        config: MPC settings (the same defaults as every MPC here).
+        checkpoint: PINN checkpoint; default the shipped residual one.
+        learner: Online-learning settings (learning controllers only).
+        latency_steps: Steps between an update's batch and its weights reaching the controller
+            (synchronous learner); None: the update's measured wall time over dt.
+    """
+
+    name: ClassVar[str] = "pinn-offline"
+
+    def __init__(
+        self,
+        trajectory: Trajectory,
+        params: CrazyflieParams,
+        dt: float,
+        config: MPCConfig | None = None,
+        checkpoint: str | Path | None = None,
+        learner: LearnerConfig | None = None,
+        latency_steps: int | None = None,
+    ) -> None:
+        config = config or MPCConfig()
+        self.latency_steps = latency_steps
+        model = self._setup_pinn(config, checkpoint, learner)
+        super().__init__(trajectory, params, dt, config, model)
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Swap in the learner's accepted network, then one MPC step."""
+        self._swap_network()
+        return super().step(t, x)
+
+    def observe(self, transition: Transition) -> None:
+        """Stream the measured transition to the learner."""
+        self._learn(transition)
+
+    def summary(self) -> dict[str, Any]:
+        """MPC counts plus the learner's updates, acceptances and update times."""
+        return super().summary() | self._learner_summary()
+
+
+class PINNOnlineController(PINNController):
+    """PINN-MPC learning online with continual backprop (``pinn-online``)."""
+
+    name: ClassVar[str] = "pinn-online"
+    learn: ClassVar[bool] = True
+    cbp: ClassVar[bool] = True
+
+
+class PINNOnlineAdamController(PINNController):
+    """PINN-MPC learning online with plain Adam, no CBP (``pinn-online-adam``)."""
+
+    name: ClassVar[str] = "pinn-online-adam"
+    learn: ClassVar[bool] = True
+    cbp: ClassVar[bool] = False
+
+
+class PINNOnlineDOBController(_PINNMixin, DOBController):
+    """The learning PINN plus the disturbance observer on its mispredictions (``pinn-online-dob``).
+
+    Args:
+        trajectory: Reference trajectory.
+        params: Vehicle parameters.
+        dt: Control period, s.
+        config: MPC settings.
+        checkpoint: PINN checkpoint; default the shipped residual one.
+        learner: Online-learning settings.
+        gain: Observer gain per step (as ``dob``).
+        latency_steps: As for :class:`PINNController`.
+    """
+
+    name: ClassVar[str] = "pinn-online-dob"
+    learn: ClassVar[bool] = True
+    cbp: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        trajectory: Trajectory,
+        params: CrazyflieParams,
+        dt: float,
+        config: MPCConfig | None = None,
+        checkpoint: str | Path | None = None,
+        learner: LearnerConfig | None = None,
+        gain: float = 0.3,
+        latency_steps: int | None = None,
+    ) -> None:
+        config = config or MPCConfig()
+        self.latency_steps = latency_steps
+        model = self._setup_pinn(config, checkpoint, learner)
+        super().__init__(trajectory, params, dt, config, model, gain)
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Swap in the learner's accepted network, then one MPC step."""
+        self._swap_network()
+        return super().step(t, x)
+
+    def observe(self, transition: Transition) -> None:
+        """Observer update (against the PINN's prediction), then learning."""
+        super().observe(transition)
+        self._learn(transition)
+
+    def summary(self) -> dict[str, Any]:
+        """MPC counts plus the learner's."""
+        return super().summary() | self._learner_summary()

@@ -1,0 +1,106 @@
+"""The PINN as the MPC's model: exact Jacobians, nominal equivalence, determinism, learning."""
+
+from __future__ import annotations
+
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.func import jacrev, vmap
+
+from mpc_pinn.controllers import MPCController, PINNController, PINNOnlineController
+from mpc_pinn.controllers.pid import PIDController
+from mpc_pinn.learner import LearnerConfig
+from mpc_pinn.pinn.checkpoint import load_checkpoint, save_checkpoint, shipped_checkpoint
+from mpc_pinn.pinn.data import fly
+from mpc_pinn.pinn.model import PINNModel
+from mpc_pinn.pinn.network import PINN
+from mpc_pinn.runner import run
+from mpc_pinn.scenario import load_scenario, scenario_from_dict
+
+
+@pytest.fixture(scope="module")
+def states() -> tuple[np.ndarray, np.ndarray]:
+    d = fly(load_scenario("lemniscate_wind").with_overrides(duration_s=3.0), PIDController)
+    idx = np.linspace(0, len(d) - 1, 20).astype(int)
+    return d.x[idx], d.u[idx]
+
+
+@pytest.mark.parametrize("structure", ["full", "residual"])
+def test_exact_relu_jacobian_matches_jacrev_and_finite_differences(structure: str, states) -> None:
+    net, _ = load_checkpoint(shipped_checkpoint(structure))
+    model = PINNModel(net)
+    xs, us = states
+    _out, jac = model.network_jacobian(xs, us)
+    x, u = torch.as_tensor(xs), torch.as_tensor(us)
+    jx, ju = vmap(jacrev(lambda a, b: net.network(a, b), argnums=(0, 1)))(x, u)
+    ref = torch.cat((jx, ju), dim=-1).detach().numpy()
+    assert np.abs(ref).max() > 1e-3  # not a dead network
+    np.testing.assert_allclose(jac, ref, atol=1e-5 * np.abs(ref).max())
+    a, b, c = model.linearize(xs, us)
+    steps = np.stack([model.step(xi, ui) for xi, ui in zip(xs, us, strict=True)])
+    affine = np.einsum("nij,nj->ni", a, xs) + np.einsum("nij,nj->ni", b, us) + c
+    np.testing.assert_allclose(affine, steps, atol=1e-5)
+
+    # Finite differences away from kinks: per input, the largest step (1% down to 0.01% of the
+    # input's spread) whose ± points keep the ReLU activation pattern of the point itself.
+    def pattern(x: np.ndarray, u: np.ndarray) -> list[torch.Tensor]:
+        with torch.no_grad():
+            _, hidden = net.network(torch.as_tensor(x), torch.as_tensor(u), return_hidden=True)
+        return [h > 0 for h in hidden]
+
+    k = 7
+    base, cols, checked = pattern(xs[k], us[k]), [], []
+    for j, e in enumerate(np.eye(13)):
+        for h in 1e-2 * net.in_std[j].item() * np.array([1.0, 0.1, 0.01]):
+            same = all(
+                torch.equal(p, q)
+                for s in (1, -1)
+                for p, q in zip(pattern(xs[k] + s * h * e, us[k]), base, strict=True)
+            )
+            if same:
+                cols.append(
+                    (model.step(xs[k] + h * e, us[k]) - model.step(xs[k] - h * e, us[k])) / (2 * h)
+                )
+                checked.append(j)
+                break
+    assert len(checked) >= 10
+    fd = np.stack(cols, axis=1)
+    np.testing.assert_allclose(a[k][:, checked], fd, atol=5e-3)  # second-order terms of n(q)
+
+
+def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_path: Path) -> None:
+    ckpt = save_checkpoint(PINN("residual"), tmp_path / "zero.pt")  # output layer starts at zero
+    sc = load_scenario("lemniscate_wind").with_overrides(duration_s=3.0)
+    nominal = run(sc, MPCController)
+    pinn = run(sc, partial(PINNController, checkpoint=ckpt))
+    np.testing.assert_array_equal(pinn.x, nominal.x)
+    np.testing.assert_array_equal(pinn.u, nominal.u)
+
+
+def test_closed_loop_learning_is_deterministic_in_sync_mode() -> None:
+    sc = load_scenario("square_wind").with_overrides(duration_s=3.0)
+    cfg = LearnerConfig(batch_samples=25, iterations=20, mode="sync", seed=4)
+    make = partial(PINNOnlineController, learner=cfg, latency_steps=2)
+    a, b = run(sc, make), run(sc, make)
+    assert a.controller_summary["learner_updates"] >= 3
+    np.testing.assert_array_equal(a.x, b.x)
+    c = run(sc, partial(PINNOnlineController, learner=LearnerConfig(
+        batch_samples=25, iterations=20, mode="sync", seed=5), latency_steps=2))  # fmt: skip
+    assert np.abs(c.x - a.x).max() > 0
+
+
+def test_online_pinn_removes_most_of_the_steady_wind_offset() -> None:
+    sc = scenario_from_dict(
+        {"duration_s": 10.0, "trajectory": {"kind": "hover"}, "wind": {"steady": [3.0, 0.0, 0.0]}},
+        default_name="steady_hover",
+    )
+    nominal = run(sc, MPCController)
+    online = run(sc, partial(PINNOnlineController, latency_steps=3))
+    late = slice(-96, None)  # the last two seconds
+    err = lambda log: np.linalg.norm(log.x[late, 0:3] - log.x_ref[late, 0:3], axis=1).mean()  # noqa: E731
+    assert err(nominal) > 0.02  # the steady push: centimetres off
+    assert err(online) < 0.35 * err(nominal)
+    assert online.controller_summary["learner_accepted"] >= 5
