@@ -32,7 +32,7 @@ def _stats(values_ms: np.ndarray) -> dict[str, float]:
 
 
 def bench_controllers(
-    controllers: Sequence[str] = ("pid", "nominal", "dob", "oracle"),
+    controllers: Sequence[str] = ("pid", "nominal", "dob", "oracle", "pinn-offline", "pinn-online"),
     scenario: str = "lemniscate_wind",
     duration_s: float = 12.0,
     progress: ProgressFn | None = None,

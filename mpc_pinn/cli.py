@@ -110,12 +110,13 @@ def _bench(args: argparse.Namespace) -> int:
     say("QP back-ends: OSQP direct vs CasADi conic")
     result["qp_backends"] = bench_qp_backends(args.scenario, args.duration)
     (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(f"{'controller':<10}{'step p50':>10}{'p99':>8}{'max':>8}{'lin p50':>9}{'p99':>7}"
-          f"{'QP p50':>8}{'p99':>7}{'iter':>6}{'misses':>8}{'fallb.':>8}   (ms)")  # fmt: skip
+    cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7), ("QP p50", 8),
+            ("p99", 7), ("iter", 6), ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
+    print(f"{'controller':<18}" + "".join(f"{h:>{w}}" for h, w in cols) + "   (times in ms)")
     for name, e in result["controllers"].items():
         lin, qp = e.get("lin_ms"), e.get("qp_ms")
         cells = [e["step_ms"]["p50"], e["step_ms"]["p99"], e["step_ms"]["max"]]
-        line = f"{name:<10}" + "".join(
+        line = f"{name:<18}" + "".join(
             f"{v:>{w}.2f}" for v, w in zip(cells, (10, 8, 8), strict=True)
         )
         if lin and qp:
@@ -123,7 +124,7 @@ def _bench(args: argparse.Namespace) -> int:
             line += f"{e['qp_iter_p50']:>6.0f}"
         else:
             line += " " * 37
-        line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}"
+        line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}{e['realtime_factor']:>7.1f}"
         print(line)
     qb = result["qp_backends"]
     d, c = qb["osqp_direct_ms"], qb["casadi_conic_osqp_ms"]
@@ -248,6 +249,64 @@ def _estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from mpc_pinn.compare import DEFAULT_CONTROLLERS, DEFAULT_SCENARIOS, compare, table
+
+    scenarios = args.scenarios or list(DEFAULT_SCENARIOS)
+    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    bars: list[Any] = []
+
+    def on_run(i: int, n: int, scenario: str, controller: str, steps: int):
+        if args.quiet:
+            return None
+        for b in bars:
+            b.close()
+        bars.clear()
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc=f"[{i + 1}/{n}] {scenario} / {controller}", unit="step",
+                   file=sys.stderr, leave=False)  # fmt: skip
+        bars.append(bar)
+        return lambda k, total, t: bar.update(k - bar.n)
+
+    try:
+        rows = compare(scenarios, controllers, args.out, args.duration, on_run)
+    finally:
+        for b in bars:
+            b.close()
+    print("\n".join(table(rows)))
+    out = Path(args.out)
+    print(f"wrote {out / 'summary.json'}, {out / 'report.md'} and plots in {out}")
+    return 1 if any(r["crashed"] for r in rows) else 0
+
+
+def _cadence(args: argparse.Namespace) -> int:
+    from mpc_pinn.compare import DEFAULT_SCENARIOS, cadence_study
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    rows = cadence_study(
+        args.scenarios or DEFAULT_SCENARIOS, duration_s=args.duration, progress=say
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cadence.json").write_text(json.dumps(rows, indent=1) + "\n")
+    print("| scenario | samples / update | iterations | update every | RMSE cm | max cm "
+          "| updates (accepted) | update s p50 |")  # fmt: skip
+    print("|" + "---|" * 8)
+    for r in rows:
+        print(
+            f"| {r['scenario']} | {r['samples_per_update']} | {r['iterations_per_update']} | "
+            f"{r['update_period_s']:.2f} s | {100 * r['pos_rmse_m']:.2f} | "
+            f"{100 * r['pos_max_m']:.2f} | {r['updates']} ({r['accepted']}) | "
+            f"{r['update_s_p50']:.3f} |"
+        )
+    print(f"wrote {out / 'cadence.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-pinn``."""
     parser = argparse.ArgumentParser(
@@ -256,6 +315,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", required=True)
+    cmp_ = sub.add_parser(
+        "compare", help="every controller on the default wind scenarios (the main job)"
+    )
+    cmp_.add_argument("scenarios", nargs="*", help="scenario files or names (default: the square "
+                      "and the lemniscate in wind)")  # fmt: skip
+    cmp_.add_argument("--controllers", help="comma-separated (default: all)")
+    cmp_.add_argument("--out", default="runs/compare", help="output folder")
+    cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
+    cmp_.add_argument("--quiet", action="store_true")
+    cmp_.set_defaults(func=_compare)
+    cad = sub.add_parser("cadence", help="pinn-online's learning cadence against the wind")
+    cad.add_argument("scenarios", nargs="*")
+    cad.add_argument("--out", default="runs/cadence")
+    cad.add_argument("--duration", type=float)
+    cad.add_argument("--quiet", action="store_true")
+    cad.set_defaults(func=_cadence)
     fly = sub.add_parser("fly", help="fly one scenario with one controller")
     known = ", ".join(sorted(p.stem for p in SIMS_DIR.glob("*.toml")))
     fly.add_argument(
@@ -277,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--duration", type=float, default=12.0, help="seconds flown per controller (576 steps)"
     )
-    bench.add_argument("--controllers", default="pid,nominal,dob,oracle")
+    bench.add_argument("--controllers", default="pid,nominal,dob,oracle,pinn-offline,pinn-online")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_bench)
     train = sub.add_parser("train", help="train the PINN offline from physics and flown data")

@@ -13,6 +13,7 @@ from torch.func import jacrev, vmap
 from mpc_pinn.controllers import MPCController, PINNController, PINNOnlineController
 from mpc_pinn.controllers.pid import PIDController
 from mpc_pinn.learner import LearnerConfig
+from mpc_pinn.mpc import MPCConfig, OSQPSettings
 from mpc_pinn.pinn.checkpoint import load_checkpoint, save_checkpoint, shipped_checkpoint
 from mpc_pinn.pinn.data import fly
 from mpc_pinn.pinn.model import PINNModel
@@ -74,8 +75,10 @@ def test_exact_relu_jacobian_matches_jacrev_and_finite_differences(structure: st
 def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_path: Path) -> None:
     ckpt = save_checkpoint(PINN("residual"), tmp_path / "zero.pt")  # output layer starts at zero
     sc = load_scenario("lemniscate_wind").with_overrides(duration_s=3.0)
-    nominal = run(sc, MPCController)
-    pinn = run(sc, partial(PINNController, checkpoint=ckpt))
+    # No solve-time limit: a machine hiccup in one run only would make the runs differ.
+    cfg = MPCConfig(osqp=OSQPSettings(time_limit_s=0.0))
+    nominal = run(sc, partial(MPCController, config=cfg))
+    pinn = run(sc, partial(PINNController, config=cfg, checkpoint=ckpt))
     np.testing.assert_array_equal(pinn.x, nominal.x)
     np.testing.assert_array_equal(pinn.u, nominal.u)
 
@@ -83,12 +86,13 @@ def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_p
 def test_closed_loop_learning_is_deterministic_in_sync_mode() -> None:
     sc = load_scenario("square_wind").with_overrides(duration_s=3.0)
     cfg = LearnerConfig(batch_samples=25, iterations=20, mode="sync", seed=4)
-    make = partial(PINNOnlineController, learner=cfg, latency_steps=2)
+    mpc = MPCConfig(osqp=OSQPSettings(time_limit_s=0.0))  # as above: no hiccup-driven fallback
+    make = partial(PINNOnlineController, config=mpc, learner=cfg, latency_steps=2)
     a, b = run(sc, make), run(sc, make)
     assert a.controller_summary["learner_updates"] >= 3
     np.testing.assert_array_equal(a.x, b.x)
-    c = run(sc, partial(PINNOnlineController, learner=LearnerConfig(
-        batch_samples=25, iterations=20, mode="sync", seed=5), latency_steps=2))  # fmt: skip
+    other = LearnerConfig(batch_samples=25, iterations=20, mode="sync", seed=5)
+    c = run(sc, partial(PINNOnlineController, config=mpc, learner=other, latency_steps=2))
     assert np.abs(c.x - a.x).max() > 0
 
 

@@ -160,3 +160,17 @@ def test_cli_bench_writes_split_step_times(tmp_path: Path) -> None:
     assert "lin_ms" not in b["controllers"]["pid"]
     qb = b["qp_backends"]
     assert qb["qps"] == 144 and qb["max_first_input_difference_n"] < 1e-4
+
+
+def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    argv = ["compare", "square_wind", "--controllers", "nominal,dob,pinn-online", "--out", str(out)]
+    assert main([*argv, "--duration", "4", "--quiet"]) == 0
+    rows = json.loads((out / "summary.json").read_text())
+    assert [r["controller"] for r in rows] == ["nominal", "dob", "pinn-online"]
+    assert all(r["scenario"] == "square_wind" and r["pos_rmse_m"] > 0 for r in rows)
+    assert rows[2]["learner_updates"] >= 3 and "step_ms_p99" in rows[2]
+    report = (out / "report.md").read_text()
+    assert "| square_wind | pinn-online |" in report and "paths_square_wind.png" in report
+    for fig in ("paths", "errors", "step_times"):
+        assert (out / f"{fig}_square_wind.png").stat().st_size > 10_000

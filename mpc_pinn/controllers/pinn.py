@@ -39,10 +39,12 @@ DEFAULT_STRUCTURE = "residual"
 
 
 def default_learner_config(cbp: bool = True) -> LearnerConfig:
-    """The closed loop's learning cadence: 25 samples (~0.5 s) per update, 50 iterations each.
+    """The closed loop's learning cadence: 10 samples per update, 20 iterations each.
 
-    Chosen from ``mpc-pinn cadence`` on ``square_wind``: the paper's 100 / 200 cadence updates
-    every ~2 s, slower than the turbulence; see the README's cadence table.
+    Chosen from ``mpc-pinn cadence`` (README table): on the wind scenarios, position RMSE falls
+    monotonically as updates get more frequent, from 2.6 / 3.3 cm with the paper's 100 / 200
+    (an update every 2.6 s, slower than the turbulence) to 1.2 / 1.2 cm with 10 / 20 (every
+    0.26 s, ~0.035 s of training each).
 
     The default ``sync`` learner is *emulated background learning* (see
     :class:`_PINNMixin`): it trains between control steps, outside the timed control step, and
@@ -51,7 +53,7 @@ def default_learner_config(cbp: bool = True) -> LearnerConfig:
     parallel; faster than real time, its latency in simulated time is inflated by the
     real-time factor.
     """
-    return LearnerConfig(batch_samples=25, iterations=50, cbp=cbp, mode="sync")
+    return LearnerConfig(batch_samples=10, iterations=20, cbp=cbp, mode="sync")
 
 
 class _PINNMixin:
