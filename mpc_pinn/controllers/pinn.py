@@ -130,6 +130,21 @@ class _PINNMixin:
             out["learner_applied"] = self.applied_updates
         return out
 
+    # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Swap in the learner's accepted network, then one MPC step."""
+        self._swap_network()
+        return super().step(t, x)  # type: ignore[misc]
+
+    def observe(self, transition: Transition) -> None:
+        """The base class's observation (the observer, if any), then learning."""
+        super().observe(transition)  # type: ignore[misc]
+        self._learn(transition)
+
+    def summary(self) -> dict[str, Any]:
+        """MPC counts plus the learner's updates, acceptances and update times."""
+        return super().summary() | self._learner_summary()  # type: ignore[misc]
+
     def close(self) -> None:
         """Stop a learner process."""
         if isinstance(self.learner, ProcessLearner):
@@ -166,19 +181,6 @@ class PINNController(_PINNMixin, MPCController):
         self.latency_steps = latency_steps
         model = self._setup_pinn(config, checkpoint, learner)
         super().__init__(trajectory, params, dt, config, model)
-
-    def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's accepted network, then one MPC step."""
-        self._swap_network()
-        return super().step(t, x)
-
-    def observe(self, transition: Transition) -> None:
-        """Stream the measured transition to the learner."""
-        self._learn(transition)
-
-    def summary(self) -> dict[str, Any]:
-        """MPC counts plus the learner's updates, acceptances and update times."""
-        return super().summary() | self._learner_summary()
 
 
 class PINNOnlineController(PINNController):
@@ -230,17 +232,3 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         self.latency_steps = latency_steps
         model = self._setup_pinn(config, checkpoint, learner)
         super().__init__(trajectory, params, dt, config, model, gain)
-
-    def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's accepted network, then one MPC step."""
-        self._swap_network()
-        return super().step(t, x)
-
-    def observe(self, transition: Transition) -> None:
-        """Observer update (against the PINN's prediction), then learning."""
-        super().observe(transition)
-        self._learn(transition)
-
-    def summary(self) -> dict[str, Any]:
-        """MPC counts plus the learner's."""
-        return super().summary() | self._learner_summary()
