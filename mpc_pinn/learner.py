@@ -42,6 +42,7 @@ from mpc_pinn.pinn.losses import (
     Disturbance,
     Envelope,
     data_loss,
+    per_sample_derivative_loss,
     physics_targets,
     sample_collocation,
 )
@@ -388,8 +389,7 @@ class OnlineLearner:
                 tg.append(physics_targets(net, fc, c.disturbance, gen))
                 nm.append(fc)
             x, u, target, nom = (torch.cat(v) for v in (xs, us, tg, nm))
-            pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nom)
-            per_sample = (((pred - target) / net.out_std) ** 2).mean(dim=1, keepdim=True)
+            per_sample, hidden = per_sample_derivative_loss(net, x, u, target, nom)
             loss = (weights * per_sample).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -21,6 +21,7 @@ import numpy as np
 
 from mpc_pinn.controllers.base import Controller, ReferenceWindow, Transition
 from mpc_pinn.controllers.pid import PIDController
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.models import NominalModel, PredictionModel
 from mpc_pinn.mpc import LTVQP, MPCConfig, QPSolution
 from mpc_pinn.params import CrazyflieParams
@@ -203,8 +204,6 @@ class DOBController(MPCController):
         gain: float = 0.3,
     ) -> None:
         if not 0 < gain <= 1:
-            from mpc_pinn.errors import ConfigError
-
             raise ConfigError(f"DOBController gain must be in (0, 1], got {gain!r}")
         self.gain = gain
         self._d_hat = np.zeros(3)

@@ -161,6 +161,18 @@ def physics_loss(
     return (loss, hidden) if return_hidden else loss
 
 
+def per_sample_derivative_loss(
+    net: PINN,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    target: torch.Tensor,
+    nominal_derivative: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Per-sample mean squared normalised derivative gap (n, 1), and the hidden activations."""
+    pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nominal_derivative)
+    return (((pred - target) / net.out_std) ** 2).mean(dim=1, keepdim=True), hidden
+
+
 def derivative_loss(
     net: PINN,
     x: torch.Tensor,
@@ -175,8 +187,8 @@ def derivative_loss(
     mean derivative (y − x) / T (the data loss before the quaternion is renormalised). Training
     concatenates both batches and calls this once.
     """
-    pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nominal_derivative)
-    loss = (((pred - target) / net.out_std) ** 2).mean()
+    per_sample, hidden = per_sample_derivative_loss(net, x, u, target, nominal_derivative)
+    loss = per_sample.mean()
     return (loss, hidden) if return_hidden else loss
 
 

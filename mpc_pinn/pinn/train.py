@@ -28,6 +28,7 @@ from mpc_pinn.pinn.losses import (
     Disturbance,
     Envelope,
     data_loss,
+    per_sample_derivative_loss,
     physics_targets,
     sample_collocation,
 )
@@ -176,11 +177,10 @@ def train_offline(
         xc, uc, fc = pool.sample(n_c, gen)
         idx = torch.randint(0, x.shape[0], (n_d,), generator=gen)
         target = torch.cat((tgt_data[idx], physics_targets(net, fc, config.disturbance, gen)))
-        pred = net.derivative(
-            torch.cat((x[idx], xc)), torch.cat((u[idx], uc)),
-            nominal_derivative=torch.cat((nom_data[idx], fc)),
+        per_sample, _ = per_sample_derivative_loss(
+            net, torch.cat((x[idx], xc)), torch.cat((u[idx], uc)), target,
+            torch.cat((nom_data[idx], fc)),
         )  # fmt: skip
-        per_sample = (((pred - target) / net.out_std) ** 2).mean(dim=1, keepdim=True)
         loss = (weights * per_sample).sum()
         ld = per_sample[:n_d].mean()
         lp = per_sample[n_d:].mean()
