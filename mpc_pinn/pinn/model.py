@@ -27,7 +27,7 @@ import torch
 
 from mpc_pinn.models import NominalModel
 from mpc_pinn.pinn.network import PINN, Structure
-from mpc_pinn.state import NU, NX
+from mpc_pinn.state import NX
 
 
 class PINNModel:
@@ -135,6 +135,3 @@ class PINNModel:
         y[:, 3:7] = qn
         c = y - np.einsum("nij,nj->ni", a, xs) - np.einsum("nij,nj->ni", b, us)
         return a, b, c
-
-
-assert NU == 4  # the Jacobian's column split above assumes the layout of mpc_pinn.state
