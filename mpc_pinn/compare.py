@@ -28,7 +28,7 @@ from mpc_pinn.scenario import load_scenario
 DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
 DEFAULT_CONTROLLERS = (
     "pid", "nominal", "dob", "oracle",
-    "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-dob",
+    "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-dob", "pinn-offline-dob",
 )  # fmt: skip
 
 #: Called before each run with (index, number of runs, scenario, controller, steps).

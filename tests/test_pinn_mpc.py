@@ -108,3 +108,14 @@ def test_online_pinn_removes_most_of_the_steady_wind_offset() -> None:
     assert err(nominal) > 0.02  # the steady push: centimetres off
     assert err(online) < 0.35 * err(nominal)
     assert online.controller_summary["learner_accepted"] >= 5
+
+
+def test_frozen_pinn_with_observer_removes_the_wind_offset_without_learning() -> None:
+    from mpc_pinn.controllers import PINNOfflineDOBController
+
+    sc = load_scenario("square_wind").with_overrides(duration_s=5.0)
+    nominal = run(sc, MPCController)
+    hybrid = run(sc, PINNOfflineDOBController)
+    assert "learner_updates" not in hybrid.controller_summary
+    err = lambda log: np.linalg.norm(log.x[96:, 0:3] - log.x_ref[96:, 0:3], axis=1).mean()  # noqa: E731
+    assert err(hybrid) < 0.1 * err(nominal)

@@ -7,6 +7,7 @@ from mpc_pinn.controllers.mpc import DOBController, MPCController, OracleControl
 from mpc_pinn.controllers.pid import PIDController, PIDGains
 from mpc_pinn.controllers.pinn import (
     PINNController,
+    PINNOfflineDOBController,
     PINNOnlineAdamController,
     PINNOnlineController,
     PINNOnlineDOBController,
@@ -21,6 +22,7 @@ CONTROLLERS: dict[str, type[Controller]] = {
     for cls in (
         PIDController, MPCController, DOBController, OracleController, PINNController,
         PINNOnlineController, PINNOnlineAdamController, PINNOnlineDOBController,
+        PINNOfflineDOBController,
     )
 }  # fmt: skip
 
@@ -47,6 +49,7 @@ __all__ = [
     "PIDController",
     "PIDGains",
     "PINNController",
+    "PINNOfflineDOBController",
     "PINNOnlineAdamController",
     "PINNOnlineController",
     "PINNOnlineDOBController",

@@ -4,7 +4,8 @@
 * ``pinn-online`` — learning online from the closed loop with continual backprop;
 * ``pinn-online-adam`` — learning online with plain Adam;
 * ``pinn-online-dob`` — the learning PINN plus the disturbance observer of ``dob``, which then
-  estimates only what the PINN still mispredicts.
+  estimates only what the PINN still mispredicts;
+* ``pinn-offline-dob`` — the frozen PINN plus the same observer.
 
 The learner sees only what a real vehicle would: the measured states and the commands sent
 (never the simulator's force). It trains in a background thread by default; the model in use
@@ -232,3 +233,14 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         self.latency_steps = latency_steps
         model = self._setup_pinn(config, checkpoint, learner)
         super().__init__(trajectory, params, dt, config, model, gain)
+
+
+class PINNOfflineDOBController(PINNOnlineDOBController):
+    """The frozen offline PINN plus the disturbance observer (``pinn-offline-dob``).
+
+    The PINN carries what a function of (x, u) can know (here the drag law it learned
+    offline); the observer tracks the rest, turbulence included, against the PINN's prediction.
+    """
+
+    name: ClassVar[str] = "pinn-offline-dob"
+    learn: ClassVar[bool] = False
