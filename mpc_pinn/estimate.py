@@ -36,7 +36,9 @@ from mpc_pinn.pinn.figures import (
     plot_velocity_prediction,
 )
 from mpc_pinn.pinn.network import PINN
+from mpc_pinn.pinn.train import velocity_errors
 from mpc_pinn.scenario import Scenario, TrajectoryConfig, load_scenario
+from mpc_pinn.state import quat_to_rotmat
 
 log = logging.getLogger(__name__)
 ProgressFn = Callable[[str], None]
@@ -56,14 +58,6 @@ def _errors(err: np.ndarray) -> dict[str, list[float]]:
     }
 
 
-def one_step_errors(net: PINN, data: Dataset) -> dict[str, list[float]]:
-    """Per-axis one-step velocity max error and RMSE (m/s) of a frozen network."""
-    x, u, y = data.tensors()
-    with torch.no_grad():
-        err = (net(x, u)[:, 7:10] - y[:, 7:10]).numpy()
-    return _errors(err)
-
-
 def noise_floor(data: Dataset, scenario: Scenario, mass: float, dt: float) -> np.ndarray:
     """Per-axis RMS velocity change (m/s) of the disturbance beyond its predictable part.
 
@@ -74,8 +68,6 @@ def noise_floor(data: Dataset, scenario: Scenario, mass: float, dt: float) -> np
     _, drag, force = scenario.build_disturbances()
     predictable = np.zeros_like(data.force)
     if drag is not None:
-        from mpc_pinn.state import quat_to_rotmat
-
         steady = np.asarray(scenario.wind.steady)
         rot = quat_to_rotmat(data.x[:, 3:7])
         for i in range(len(data)):
@@ -147,8 +139,8 @@ def run_estimate(
     for structure, (net, info) in nets.items():
         summary["checkpoints"][structure] = {"path": str(checkpoints[structure]),
                                              "iterations": info.get("iterations")}  # fmt: skip
-        per = {kind: one_step_errors(net, d) for kind, d in calm.items()}
-        per["all"] = one_step_errors(net, calm_all)
+        per = {kind: velocity_errors(net, d) for kind, d in calm.items()}
+        per["all"] = velocity_errors(net, calm_all)
         summary["offline_one_step"][structure] = per
     histories = {s: i.get("history", []) for s, (_, i) in nets.items() if i.get("history")}
     if histories:
@@ -190,7 +182,7 @@ def run_estimate(
                         update_s_p99=s["update_s_p99"],
                         inference_ms_p50=float(1e3 * np.percentile(t_inf, 50)),
                         inference_ms_p99=float(1e3 * np.percentile(t_inf, 99)),
-                        forgetting=one_step_errors(final, calm_all),
+                        forgetting=velocity_errors(final, calm_all),
                         plasticity=lrn.plasticity(data.x, data.u),
                     )  # fmt: skip
                 else:

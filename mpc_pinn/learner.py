@@ -150,31 +150,42 @@ class _Samples:
 
 
 class Reservoir:
-    """Bounded uniform sample of everything offered (reservoir sampling), as tensors."""
+    """Bounded uniform sample of everything offered (reservoir sampling), as tensors.
+
+    Each stored sample keeps its derivative target (y − x) / T and its nominal derivative,
+    computed once when it is offered, so an update does not recompute them for the buffer.
+    """
 
     def __init__(self, capacity: int, rng: np.random.Generator) -> None:
         self.capacity = capacity
         self.rng = rng
         self.seen = 0
-        self.x = torch.empty(0, 13, dtype=torch.float64)
-        self.u = torch.empty(0, 4, dtype=torch.float64)
-        self.y = torch.empty(0, 13, dtype=torch.float64)
+        f64 = torch.float64
+        self.x = torch.empty(0, 13, dtype=f64)
+        self.u = torch.empty(0, 4, dtype=f64)
+        self.target = torch.empty(0, 13, dtype=f64)
+        self.nominal = torch.empty(0, 13, dtype=f64)
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
 
-    def extend(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
+    def extend(
+        self, x: torch.Tensor, u: torch.Tensor, target: torch.Tensor, nominal: torch.Tensor
+    ) -> None:
         """Offer samples; each of the ``seen`` so far stays with probability capacity/seen."""
-        for i in range(x.shape[0]):
+        fill = min(self.capacity - len(self), x.shape[0])
+        if fill > 0:  # while not full, everything is kept: one concatenation
+            self.x = torch.cat((self.x, x[:fill]))
+            self.u = torch.cat((self.u, u[:fill]))
+            self.target = torch.cat((self.target, target[:fill]))
+            self.nominal = torch.cat((self.nominal, nominal[:fill]))
+            self.seen += fill
+        for i in range(max(fill, 0), x.shape[0]):
             self.seen += 1
-            if len(self) < self.capacity:
-                self.x = torch.cat((self.x, x[i : i + 1]))
-                self.u = torch.cat((self.u, u[i : i + 1]))
-                self.y = torch.cat((self.y, y[i : i + 1]))
-            else:
-                j = int(self.rng.integers(self.seen))
-                if j < self.capacity:
-                    self.x[j], self.u[j], self.y[j] = x[i], u[i], y[i]
+            j = int(self.rng.integers(self.seen))
+            if j < self.capacity:
+                self.x[j], self.u[j] = x[i], u[i]
+                self.target[j], self.nominal[j] = target[i], nominal[i]
 
 
 class OnlineLearner:
@@ -380,8 +391,8 @@ class OnlineLearner:
                 idx = torch.randint(0, len(self._replay), (nr,), generator=gen)
                 xs.append(self._replay.x[idx])
                 us.append(self._replay.u[idx])
-                tg.append(self._replay_target[idx])
-                nm.append(self._replay_nominal[idx])
+                tg.append(self._replay.target[idx])
+                nm.append(self._replay.nominal[idx])
             if nc:
                 xc, uc, fc = pool.sample(nc, gen)
                 xs.append(xc)
@@ -397,18 +408,17 @@ class OnlineLearner:
             if self._cbp is not None:
                 self._cbp.step([h.detach() for h in hidden])
             losses.append(loss.detach())
-        self._add_replay(xb, ub, yb)
+        self._replay.extend(xb, ub, tgt_b, nom_b)
         self._gate([float(v) for v in losses[-1:]])
         self.stats["update_s"].append(time.perf_counter() - tic)
         if self._cbp is not None:
             self.stats["replaced_units"] = int(self._cbp.replaced_total)
 
     def _add_replay(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
-        """Offer samples to the reservoir and refresh its cached derivative targets."""
-        self._replay.extend(x, u, y)
+        """Offer samples to the reservoir with their derivative targets."""
         with torch.no_grad():
-            self._replay_nominal = self._train.nominal_derivative(self._replay.x, self._replay.u)
-        self._replay_target = (self._replay.y - self._replay.x) / self._train.dt
+            nominal = self._train.nominal_derivative(x, u)
+        self._replay.extend(x, u, (y - x) / self._train.dt, nominal)
 
     def _gate(self, losses: list[float]) -> None:
         self.stats["updates"] += 1
@@ -517,11 +527,15 @@ class ProcessLearner:
             if kind == "weights":
                 latest = state
         if latest is not None:
-            fresh = copy.deepcopy(self._live)
-            fresh.load_state_dict(latest)
-            self._live = fresh
-            self.swaps += 1
+            self._adopt(latest)
         return self._live
+
+    def _adopt(self, state: dict[str, torch.Tensor]) -> None:
+        """Make a new live network from the child's weights (the old one stays untouched)."""
+        fresh = copy.deepcopy(self._live)
+        fresh.load_state_dict(state)
+        self._live = fresh
+        self.swaps += 1
 
     def push(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
         """Queue a sample for the child (checked there); never blocks on training."""
@@ -554,10 +568,7 @@ class ProcessLearner:
                 continue
             self._stats = stats
             if kind == "weights":
-                fresh = copy.deepcopy(self._live)
-                fresh.load_state_dict(state)
-                self._live = fresh
-                self.swaps += 1
+                self._adopt(state)
             if kind == "flushed":
                 return
 

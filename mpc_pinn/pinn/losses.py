@@ -148,17 +148,9 @@ def physics_loss(
     gen: torch.Generator,
     return_hidden: bool = False,
 ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
-    """Mean squared normalised gap between φ̇(x, u) and f̄ + f̂, with a fresh draw of f̂.
-
-    f̂ is the disturbance force over the mass on the velocity rows.
-    """
-    target = nominal_derivative.clone()
-    mean = torch.tensor(disturbance.mean_n, dtype=x.dtype)
-    noise = torch.randn(x.shape[0], 3, generator=gen, dtype=x.dtype)
-    target[:, 7:10] += (mean + disturbance.sigma_n * noise) / net.params.mass
-    pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nominal_derivative)
-    loss = (((pred - target) / net.out_std) ** 2).mean()
-    return (loss, hidden) if return_hidden else loss
+    """Mean squared normalised gap between φ̇(x, u) and f̄ + f̂, with a fresh draw of f̂."""
+    target = physics_targets(net, nominal_derivative, disturbance, gen)
+    return derivative_loss(net, x, u, target, nominal_derivative, return_hidden)
 
 
 def per_sample_derivative_loss(
