@@ -41,8 +41,8 @@ from mpc_pinn.pinn.losses import (
     CollocationPool,
     Disturbance,
     Envelope,
+    PrecomputedDerivativeLoss,
     data_loss,
-    per_sample_derivative_loss,
     physics_targets,
     sample_collocation,
 )
@@ -77,6 +77,7 @@ class LearnerConfig:
         replay_capacity: Size of the reservoir of older samples.
         replay_per_iteration: Replay samples mixed into each step.
         collocation_per_iteration: Collocation points of the physics loss per step.
+        collocation_refresh: Updates between redraws of the pool of collocation points.
         physics_weight: Weight of the physics loss.
         disturbance: Disturbance model f̂ of the physics loss.
         holdout_every: Every this-many-th sample is held out for the acceptance gate.
@@ -99,6 +100,7 @@ class LearnerConfig:
     replay_capacity: int = 5000
     replay_per_iteration: int = 40
     collocation_per_iteration: int = 40
+    collocation_refresh: int = 10
     physics_weight: float = 1.0
     disturbance: Disturbance = field(default_factory=Disturbance)
     holdout_every: int = 5
@@ -110,7 +112,10 @@ class LearnerConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("batch_samples", "iterations", "holdout_every", "holdout_capacity"):
+        for name in (
+            "batch_samples", "iterations", "holdout_every", "holdout_capacity",
+            "collocation_refresh",
+        ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ConfigError(f"LearnerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not (math.isfinite(self.lr) and self.lr > 0):
@@ -128,24 +133,36 @@ class LearnerConfig:
 
 
 class _Samples:
-    """Growable float64 arrays of (x, u, y)."""
+    """Growable float64 arrays of (x, u, y) and the nominal model's next state for each."""
 
     def __init__(self) -> None:
         self.x: list[np.ndarray] = []
         self.u: list[np.ndarray] = []
         self.y: list[np.ndarray] = []
+        self.nominal: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self.x)
 
-    def add(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+    def add(self, x: np.ndarray, u: np.ndarray, y: np.ndarray, nominal: np.ndarray) -> None:
         self.x.append(x)
         self.u.append(u)
         self.y.append(y)
+        self.nominal.append(nominal)
 
-    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def extend(self, other: _Samples) -> None:
+        for mine, theirs in zip(
+            (self.x, self.u, self.y, self.nominal),
+            (other.x, other.u, other.y, other.nominal),
+            strict=True,
+        ):
+            mine.extend(theirs)
+
+    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The samples as float64 tensors: x, u, y and the nominal next state."""
         return tuple(
-            torch.as_tensor(np.asarray(a), dtype=torch.float64) for a in (self.x, self.u, self.y)
+            torch.as_tensor(np.asarray(a), dtype=torch.float64)
+            for a in (self.x, self.u, self.y, self.nominal)
         )
 
 
@@ -225,7 +242,8 @@ class OnlineLearner:
             (torch.as_tensor(a, dtype=torch.float64) for a in replay_seed) if replay_seed else empty
         ))  # fmt: skip
         self._pending = _Samples()
-        self._holdout: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(
+        # Held-out (x, u, y, nominal next state) for the acceptance gate.
+        self._holdout: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(
             maxlen=c.holdout_capacity
         )
         self._count = 0
@@ -238,6 +256,7 @@ class OnlineLearner:
         self._queue_lock = threading.Lock()
         self._running = False
         self._queued: _Samples | None = None
+        self._pool: CollocationPool | None = None
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -275,10 +294,13 @@ class OnlineLearner:
             return False
         self.stats["samples"] += 1
         self._count += 1
+        # The nominal next state, once per sample: CasADi takes ~10 µs where torch's batched
+        # step costs ~2 ms per call, whatever the batch size.
+        nominal = self._nominal.step(x, u)
         if self._count % c.holdout_every == 0:
-            self._holdout.append((x, u, x_next))
+            self._holdout.append((x, u, x_next, nominal))
             return True
-        self._pending.add(x, u, x_next)
+        self._pending.add(x, u, x_next, nominal)
         if len(self._pending) >= c.batch_samples:
             batch, self._pending = self._pending, _Samples()
             if Mode(c.mode) is Mode.SYNC:
@@ -339,8 +361,7 @@ class OnlineLearner:
                 if self._queued is None:
                     self._queued = batch
                 else:
-                    for xi, ui, yi in zip(batch.x, batch.u, batch.y, strict=True):
-                        self._queued.add(xi, ui, yi)
+                    self._queued.extend(batch)
                 return
             self._running = True
 
@@ -365,54 +386,71 @@ class OnlineLearner:
 
         Each step is one forward pass over [new batch; replay sample; collocation points]
         against their derivative targets (see :func:`~mpc_pinn.pinn.losses.derivative_loss`).
+        Everything that does not depend on the weights (the replay indices, the collocation
+        points, the f̂ draws, hence the targets) is drawn for all steps at once.
         """
         c = self.config
         tic = time.perf_counter()
         net, opt, gen = self._train, self._opt, self._gen
-        xb, ub, yb = batch.tensors()
-        with torch.no_grad():
-            nom_b = net.nominal_derivative(xb, ub)
+        xb, ub, yb, nb_next = batch.tensors()
+        nom_b = (nb_next - xb) / net.dt
         tgt_b = (yb - xb) / net.dt
-        anchors = (torch.cat((xb, self._replay.x)), torch.cat((ub, self._replay.u)))
-        n_pool = max(10 * c.collocation_per_iteration, 500)
-        pool = CollocationPool(
-            net, *sample_collocation(n_pool, gen, Envelope(), net.params, anchors, 0.8)
-        )
-        nb, nr = xb.shape[0], min(c.replay_per_iteration, len(self._replay))
-        w_data = torch.ones(nb + nr, 1, dtype=torch.float64)
-        use_physics = c.physics_weight > 0 and c.collocation_per_iteration > 0
-        nc = c.collocation_per_iteration if use_physics else 0
-        weights = torch.cat((w_data, torch.full((nc, 1), c.physics_weight, dtype=torch.float64)))
+        steps, nb = c.iterations, xb.shape[0]
+        nr = min(c.replay_per_iteration, len(self._replay))
+        nc = c.collocation_per_iteration if c.physics_weight > 0 else 0
+        # Per part, (steps, samples, features); the new batch is in every step.
+        xs, us, tg, nm = ([t.expand(steps, -1, -1)] for t in (xb, ub, tgt_b, nom_b))
+        if nr:
+            idx = torch.randint(0, len(self._replay), (steps, nr), generator=gen)
+            xs.append(self._replay.x[idx])
+            us.append(self._replay.u[idx])
+            tg.append(self._replay.target[idx])
+            nm.append(self._replay.nominal[idx])
+        if nc:
+            pool = self._collocation_pool(xb, ub)
+            xc, uc, fc = pool.sample(steps * nc, gen)
+            xs.append(xc.view(steps, nc, 13))
+            us.append(uc.view(steps, nc, 4))
+            tg.append(physics_targets(net, fc, c.disturbance, gen).view(steps, nc, 13))
+            nm.append(fc.view(steps, nc, 13))
+        x_all, u_all, tgt_all, nom_all = (torch.cat(v, dim=1) for v in (xs, us, tg, nm))
+        weights = torch.cat((
+            torch.ones(nb + nr, 1, dtype=torch.float64),
+            torch.full((nc, 1), c.physics_weight, dtype=torch.float64),
+        ))  # fmt: skip
         weights = weights / weights.sum()
-        losses = []
-        for _ in range(c.iterations):
-            xs, us, tg, nm = [xb], [ub], [tgt_b], [nom_b]
-            if nr:
-                idx = torch.randint(0, len(self._replay), (nr,), generator=gen)
-                xs.append(self._replay.x[idx])
-                us.append(self._replay.u[idx])
-                tg.append(self._replay.target[idx])
-                nm.append(self._replay.nominal[idx])
-            if nc:
-                xc, uc, fc = pool.sample(nc, gen)
-                xs.append(xc)
-                us.append(uc)
-                tg.append(physics_targets(net, fc, c.disturbance, gen))
-                nm.append(fc)
-            x, u, target, nom = (torch.cat(v) for v in (xs, us, tg, nm))
-            per_sample, hidden = per_sample_derivative_loss(net, x, u, target, nom)
+        batches = PrecomputedDerivativeLoss(net, x_all, u_all, tgt_all, nom_all)
+        weights = weights.to(torch.float32)
+        loss = torch.tensor(float("nan"))
+        for i in range(steps):
+            per_sample, hidden = batches(net, i)
             loss = (weights * per_sample).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             if self._cbp is not None:
                 self._cbp.step([h.detach() for h in hidden])
-            losses.append(loss.detach())
         self._replay.extend(xb, ub, tgt_b, nom_b)
-        self._gate([float(v) for v in losses[-1:]])
+        self._gate(float(loss.detach()))
         self.stats["update_s"].append(time.perf_counter() - tic)
         if self._cbp is not None:
             self.stats["replaced_units"] = int(self._cbp.replaced_total)
+
+    def _collocation_pool(self, xb: torch.Tensor, ub: torch.Tensor) -> CollocationPool:
+        """The physics loss's points, redrawn every ``collocation_refresh`` updates.
+
+        80% are flown states (the batch and the reservoir) perturbed, the rest uniform over
+        the envelope; their nominal derivatives are computed once per pool.
+        """
+        c = self.config
+        if self._pool is None or self.stats["updates"] % c.collocation_refresh == 0:
+            anchors = (torch.cat((xb, self._replay.x)), torch.cat((ub, self._replay.u)))
+            n_pool = max(10 * c.collocation_per_iteration, 500)
+            points = sample_collocation(
+                n_pool, self._gen, Envelope(), self._train.params, anchors, 0.8
+            )
+            self._pool = CollocationPool(self._train, *points)
+        return self._pool
 
     def _add_replay(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
         """Offer samples to the reservoir with their derivative targets."""
@@ -420,20 +458,22 @@ class OnlineLearner:
             nominal = self._train.nominal_derivative(x, u)
         self._replay.extend(x, u, (y - x) / self._train.dt, nominal)
 
-    def _gate(self, losses: list[float]) -> None:
+    def _gate(self, final_train_loss: float) -> None:
         self.stats["updates"] += 1
         if not self._holdout:
             accept, cand, live = True, float("nan"), float("nan")
         else:
-            xh, uh, yh = (
+            xh, uh, yh, nh = (
                 torch.as_tensor(np.asarray(a), dtype=torch.float64)
                 for a in zip(*self._holdout, strict=True)
             )
             with torch.no_grad():
-                cand = float(data_loss(self._train, xh, uh, yh))
-                live = float(data_loss(self._live, xh, uh, yh))
+                cand = float(data_loss(self._train, xh, uh, yh, nominal_next=nh))
+                live = float(data_loss(self._live, xh, uh, yh, nominal_next=nh))
             accept = math.isfinite(cand) and cand <= live * (1.0 + self.config.gate_tolerance)
-        self.stats["last_gate"] = {"candidate": cand, "live": live, "final_train_loss": losses[-1]}
+        self.stats["last_gate"] = {
+            "candidate": cand, "live": live, "final_train_loss": final_train_loss,
+        }  # fmt: skip
         if accept:
             new_live = copy.deepcopy(self._train)
             with self._lock:

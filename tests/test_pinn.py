@@ -16,7 +16,9 @@ from mpc_pinn.pinn.losses import (
     CollocationPool,
     Disturbance,
     Envelope,
+    PrecomputedDerivativeLoss,
     derivative_loss,
+    per_sample_derivative_loss,
     physics_loss,
     physics_targets,
     sample_collocation,
@@ -88,6 +90,34 @@ def test_physics_loss_is_zero_exactly_at_the_physics_and_grows_with_disturbance(
     assert noisy == pytest.approx(expected, rel=0.15)
     target = physics_targets(net, fs, Disturbance(mean_n=(0.0, 0.0, 0.027), sigma_n=0.0), gen)
     np.testing.assert_allclose((target - fs)[:, 9], 1.0)  # 27 mN up on 27 g: 1 m/s²
+
+
+@pytest.mark.parametrize("structure", ["full", "residual"])
+def test_precomputed_loss_equals_the_loss_and_its_gradient(structure: str) -> None:
+    from mpc_pinn.pinn.checkpoint import shipped_checkpoint
+
+    net, _ = load_checkpoint(shipped_checkpoint(structure))  # fitted normalisation, non-zero
+    x, u = random_inputs(64, seed=3)
+    with torch.no_grad():
+        nom = net.nominal_derivative(x, u)
+        target = nom + 0.3 * torch.randn(64, 13, generator=torch.Generator().manual_seed(4))
+
+    def grads(loss: torch.Tensor) -> list[torch.Tensor]:
+        net.zero_grad()
+        loss.backward()
+        return [p.grad.clone() for p in net.parameters()]
+
+    want, hidden_want = per_sample_derivative_loss(net, x, u, target, nom)
+    pre = PrecomputedDerivativeLoss(net, x.expand(2, -1, -1), u.expand(2, -1, -1),
+                                    target.expand(2, -1, -1), nom.expand(2, -1, -1))  # fmt: skip
+    got, hidden_got = pre(net, 1)
+    assert got.shape == want.shape == (64, 1) and got.dtype == torch.float32
+    torch.testing.assert_close(got.double(), want, rtol=1e-4, atol=1e-7)
+    for h_got, h_want in zip(hidden_got, hidden_want, strict=True):
+        torch.testing.assert_close(h_got, h_want)
+    g_want, g_got = grads(want.sum()), grads(got.sum())
+    for a, b in zip(g_got, g_want, strict=True):
+        torch.testing.assert_close(a.double(), b.double(), rtol=1e-3, atol=1e-6)
 
 
 def test_data_loss_is_zero_on_data_the_model_generated(flights: Dataset) -> None:

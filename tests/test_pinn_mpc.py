@@ -34,14 +34,19 @@ def test_exact_relu_jacobian_matches_jacrev_and_finite_differences(structure: st
     net, _ = load_checkpoint(shipped_checkpoint(structure))
     model = PINNModel(net)
     xs, us = states
-    _out, jac = model.network_jacobian(xs, us)
+    out, jac = model.network_jacobian(xs, us)
     x, u = torch.as_tensor(xs), torch.as_tensor(us)
     jx, ju = vmap(jacrev(lambda a, b: net.network(a, b), argnums=(0, 1)))(x, u)
     ref = torch.cat((jx, ju), dim=-1).detach().numpy()
     assert np.abs(ref).max() > 1e-3  # not a dead network
     np.testing.assert_allclose(jac, ref, atol=1e-5 * np.abs(ref).max())
-    a, b, c = model.linearize(xs, us)
+    # The model's float64 numpy copy of the layers predicts what the float32 torch layers do.
+    with torch.no_grad():
+        out_ref, next_ref = net.network(x, u).numpy(), net(x, u).numpy()
+    np.testing.assert_allclose(out, out_ref, rtol=0, atol=1e-4 * np.abs(out_ref).max())
     steps = np.stack([model.step(xi, ui) for xi, ui in zip(xs, us, strict=True)])
+    np.testing.assert_allclose(steps, next_ref, rtol=0, atol=1e-4 * np.abs(out_ref).max() * net.dt)
+    a, b, c = model.linearize(xs, us)
     affine = np.einsum("nij,nj->ni", a, xs) + np.einsum("nij,nj->ni", b, us) + c
     np.testing.assert_allclose(affine, steps, atol=1e-5)
 

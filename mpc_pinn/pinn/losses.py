@@ -15,7 +15,7 @@ import torch
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.params import CRAZYFLIE, CrazyflieParams
-from mpc_pinn.pinn.network import PINN
+from mpc_pinn.pinn.network import PINN, Structure
 
 Vec3 = tuple[float, float, float]
 
@@ -163,6 +163,53 @@ def per_sample_derivative_loss(
     """Per-sample mean squared normalised derivative gap (n, 1), and the hidden activations."""
     pred, hidden = net.derivative(x, u, return_hidden=True, nominal_derivative=nominal_derivative)
     return (((pred - target) / net.out_std) ** 2).mean(dim=1, keepdim=True), hidden
+
+
+class PrecomputedDerivativeLoss:
+    """:func:`per_sample_derivative_loss` with all that does not depend on the weights done once.
+
+    The mean derivative is affine in the layers' raw output (:meth:`PINN.derivative_map`), so
+    the normalised gap is ``raw Mₛ − r`` with Mₛ = M / out_std and
+    r = (target − base − m0) / out_std computed here for every sample, and the inputs are
+    normalised here too. A training step then runs only the layers and a (13 × 13) product,
+    all in float32 (a test holds it equal to :func:`per_sample_derivative_loss`).
+
+    Args:
+        net: The network (its normalisation buffers and structure; not its weights).
+        x: States, (..., n, 13).
+        u: Thrusts, (..., n, 4).
+        target: Derivative targets, (..., n, 13).
+        nominal_derivative: The nominal derivatives (``residual``), (..., n, 13).
+    """
+
+    def __init__(
+        self,
+        net: PINN,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        target: torch.Tensor,
+        nominal_derivative: torch.Tensor | None = None,
+    ) -> None:
+        with torch.no_grad():
+            self.inputs = net.normalized_input(x, u)
+            m, m0 = net.derivative_map()
+            base = 0.0
+            if net.structure is Structure.RESIDUAL:
+                base = (
+                    net.nominal_derivative(x, u)
+                    if nominal_derivative is None
+                    else nominal_derivative
+                )
+            self.gap = ((target - base - m0) / net.out_std).to(torch.float32)
+            self.m_scaled = (m / net.out_std).to(torch.float32)
+
+    def __call__(
+        self, net: PINN, index: int | slice | tuple = ()
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Per-sample loss (n, 1) of the samples ``[index]``, and the hidden activations."""
+        raw, hidden = net.layers_forward(self.inputs[index])
+        per_sample = ((raw @ self.m_scaled - self.gap[index]) ** 2).mean(dim=-1, keepdim=True)
+        return per_sample, hidden
 
 
 def derivative_loss(

@@ -20,8 +20,6 @@ The network in use is replaced only between control steps, by :meth:`PINNModel.s
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import torch
 
@@ -42,8 +40,8 @@ class PINNModel:
     def __init__(self, net: PINN, horizon: int = 20, jit: bool = True) -> None:
         self.dt = net.dt
         self.nominal = NominalModel(net.params, net.dt, "plant", net.substeps, horizon, jit)
-        self._net = net
-        self._g = self._output_map(net)
+        self._g = net.output_map().numpy()
+        self.set_network(net)
 
     @property
     def net(self) -> PINN:
@@ -51,78 +49,89 @@ class PINNModel:
         return self._net
 
     def set_network(self, net: PINN) -> None:
-        """Use ``net`` from the next call on (call between control steps only)."""
+        """Use ``net`` from the next call on (call between control steps only).
+
+        The weights are copied out to numpy here, once per swap: a horizon's Jacobian in numpy
+        takes ~0.1 ms where the same chain of small torch ops takes ~0.35 ms.
+        """
         self._net = net
+        with torch.no_grad():
+            lins = [(lin.weight.double().numpy(), lin.bias.double().numpy()) for lin in net.linears]
+            in_std = net.in_std.numpy()
+            # Fold the input normalisation into the first layer, the output scaling (and G,
+            # for the next state) into the last one: physical units in, out.
+            w0, b0 = lins[0]
+            lins[0] = (w0 / in_std, b0 - w0 @ (net.in_mean.numpy() / in_std))
+            scale = (net.out_std * net.out_mask).numpy()
+            w_out, b_out = lins[-1]
+            w_out, b_out = (
+                scale[:, None] * w_out,
+                scale * b_out + (net.out_mean * net.out_mask).numpy(),
+            )
+        self._hidden = lins[:-1]
+        self._last = (w_out, b_out)  # network output (derivative units)
+        self._rows = np.flatnonzero(net.out_mask.numpy())
 
     @property
     def disturbance_matrix(self) -> np.ndarray:
         """E (13, 3) of the nominal model: a constant acceleration's effect on the next state."""
         return self.nominal.disturbance_matrix
 
-    @staticmethod
-    def _output_map(net: PINN) -> np.ndarray:
-        """G (13, 13): next-state change per unit of the network's (masked) output."""
-        g = np.zeros((NX, NX))
-        if net.structure is Structure.RESIDUAL:
-            g[:, 7:10] = net.accel_matrix.numpy()
-            g[10:13, 10:13] = net.dt * np.eye(3)
-        else:
-            g[:, :] = net.dt * np.eye(NX)
-        return g
-
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state (13,) from ``x`` (13,) and thrusts ``u`` (4,, N)."""
-        net = self._net
-        nominal = None
-        if net.structure is Structure.RESIDUAL:
-            nominal = torch.as_tensor(self.nominal.step(x, u))
-        with torch.inference_mode():
-            out = net(
-                torch.as_tensor(x), torch.as_tensor(u, dtype=torch.float64), nominal_next=nominal
-            )
-        return out.numpy()
+        """Next state (13,) from ``x`` (13,) and thrusts ``u`` (4,, N); as :meth:`PINN.forward`."""
+        out, _ = self._forward(x[None], np.asarray(u, dtype=float)[None])
+        base = self.nominal.step(x, u) if self._net.structure is Structure.RESIDUAL else x
+        nxt = base + self._g @ out[0]
+        nxt[3:7] /= np.linalg.norm(nxt[3:7])
+        return nxt
+
+    def _forward(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Network output (N, 13), physical units, and each hidden layer's activation pattern."""
+        h = np.concatenate((xs, us), axis=-1)
+        active = []
+        for w, b in self._hidden:
+            z = h @ w.T + b
+            active.append(z > 0)
+            h = np.where(active[-1], z, 0.0)
+        w_last, b_last = self._last
+        return h @ w_last.T + b_last, active
+
+    def _chain(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Network output (N, 13) and the Jacobian of its unmasked rows, (N, rows, 17).
+
+        Reverse mode, over the rows the output mask keeps only (6 of 13 for ``residual``):
+        J = W_L D_{L−1} W_{L−1} ⋯ D_1 W_1, each step one (N·rows × 64) @ (64 × 64) product.
+        """
+        out, active = self._forward(xs, us)
+        w_rows = self._last[0][self._rows]
+        n = xs.shape[0]
+        jac = np.broadcast_to(w_rows, (n, *w_rows.shape))
+        for (w, _), act in zip(self._hidden[::-1], active[::-1], strict=True):
+            jac = ((act[:, None, :] * jac).reshape(-1, w.shape[0]) @ w).reshape(n, len(w_rows), -1)
+        return out, jac
 
     def network_jacobian(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Network output (N, 13) and its exact Jacobian w.r.t. (x, u), (N, 13, 17)."""
-        net = self._net
-        with torch.inference_mode():
-            x = torch.as_tensor(xs, dtype=torch.float64)
-            u = torch.as_tensor(us, dtype=torch.float64)
-            h = ((torch.cat((x, u), dim=-1) - net.in_mean) / net.in_std).to(torch.float32)
-            lins = list(net.linears)
-            jac = lins[0].weight.expand(h.shape[0], -1, -1)
-            for lin_in, lin_next in itertools.pairwise(lins):
-                z = lin_in(h)
-                h = torch.relu(z)
-                # Chain through D_l then the next layer: W_{l+1} D_l J.
-                jac = torch.bmm(
-                    lin_next.weight.expand(h.shape[0], -1, -1), (z > 0).unsqueeze(-1) * jac
-                )
-            raw = lins[-1](h).to(torch.float64)
-            scale_out = (net.out_std * net.out_mask).unsqueeze(-1)
-            jac = scale_out * jac.to(torch.float64) / net.in_std
-            out = (raw * net.out_std + net.out_mean) * net.out_mask
-        return out.numpy(), jac.numpy()
+        out, jac_rows = self._chain(xs, us)
+        jac = np.zeros((len(xs), NX, jac_rows.shape[-1]))
+        jac[:, self._rows] = jac_rows
+        return out, jac
 
     def linearize(
         self, xs: np.ndarray, us: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Affine models along the horizon (see :class:`~mpc_pinn.models.PredictionModel`)."""
-        net = self._net
-        out, jac = self.network_jacobian(xs, us)
-        g = self._g
-        gj = np.einsum("ij,njk->nik", g, jac)
-        if net.structure is Structure.RESIDUAL:
+        # The network's effect on the next state, G out (N, 13), and its Jacobian (N, 13, 17).
+        out, jac_rows = self._chain(xs, us)
+        g_out, gj = out @ self._g.T, self._g[:, self._rows] @ jac_rows
+        gx, gu = gj[:, :, :NX], gj[:, :, NX:]
+        if self._net.structure is Structure.RESIDUAL:
             a_nom, b_nom, c_nom = self.nominal.linearize(xs, us)
-            gx, gu = gj[:, :, :NX], gj[:, :, NX:]
             # Written so that a zero network leaves (A, B, c) bit-identical to the nominal ones.
-            c = c_nom + (
-                out @ g.T - np.einsum("nij,nj->ni", gx, xs) - np.einsum("nij,nj->ni", gu, us)
-            )
+            c = c_nom + (g_out - np.einsum("nik,nk->ni", gj, np.concatenate((xs, us), 1)))
             return a_nom + gx, b_nom + gu, c
-        y_raw = xs + out @ g.T
-        a_raw = np.eye(NX) + gj[:, :, :NX]
-        b_raw = gj[:, :, NX:]
+        y_raw = xs + g_out
+        a_raw = np.eye(NX) + gx
         q = y_raw[:, 3:7]
         nq = np.linalg.norm(q, axis=1, keepdims=True)
         qn = q / nq
@@ -130,7 +139,7 @@ class PINNModel:
         nmat = np.tile(np.eye(NX), (len(xs), 1, 1))
         nmat[:, 3:7, 3:7] = (np.eye(4) - qn[:, :, None] * qn[:, None, :]) / nq[:, :, None]
         a = nmat @ a_raw
-        b = nmat @ b_raw
+        b = nmat @ gu
         y = y_raw.copy()
         y[:, 3:7] = qn
         c = y - np.einsum("nij,nj->ni", a, xs) - np.einsum("nij,nj->ni", b, us)

@@ -124,6 +124,20 @@ class PINN(nn.Module):
             self.out_mean.copy_(out_mean * self.out_mask)
             self.out_std.copy_(torch.clamp(out_std, min=1e-6))
 
+    def normalized_input(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The layers' input: (x, u) normalised, float32, (..., 17)."""
+        # Normalise in float64, run the layers in float32 (1.5x faster here; the outputs are
+        # derivatives accurate far beyond float32's 1e-7), scale back in float64.
+        return ((torch.cat((x, u), dim=-1) - self.in_mean) / self.in_std).to(torch.float32)
+
+    def layers_forward(self, h: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The raw (normalised, float32) output of the layers, and each hidden activation."""
+        hidden: list[torch.Tensor] = []
+        for lin in self.linears[:-1]:
+            h = torch.relu(lin(h))
+            hidden.append(h)
+        return self.linears[-1](h), hidden
+
     def network(
         self, x: torch.Tensor, u: torch.Tensor, return_hidden: bool = False
     ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
@@ -134,16 +148,31 @@ class PINN(nn.Module):
             u: Thrusts, N, (..., 4).
             return_hidden: Also return the post-ReLU activations of each hidden layer.
         """
-        # Normalise in float64, run the layers in float32 (1.5x faster here; the outputs are
-        # derivatives accurate far beyond float32's 1e-7), scale back in float64.
-        h = ((torch.cat((x, u), dim=-1) - self.in_mean) / self.in_std).to(torch.float32)
-        hidden: list[torch.Tensor] = []
-        for lin in self.linears[:-1]:
-            h = torch.relu(lin(h))
-            hidden.append(h)
-        raw = self.linears[-1](h).to(torch.float64)
-        out = (raw * self.out_std + self.out_mean) * self.out_mask
+        raw, hidden = self.layers_forward(self.normalized_input(x, u))
+        out = (raw.to(torch.float64) * self.out_std + self.out_mean) * self.out_mask
         return (out, hidden) if return_hidden else out
+
+    def output_map(self) -> torch.Tensor:
+        """G (13, 13): the next-state change per unit of :meth:`network`'s output, float64.
+
+        ``residual``: E a on position and velocity, T α on the body rates; ``full``: T I.
+        """
+        g = torch.zeros(NX, NX, dtype=torch.float64)
+        if self.structure is Structure.RESIDUAL:
+            g[:, 7:10] = self.accel_matrix
+            g[10:13, 10:13] = self.dt * torch.eye(3, dtype=torch.float64)
+        else:
+            g[:, :] = self.dt * torch.eye(NX, dtype=torch.float64)
+        return g
+
+    def derivative_map(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(M (13, 13), m0 (13,)) with φ̇ = base + raw M + m0, raw from :meth:`layers_forward`.
+
+        ``base`` is the nominal derivative for ``residual`` and 0 for ``full``. The derivative is
+        affine in the raw output, so training can fold everything after the layers into M.
+        """
+        g_t = self.output_map().T / self.dt
+        return (self.out_std * self.out_mask)[:, None] * g_t, (self.out_mean * self.out_mask) @ g_t
 
     def nominal_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The nominal model's next state F̄(x, u) (plant substeps)."""
