@@ -76,8 +76,29 @@ def check_input(u: np.ndarray, name: str = "thrust command") -> np.ndarray:
 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix(es) body -> world from quaternion(s) (w, x, y, z), shape (..., 3, 3)."""
-    return Rotation.from_quat(np.asarray(q, dtype=float), scalar_first=True).as_matrix()
+    """Rotation matrix(es) body -> world from quaternion(s) (w, x, y, z), shape (..., 3, 3).
+
+    The quaternion is normalised first (as scipy's ``Rotation`` does; a test holds them
+    equal). Written out because the simulator calls it twice per physics substep: ~3 µs for one
+    quaternion against ~50 µs through ``Rotation``.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+    else:
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz = s * x * y, s * x * z, s * y * z
+    wx, wy, wz = s * w * x, s * w * y, s * w * z
+    rows = (
+        (1.0 - yy - zz, xy - wz, xz + wy),
+        (xy + wz, 1.0 - xx - zz, yz - wx),
+        (xz - wy, yz + wx, 1.0 - xx - yy),
+    )
+    if q.shape == (4,):
+        return np.array(rows)
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:

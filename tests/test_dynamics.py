@@ -6,6 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 from torch.func import jacrev, vmap
 
 from mpc_pinn.dynamics import (
@@ -85,6 +86,11 @@ def test_rotation_matrices_agree_across_backends() -> None:
     r_th = th_quat_to_rotmat(torch.tensor(q)).numpy()
     np.testing.assert_allclose(r_th, r_ca, atol=1e-14)
     np.testing.assert_allclose(quat_to_rotmat(q), r_ca, atol=1e-14)
+    # The written-out numpy form against scipy, on quaternions of any norm, one and many.
+    raw = 3.0 * rng.normal(size=(2, 25, 4))
+    want = Rotation.from_quat(raw.reshape(-1, 4), scalar_first=True).as_matrix()
+    np.testing.assert_allclose(quat_to_rotmat(raw).reshape(-1, 3, 3), want, atol=1e-14)
+    np.testing.assert_allclose(quat_to_rotmat(raw[1, 3]), want[28], atol=1e-14)
 
 
 def test_hover_is_an_equilibrium() -> None:

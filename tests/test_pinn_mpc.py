@@ -12,6 +12,7 @@ from torch.func import jacrev, vmap
 
 from mpc_pinn.controllers import MPCController, PINNController, PINNOnlineController
 from mpc_pinn.controllers.pid import PIDController
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.learner import LearnerConfig
 from mpc_pinn.mpc import MPCConfig, OSQPSettings
 from mpc_pinn.pinn.checkpoint import load_checkpoint, save_checkpoint, shipped_checkpoint
@@ -75,6 +76,34 @@ def test_exact_relu_jacobian_matches_jacrev_and_finite_differences(structure: st
     assert len(checked) >= 10
     fd = np.stack(cols, axis=1)
     np.testing.assert_allclose(a[k][:, checked], fd, atol=5e-3)  # second-order terms of n(q)
+
+
+def test_jacobian_options_keep_the_prediction_and_drop_only_the_named_columns(states) -> None:
+    net, _ = load_checkpoint(shipped_checkpoint("residual"))
+    xs, us = states
+    full = PINNModel(net, jit=False)
+    a_nom, b_nom, _ = full.nominal.linearize(xs, us)
+    a_full, b_full, _ = full.linearize(xs, us)
+    steps = np.stack([full.step(xi, ui) for xi, ui in zip(xs, us, strict=True)])
+    vel = slice(7, 10)
+    assert np.abs(a_full - a_nom)[:, :, vel].max() > 1e-4  # the learned drag's damping
+    assert np.abs(b_full - b_nom).max() > 0 and np.abs(a_full - a_nom)[:, :, :7].max() > 0
+    for jacobian in ("velocity", "none"):
+        a, b, c = PINNModel(net, jit=False, jacobian=jacobian).linearize(xs, us)
+        # Exact at the linearisation points whatever is left out.
+        affine = np.einsum("nij,nj->ni", a, xs) + np.einsum("nij,nj->ni", b, us) + c
+        np.testing.assert_allclose(affine, steps, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(b, b_nom)
+        other = np.ones(13, dtype=bool)
+        if jacobian == "velocity":
+            other[vel] = False
+            np.testing.assert_allclose(a[:, :, vel], a_full[:, :, vel], rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(a[:, :, other], a_nom[:, :, other])
+    full_net, _ = load_checkpoint(shipped_checkpoint("full"))
+    with pytest.raises(ConfigError, match="residual"):
+        PINNModel(full_net, jit=False, jacobian="velocity")
+    with pytest.raises(ConfigError, match="jacobian must be one of"):
+        PINNModel(net, jit=False, jacobian="partial")
 
 
 def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_path: Path) -> None:

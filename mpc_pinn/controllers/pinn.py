@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 #: the nominal MPC; the full one's Jacobians come from the network alone.
 DEFAULT_STRUCTURE = "residual"
 
+#: How much of the network's Jacobian the MPC uses (:class:`~mpc_pinn.pinn.model.Jacobian`).
+DEFAULT_JACOBIAN = "velocity"
+
 
 def default_learner_config(cbp: bool = True) -> LearnerConfig:
     """The closed loop's learning cadence: 10 samples per update, 20 iterations each.
@@ -74,11 +77,12 @@ class _PINNMixin:
         config: MPCConfig,
         checkpoint: str | Path | None,
         learner: LearnerConfig | None,
+        jacobian: str,
     ) -> PINNModel:
         path = checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
         net, _ = load_checkpoint(path)
         self.checkpoint = str(path)
-        model = PINNModel(net, config.horizon, config.jit)
+        model = PINNModel(net, config.horizon, config.jit, jacobian)
         self.learner: OnlineLearner | ProcessLearner | None = None
         self._k = 0
         self._scheduled: list[tuple[int, Any]] = []
@@ -164,6 +168,8 @@ class PINNController(_PINNMixin, MPCController):
         learner: Online-learning settings (learning controllers only).
         latency_steps: Steps between an update's batch and its weights reaching the controller
             (synchronous learner); None: the update's measured wall time over dt.
+        jacobian: How much of the network's Jacobian the linearisation uses
+            (:class:`~mpc_pinn.pinn.model.Jacobian`).
     """
 
     name: ClassVar[str] = "pinn-offline"
@@ -177,10 +183,11 @@ class PINNController(_PINNMixin, MPCController):
         checkpoint: str | Path | None = None,
         learner: LearnerConfig | None = None,
         latency_steps: int | None = None,
+        jacobian: str = DEFAULT_JACOBIAN,
     ) -> None:
         config = config or MPCConfig()
         self.latency_steps = latency_steps
-        model = self._setup_pinn(config, checkpoint, learner)
+        model = self._setup_pinn(config, checkpoint, learner, jacobian)
         super().__init__(trajectory, params, dt, config, model)
 
 
@@ -212,6 +219,7 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         learner: Online-learning settings.
         gain: Observer gain per step (as ``dob``).
         latency_steps: As for :class:`PINNController`.
+        jacobian: As for :class:`PINNController`.
     """
 
     name: ClassVar[str] = "pinn-online-dob"
@@ -228,10 +236,11 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         learner: LearnerConfig | None = None,
         gain: float = 0.3,
         latency_steps: int | None = None,
+        jacobian: str = DEFAULT_JACOBIAN,
     ) -> None:
         config = config or MPCConfig()
         self.latency_steps = latency_steps
-        model = self._setup_pinn(config, checkpoint, learner)
+        model = self._setup_pinn(config, checkpoint, learner, jacobian)
         super().__init__(trajectory, params, dt, config, model, gain)
 
 

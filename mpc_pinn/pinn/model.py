@@ -20,12 +20,26 @@ The network in use is replaced only between control steps, by :meth:`PINNModel.s
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 import numpy as np
 import torch
 
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.models import NominalModel
 from mpc_pinn.pinn.network import PINN, Structure
-from mpc_pinn.state import NX
+from mpc_pinn.state import NU, NX, VEL
+
+
+class Jacobian(StrEnum):
+    """How much of the network's Jacobian the MPC's linearisation uses (``residual`` only)."""
+
+    NETWORK = "network"
+    """All of it: A = Ā + G ∂out/∂x, B = B̄ + G ∂out/∂u."""
+    VELOCITY = "velocity"
+    """Its velocity columns only (the learned drag's damping); the rest enters through c."""
+    NONE = "none"
+    """None: the nominal A, B, and the network's correction at each horizon point in c."""
 
 
 class PINNModel:
@@ -37,10 +51,29 @@ class PINNModel:
         jit: Compile the nominal linearisation (``residual``).
     """
 
-    def __init__(self, net: PINN, horizon: int = 20, jit: bool = True) -> None:
+    def __init__(
+        self, net: PINN, horizon: int = 20, jit: bool = True, jacobian: str = "network"
+    ) -> None:
+        try:
+            self.jacobian = Jacobian(jacobian)
+        except ValueError:
+            raise ConfigError(
+                f"PINNModel jacobian must be one of {[j.value for j in Jacobian]}, got {jacobian!r}"
+            ) from None
+        if self.jacobian is not Jacobian.NETWORK and net.structure is not Structure.RESIDUAL:
+            raise ConfigError(
+                f"PINNModel jacobian={jacobian!r} needs a residual network (a full one is the "
+                "whole model: its Jacobian cannot be left out)"
+            )
         self.dt = net.dt
         self.nominal = NominalModel(net.params, net.dt, "plant", net.substeps, horizon, jit)
         self._g = net.output_map().numpy()
+        # Which of the 17 inputs' (x, u) columns of the network's Jacobian the MPC sees.
+        self._columns = np.zeros(NX + NU, dtype=bool)
+        if self.jacobian is Jacobian.NETWORK:
+            self._columns[:] = True
+        elif self.jacobian is Jacobian.VELOCITY:
+            self._columns[VEL] = True
         self.set_network(net)
 
     @property
@@ -124,6 +157,7 @@ class PINNModel:
         # The network's effect on the next state, G out (N, 13), and its Jacobian (N, 13, 17).
         out, jac_rows = self._chain(xs, us)
         g_out, gj = out @ self._g.T, self._g[:, self._rows] @ jac_rows
+        gj = gj * self._columns  # the columns left out: the correction enters as c only
         gx, gu = gj[:, :, :NX], gj[:, :, NX:]
         if self._net.structure is Structure.RESIDUAL:
             a_nom, b_nom, c_nom = self.nominal.linearize(xs, us)
