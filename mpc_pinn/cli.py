@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -280,15 +281,19 @@ def _compare(args: argparse.Namespace) -> int:
     return 1 if any(r["crashed"] for r in rows) else 0
 
 
-def _cadence(args: argparse.Namespace) -> int:
-    from mpc_pinn.compare import DEFAULT_SCENARIOS, cadence_study
-
+def _say(args: argparse.Namespace) -> Callable[[str], None]:
     def say(msg: str) -> None:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
+    return say
+
+
+def _cadence(args: argparse.Namespace) -> int:
+    from mpc_pinn.compare import DEFAULT_SCENARIOS, cadence_study
+
     rows = cadence_study(
-        args.scenarios or DEFAULT_SCENARIOS, duration_s=args.duration, progress=say
+        args.scenarios or DEFAULT_SCENARIOS, duration_s=args.duration, progress=_say(args)
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -304,6 +309,26 @@ def _cadence(args: argparse.Namespace) -> int:
             f"{r['update_s_p50']:.3f} |"
         )
     print(f"wrote {out / 'cadence.json'}")
+    return 0
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from mpc_pinn.compare import DEFAULT_SCENARIOS, ablation_variants, study
+
+    rows = study(ablation_variants(), args.scenarios or DEFAULT_SCENARIOS, args.duration,
+                 _say(args))  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(json.dumps(rows, indent=1) + "\n")
+    print("| scenario | variant | RMSE cm | max cm | updates (accepted) | real-time factor |")
+    print("|" + "---|" * 6)
+    for r in rows:
+        print(
+            f"| {r['scenario']} | {r['variant']} | {100 * r['pos_rmse_m']:.2f} | "
+            f"{100 * r['pos_max_m']:.2f} | {r['updates']} ({r['accepted']}) | "
+            f"{r['realtime_factor']:.1f} |"
+        )
+    print(f"wrote {out / 'ablation.json'}")
     return 0
 
 
@@ -331,6 +356,14 @@ def build_parser() -> argparse.ArgumentParser:
     cad.add_argument("--duration", type=float)
     cad.add_argument("--quiet", action="store_true")
     cad.set_defaults(func=_cadence)
+    abl = sub.add_parser(
+        "ablation", help="the learning PINN-MPCs' Jacobian use and the hybrid's learning rate"
+    )
+    abl.add_argument("scenarios", nargs="*")
+    abl.add_argument("--out", default="runs/ablation")
+    abl.add_argument("--duration", type=float)
+    abl.add_argument("--quiet", action="store_true")
+    abl.set_defaults(func=_ablation)
     fly = sub.add_parser("fly", help="fly one scenario with one controller")
     known = ", ".join(sorted(p.stem for p in SIMS_DIR.glob("*.toml")))
     fly.add_argument(

@@ -9,7 +9,8 @@ to it. Every controller flies the same scenario file with the same seed, so the 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -177,6 +178,51 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class Variant:
+    """One configuration in a study: a registered controller and its constructor arguments.
+
+    Attributes:
+        label: Name of the variant in tables.
+        controller: Registry name (:data:`~mpc_pinn.controllers.CONTROLLERS`).
+        kwargs: Keyword arguments for the controller's constructor.
+        info: Extra columns copied into the variant's rows.
+    """
+
+    label: str
+    controller: str
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+
+def study(
+    variants: Sequence[Variant],
+    scenarios: Sequence[str] = DEFAULT_SCENARIOS,
+    duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Fly every variant on every scenario: RMSE, max error, learner counts, real-time factor."""
+    from functools import partial
+
+    rows = []
+    for name in scenarios:
+        sc = load_scenario(name)
+        if duration_s is not None:
+            sc = sc.with_overrides(duration_s=duration_s)
+        for v in variants:
+            if progress:
+                progress(f"{sc.name}: {v.label}")
+            s = summarize(run(sc, partial(CONTROLLERS[v.controller], **v.kwargs)))
+            rows.append({
+                "scenario": sc.name, "variant": v.label, "controller": v.controller, **v.info,
+                "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
+                "updates": s.get("learner_updates", 0), "accepted": s.get("learner_accepted", 0),
+                "update_s_p50": s.get("learner_update_s_p50", float("nan")),
+                "realtime_factor": s["realtime_factor"],
+            })  # fmt: skip
+    return rows
+
+
 #: (samples per update, iterations per update) of the cadence study; the first is the paper's.
 CADENCES = ((100, 200), (50, 100), (25, 50), (10, 20))
 
@@ -189,26 +235,51 @@ def cadence_study(
     progress: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run."""
-    from functools import partial
-
     from mpc_pinn.learner import LearnerConfig
 
-    rows = []
-    for name in scenarios:
-        sc = load_scenario(name)
-        if duration_s is not None:
-            sc = sc.with_overrides(duration_s=duration_s)
-        for samples, iterations in cadences:
-            if progress:
-                progress(f"{sc.name}: {samples} samples / {iterations} iterations per update")
-            cfg = LearnerConfig(batch_samples=samples, iterations=iterations, mode="sync")
-            s = summarize(run(sc, partial(CONTROLLERS[controller], learner=cfg)))
-            rows.append({
-                "scenario": sc.name, "samples_per_update": samples,
+    hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
+    variants = [
+        Variant(
+            f"{samples} / {iterations}",
+            controller,
+            {"learner": LearnerConfig(batch_samples=samples, iterations=iterations, mode="sync")},
+            {
+                "samples_per_update": samples,
                 "iterations_per_update": iterations,
-                "update_period_s": samples / (0.8 * sc.sim.control_hz),  # 1 in 5 is held out
-                "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
-                "updates": s.get("learner_updates", 0), "accepted": s.get("learner_accepted", 0),
-                "update_s_p50": s.get("learner_update_s_p50", float("nan")),
-            })  # fmt: skip
-    return rows
+                "update_period_s": samples / (0.8 * hz),  # 1 in 5 samples is held out
+            },
+        )
+        for samples, iterations in cadences
+    ]
+    return study(variants, scenarios, duration_s, progress)
+
+
+#: Learning rates of the hybrid's study; the first is the paper's.
+HYBRID_LRS = (2e-3, 5e-4, 2e-4, 1e-4)
+
+
+def ablation_variants() -> list[Variant]:
+    """The design choices of the learning PINN-MPCs, each measured against its alternatives.
+
+    * How much of the network's Jacobian the MPC uses (:class:`~mpc_pinn.pinn.model.Jacobian`),
+      for ``pinn-online`` and ``pinn-online-dob``.
+    * The hybrid's learning rate (with the default Jacobian).
+    """
+    from mpc_pinn.controllers.pinn import default_learner_config
+    from mpc_pinn.pinn.model import Jacobian
+
+    out = [
+        Variant(f"{c} jacobian={j.value}", c, {"jacobian": j.value}, {"jacobian": j.value})
+        for c in ("pinn-online", "pinn-online-dob")
+        for j in Jacobian
+    ]
+    out += [
+        Variant(
+            f"pinn-online-dob lr={lr:g}",
+            "pinn-online-dob",
+            {"learner": default_learner_config(lr=lr)},
+            {"lr": lr},
+        )
+        for lr in HYBRID_LRS
+    ]
+    return out

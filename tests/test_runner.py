@@ -174,3 +174,20 @@ def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
     assert "| square_wind | pinn-online |" in report and "paths_square_wind.png" in report
     for fig in ("paths", "errors", "step_times"):
         assert (out / f"{fig}_square_wind.png").stat().st_size > 10_000
+
+
+def test_study_flies_each_variant_with_its_arguments() -> None:
+    from mpc_pinn.compare import HYBRID_LRS, Variant, ablation_variants, study
+    from mpc_pinn.pinn.model import Jacobian
+
+    variants = [
+        Variant("whole", "pinn-online", {"jacobian": "network"}, {"jacobian": "network"}),
+        Variant("none", "pinn-online", {"jacobian": "none"}, {"jacobian": "none"}),
+    ]
+    rows = study(variants, ["square_wind"], duration_s=3.0)
+    assert [(r["variant"], r["jacobian"]) for r in rows] == [("whole", "network"), ("none", "none")]
+    assert all(r["updates"] >= 3 and r["realtime_factor"] > 0 for r in rows)
+    assert rows[0]["pos_rmse_m"] != rows[1]["pos_rmse_m"]  # the argument reached the controller
+    labels = [v.label for v in ablation_variants()]
+    assert all(f"pinn-online jacobian={j.value}" in labels for j in Jacobian)
+    assert all(f"pinn-online-dob lr={lr:g}" in labels for lr in HYBRID_LRS)

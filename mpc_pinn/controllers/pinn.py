@@ -8,8 +8,19 @@
 * ``pinn-offline-dob`` — the frozen PINN plus the same observer.
 
 The learner sees only what a real vehicle would: the measured states and the commands sent
-(never the simulator's force). It trains in a background thread by default; the model in use
-changes only at the start of a control step, to the learner's last accepted network.
+(never the simulator's force). By default it trains between control steps and its results
+arrive as late as a learner beside a real-time controller would deliver them (see
+:func:`default_learner_config`); the model in use changes only at the start of a control step,
+to the learner's last accepted network.
+
+The MPC sees the learned correction's value at every horizon point, but of its Jacobian only
+the velocity columns (:data:`DEFAULT_JACOBIAN`). Learned from closed-loop data, the network's
+slopes in position, attitude, rates and thrust are not identifiable: the controller's commands
+are correlated with the very disturbance they answer, so a regression on (x, u) credits the
+commands with part of the wind. Planned against those slopes the MPC tracks worse
+(``mpc-pinn ablation``: ``pinn-online`` 1.20 / 1.21 cm on square / lemniscate wind with the
+whole Jacobian, 0.89 / 0.74 with the velocity columns, 0.87 / 0.77 with none). Offline, on
+dithered excitation, the whole Jacobian is as good (``pinn-offline`` is unchanged either way).
 """
 
 from __future__ import annotations
@@ -42,7 +53,7 @@ DEFAULT_STRUCTURE = "residual"
 DEFAULT_JACOBIAN = "velocity"
 
 
-def default_learner_config(cbp: bool = True) -> LearnerConfig:
+def default_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
     """The closed loop's learning cadence: 10 samples per update, 20 iterations each.
 
     Chosen from ``mpc-pinn cadence`` (README table): on the wind scenarios, position RMSE falls
@@ -57,7 +68,7 @@ def default_learner_config(cbp: bool = True) -> LearnerConfig:
     parallel; faster than real time, its latency in simulated time is inflated by the
     real-time factor.
     """
-    return LearnerConfig(batch_samples=10, iterations=20, cbp=cbp, mode="sync")
+    return LearnerConfig(batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode="sync")
 
 
 class _PINNMixin:
@@ -71,6 +82,8 @@ class _PINNMixin:
 
     learn: ClassVar[bool] = False
     cbp: ClassVar[bool] = True
+    #: Adam learning rate of the default learner (the paper's 2e-3).
+    lr: ClassVar[float] = 2e-3
 
     def _setup_pinn(
         self,
@@ -88,7 +101,7 @@ class _PINNMixin:
         self._scheduled: list[tuple[int, Any]] = []
         self.applied_updates = 0
         if self.learn:
-            cfg = learner or default_learner_config(self.cbp)
+            cfg = learner or default_learner_config(self.cbp, self.lr)
             if cfg.mode == "process":
                 self.learner = ProcessLearner(net, cfg)
             else:
@@ -225,6 +238,10 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
     name: ClassVar[str] = "pinn-online-dob"
     learn: ClassVar[bool] = True
     cbp: ClassVar[bool] = True
+    #: A tenth of the paper's: the observer follows what changes fast, so the network is left
+    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``: 0.15 / 0.11
+    #: cm on square / lemniscate wind against 0.18 / 0.13 at 2e-3).
+    lr: ClassVar[float] = 2e-4
 
     def __init__(
         self,

@@ -5,8 +5,8 @@ pattern D_l = diag(1[z_l > 0]) of each hidden layer fixed, the network is linear
 
     ∂out/∂(x, u) = diag(out_std) W_L D_{L−1} W_{L−1} ⋯ D_1 W_1 diag(1 / in_std)
 
-evaluated for the whole horizon as one batch of small matrix products (a test holds it equal to
-``torch.func.jacrev``). A ReLU network's Jacobian is piecewise constant: fine for an LTV-MPC.
+evaluated for the whole horizon at once (a test holds it equal to ``torch.func.jacrev``). A ReLU
+network's Jacobian is piecewise constant: fine for an LTV-MPC.
 
 * ``full``: x⁺ = n(x + T φ̇(x, u)), n renormalising the quaternion, so
   A = N (I + T ∂φ̇/∂x), B = N T ∂φ̇/∂u with N the Jacobian of n.
@@ -15,7 +15,14 @@ evaluated for the whole horizon as one batch of small matrix products (a test ho
   come from the CasADi nominal model (:class:`~mpc_pinn.models.NominalModel`), so a residual
   PINN whose output layer is zero *is* the nominal model, bit for bit.
 
-The network in use is replaced only between control steps, by :meth:`PINNModel.set_network`.
+For ``residual`` the MPC may see only part of the network's Jacobian (:class:`Jacobian`): the
+columns left out move into c, so the affine model stays exact at the linearisation points and
+the correction's value along the horizon is kept; only its slopes in those inputs are dropped.
+
+The weights are copied to numpy once per network swap and the Jacobian is accumulated in
+reverse mode over the rows the output mask keeps: ~0.1 ms for N = 20, against ~0.35 ms for the
+same chain in small torch ops. The network in use is replaced only between control steps, by
+:meth:`PINNModel.set_network`.
 """
 
 from __future__ import annotations
