@@ -263,7 +263,9 @@ def ablation_variants() -> list[Variant]:
 
     * How much of the network's Jacobian the MPC uses (:class:`~mpc_pinn.pinn.model.Jacobian`),
       for ``pinn-online`` and ``pinn-online-dob``.
-    * The hybrid's learning rate (with the default Jacobian).
+    * The hybrid's learning target: the measured next state less the observer's share (the
+      default), or the measured next state itself.
+    * The hybrid's learning rate (with the default Jacobian and target).
     """
     from mpc_pinn.controllers.pinn import default_learner_config
     from mpc_pinn.pinn.model import Jacobian
@@ -273,6 +275,14 @@ def ablation_variants() -> list[Variant]:
         for c in ("pinn-online", "pinn-online-dob")
         for j in Jacobian
     ]
+    out.append(
+        Variant(
+            "pinn-online-dob target=x_next",
+            "pinn-online-dob",
+            {"observer_in_target": False},
+            {"observer_in_target": False},
+        )
+    )
     out += [
         Variant(
             f"pinn-online-dob lr={lr:g}",

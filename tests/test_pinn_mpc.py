@@ -153,3 +153,23 @@ def test_frozen_pinn_with_observer_removes_the_wind_offset_without_learning() ->
     assert "learner_updates" not in hybrid.controller_summary
     err = lambda log: np.linalg.norm(log.x[96:, 0:3] - log.x_ref[96:, 0:3], axis=1).mean()  # noqa: E731
     assert err(hybrid) < 0.1 * err(nominal)
+
+
+@pytest.mark.parametrize("observer_in_target", [True, False])
+def test_hybrid_learns_the_step_less_the_observers_share(observer_in_target: bool) -> None:
+    from mpc_pinn.controllers import PINNOnlineDOBController
+    from mpc_pinn.controllers.base import Transition
+    from mpc_pinn.params import CRAZYFLIE
+    from mpc_pinn.trajectories import Hover
+
+    ctl = PINNOnlineDOBController(Hover(), CRAZYFLIE, 1 / 48, observer_in_target=observer_in_target)
+    x = np.r_[0.0, 0.0, 1.0, 1.0, np.zeros(9)]
+    u = np.full(4, CRAZYFLIE.hover_thrust)
+    x_next = ctl.model.step(x, u) + np.r_[np.zeros(7), 0.01, 0.0, 0.0, np.zeros(3)]
+    ctl._d_hat = np.array([0.2, 0.0, 0.0])  # what the MPC predicted with
+    share = ctl._e @ ctl._d_hat
+    ctl.observe(Transition(0.0, x, u, x_next, np.zeros(3)))
+    (got,) = ctl.learner._pending.y
+    want = x_next - share if observer_in_target else x_next
+    np.testing.assert_array_equal(got, want)
+    assert np.abs(share).max() > 1e-3 and not np.allclose(ctl._d_hat, 0.2)  # the observer moved

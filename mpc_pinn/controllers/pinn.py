@@ -25,6 +25,7 @@ dithered excitation, the whole Jacobian is as good (``pinn-offline`` is unchange
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from pathlib import Path
@@ -156,8 +157,13 @@ class _PINNMixin:
 
     def observe(self, transition: Transition) -> None:
         """The base class's observation (the observer, if any), then learning."""
+        sample = self._learning_sample(transition)  # before the observer moves
         super().observe(transition)  # type: ignore[misc]
-        self._learn(transition)
+        self._learn(sample)
+
+    def _learning_sample(self, transition: Transition) -> Transition:
+        """What the learner is given of a step: here the measured step itself."""
+        return transition
 
     def summary(self) -> dict[str, Any]:
         """MPC counts plus the learner's updates, acceptances and update times."""
@@ -233,14 +239,17 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         gain: Observer gain per step (as ``dob``).
         latency_steps: As for :class:`PINNController`.
         jacobian: As for :class:`PINNController`.
+        observer_in_target: The learner fits the model the MPC predicts with, network plus
+            observer: its target is the measured next state less the observer's share E d̂
+            of the prediction (True). False: the measured next state, as without observer.
     """
 
     name: ClassVar[str] = "pinn-online-dob"
     learn: ClassVar[bool] = True
     cbp: ClassVar[bool] = True
     #: A tenth of the paper's: the observer follows what changes fast, so the network is left
-    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``: 0.15 / 0.11
-    #: cm on square / lemniscate wind against 0.18 / 0.13 at 2e-3).
+    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``: 0.11 / 0.09
+    #: cm on square / lemniscate wind, against 0.14 / 0.15 at 2e-3).
     lr: ClassVar[float] = 2e-4
 
     def __init__(
@@ -254,11 +263,26 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         gain: float = 0.3,
         latency_steps: int | None = None,
         jacobian: str = DEFAULT_JACOBIAN,
+        observer_in_target: bool = True,
     ) -> None:
         config = config or MPCConfig()
         self.latency_steps = latency_steps
+        self.observer_in_target = observer_in_target
         model = self._setup_pinn(config, checkpoint, learner, jacobian)
         super().__init__(trajectory, params, dt, config, model, gain)
+
+    def _learning_sample(self, transition: Transition) -> Transition:
+        """The measured step less the observer's share of the prediction (if so configured).
+
+        Trained on raw steps, the network would learn the steady wind too, which the observer
+        already supplies, and the two would trade it back and forth at every update. Trained on
+        x_next − E d̂ with the d̂ the MPC predicted with, it minimises the error of the
+        prediction actually used, F(x, u) + E d̂, and is left what the observer cannot follow
+        (``mpc-pinn ablation``).
+        """
+        if not self.observer_in_target:
+            return transition
+        return dataclasses.replace(transition, x_next=transition.x_next - self._e @ self._d_hat)
 
 
 class PINNOfflineDOBController(PINNOnlineDOBController):
