@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -129,6 +130,14 @@ class ContinualBackprop:
         ]
         self._count = [0.0] * len(self._widths)
         self._replaced = [0] * len(self._widths)
+        # Eligibility kept as counts so a step needs no tensor reduction: per layer the number
+        # of units with age > m, and (step at which they turn eligible, count) for the younger
+        # ones, in ascending order; ``_t`` counts steps.
+        self._t = 0
+        self._n_eligible = [0] * len(self._widths)
+        self._maturing: list[deque[tuple[int, int]]] = [
+            deque([(self._maturity + 1, w)]) for w in self._widths
+        ]
 
     # ------------------------------------------------------------------ read-only attributes
 
@@ -214,6 +223,7 @@ class ContinualBackprop:
                     f"hidden[{j}] must have shape (batch >= 1, {w}), got {tuple(h.shape)}"
                 )
         replaced = 0
+        self._t += 1
         with torch.no_grad():
             # Ascending order: layer l's utility reads linears[l + 1].weight before layer
             # l + 1's replacements refresh its rows, as if all utilities were computed first.
@@ -225,15 +235,20 @@ class ContinualBackprop:
         age, u = self._age[j], self._u[j]
         age.add_(1)
         out_w = self._linears[j + 1].weight
-        # abs().sum() rather than vector_norm(ord=1): 3.5 µs against 10 µs at this size.
-        contrib = h.abs().sum(dim=0).div_(h.shape[0])
-        contrib.mul_(out_w.abs().sum(dim=0))
-        u.mul_(self._eta).add_(contrib.to(u.dtype), alpha=1.0 - self._eta)
+        # u ← η u + (1 − η) mean|h| · Σ|w|, in as few small ops as possible (abs().sum()
+        # takes 3.5 µs here, vector_norm(ord=1) 10 µs).
+        u.mul_(self._eta).addcmul_(
+            h.abs().sum(dim=0).to(u.dtype),
+            out_w.abs().sum(dim=0).to(u.dtype),
+            value=(1.0 - self._eta) / h.shape[0],
+        )
 
+        maturing = self._maturing[j]
+        while maturing and maturing[0][0] <= self._t:
+            self._n_eligible[j] += maturing.popleft()[1]
         if self._rho == 0.0:
             return 0
-        eligible = age > self._maturity
-        n_eligible = int(eligible.sum())
+        n_eligible = self._n_eligible[j]
         if n_eligible == 0:
             return 0
         self._count[j] += self._rho * n_eligible
@@ -242,12 +257,14 @@ class ContinualBackprop:
             return 0
         self._count[j] -= k
 
-        idx = eligible.nonzero().squeeze(1)
+        idx = (age > self._maturity).nonzero().squeeze(1)
         # Stable sort over ascending indices: ties go to the lowest index.
         order = torch.sort(self._corrected(j)[idx], stable=True).indices[:k]
         rows = idx[order]
         self._replace(j, rows)
         self._replaced[j] += k
+        self._n_eligible[j] -= k
+        self._maturing[j].append((self._t + self._maturity + 1, k))
         return k
 
     def _replace(self, j: int, rows: torch.Tensor) -> None:
@@ -331,11 +348,20 @@ class ContinualBackprop:
                     raise ConfigError(f"CBP state {key}[{j}] must have shape ({w},), got {shape}")
             if float(state["count"][j]) < 0.0 or int(state["replaced_per_layer"][j]) < 0:
                 raise ConfigError(f"CBP state count / replaced_per_layer[{j}] must be >= 0")
+        self._t = 0
         for j in range(n):
             self._u[j].copy_(torch.as_tensor(state["utility"][j]))
             self._age[j].copy_(torch.as_tensor(state["age"][j]))
             self._count[j] = float(state["count"][j])
             self._replaced[j] = int(state["replaced_per_layer"][j])
+            age = self._age[j]
+            self._n_eligible[j] = int((age > self._maturity).sum())
+            young, counts = torch.unique(age[age <= self._maturity], return_counts=True)
+            # A unit of age a turns eligible m + 1 − a steps from now: oldest first.
+            self._maturing[j] = deque(
+                (self._maturity + 1 - int(a), int(c))
+                for a, c in zip(young.flip(0), counts.flip(0), strict=True)
+            )
 
 
 def dead_unit_fraction(hidden: Sequence[torch.Tensor]) -> float:

@@ -325,6 +325,29 @@ def test_state_dict_round_trip() -> None:
         other.load_state_dict(cbp.state_dict() | {"age": [torch.zeros(3), torch.zeros(16)]})
 
 
+def test_eligibility_restored_from_a_state_dict_follows_the_ages() -> None:
+    rho, m = 0.05, 3
+    net, opt, cbp = _setup(replacement_rate=rho, maturity=m)
+    x = _batch()
+    for _ in range(25):  # replacements leave units of several ages below maturity
+        cbp.step(_train_step(net, opt, x))
+    assert any(bool(((cbp.age(li) > 0) & (cbp.age(li) <= m)).any()) for li in range(2))
+    other = ContinualBackprop(list(net.linears), opt, replacement_rate=rho, maturity=m, decay=0.99)
+    other.load_state_dict(cbp.state_dict())
+    count = [float(c) for c in cbp.state_dict()["count"]]
+    start = other.replaced_per_layer
+    for _ in range(40):
+        ages = [other.age(li) for li in range(2)]
+        before = other.replaced_per_layer
+        other.step(_train_step(net, opt, x))
+        for li in range(2):
+            count[li] += rho * int((ages[li] + 1 > m).sum())  # eligible after this step's aging
+            k = int(count[li])
+            count[li] -= k
+            assert other.replaced_per_layer[li] - before[li] == k
+    assert sum(other.replaced_per_layer) > sum(start)
+
+
 # ------------------------------------------------------------------ validation and metric
 
 
