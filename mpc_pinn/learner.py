@@ -86,7 +86,8 @@ class LearnerConfig:
         max_speed: Samples with |v| above this (m/s) are refused as absurd.
         max_step_change: Samples whose position changes more than this in one step (m) are
             refused as absurd.
-        mode: ``"sync"`` or ``"background"``.
+        mode: ``"sync"``, ``"background"`` (a thread) or ``"process"`` (used by the
+            controllers to build a :class:`ProcessLearner`).
         seed: Seed of batch sampling, f̂ draws and CBP re-initialisation.
     """
 
@@ -128,7 +129,7 @@ class LearnerConfig:
             Mode(self.mode)
         except ValueError:
             raise ConfigError(
-                f"LearnerConfig.mode must be sync or background, got {self.mode!r}"
+                f"LearnerConfig.mode must be one of {[m.value for m in Mode]}, got {self.mode!r}"
             ) from None
 
 

@@ -18,9 +18,9 @@ the velocity columns (:data:`DEFAULT_JACOBIAN`). Learned from closed-loop data, 
 slopes in position, attitude, rates and thrust are not identifiable: the controller's commands
 are correlated with the very disturbance they answer, so a regression on (x, u) credits the
 commands with part of the wind. Planned against those slopes the MPC tracks worse
-(``mpc-pinn ablation``: ``pinn-online`` 1.20 / 1.21 cm on square / lemniscate wind with the
-whole Jacobian, 0.89 / 0.74 with the velocity columns, 0.87 / 0.77 with none). Offline, on
-dithered excitation, the whole Jacobian is as good (``pinn-offline`` is unchanged either way).
+(``mpc-pinn ablation``, README: ``pinn-online`` 1.2–1.4 cm on the wind scenarios with the whole
+Jacobian, 0.8–0.9 cm with the velocity columns or none). Offline, on dithered excitation, the
+whole Jacobian does no harm (``pinn-offline`` tracks the same either way).
 """
 
 from __future__ import annotations
@@ -58,9 +58,9 @@ def default_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
     """The closed loop's learning cadence: 10 samples per update, 20 iterations each.
 
     Chosen from ``mpc-pinn cadence`` (README table): on the wind scenarios, position RMSE falls
-    monotonically as updates get more frequent, from 2.6 / 3.3 cm with the paper's 100 / 200
-    (an update every 2.6 s, slower than the turbulence) to 1.2 / 1.2 cm with 10 / 20 (every
-    0.26 s, ~0.035 s of training each).
+    monotonically as updates get more frequent, from ~1.5 cm with the paper's 100 / 200 (an
+    update every 2.6 s, slower than the turbulence) to ~0.8–0.9 cm with 10 / 20 (every 0.26 s,
+    ~17 ms of training each). ``lr`` is Adam's learning rate (the paper's 2e-3 by default).
 
     The default ``sync`` learner is *emulated background learning* (see
     :class:`_PINNMixin`): it trains between control steps, outside the timed control step, and
@@ -248,8 +248,8 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
     learn: ClassVar[bool] = True
     cbp: ClassVar[bool] = True
     #: A tenth of the paper's: the observer follows what changes fast, so the network is left
-    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``: 0.11 / 0.09
-    #: cm on square / lemniscate wind, against 0.14 / 0.15 at 2e-3).
+    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``, README:
+    #: ~0.10 / 0.09 cm on square / lemniscate wind, against ~0.14 / 0.15 at 2e-3).
     lr: ClassVar[float] = 2e-4
 
     def __init__(
