@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from mpc_pinn.controllers import CONTROLLERS, make_controller
-from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.metrics import summarize
 from mpc_pinn.params import CRAZYFLIE
 from mpc_pinn.plots import save_run_plots
@@ -293,17 +293,21 @@ def _cadence(args: argparse.Namespace) -> int:
     from mpc_pinn.compare import DEFAULT_SCENARIOS, cadence_study
 
     rows = cadence_study(
-        args.scenarios or DEFAULT_SCENARIOS, duration_s=args.duration, progress=_say(args)
+        args.scenarios or DEFAULT_SCENARIOS,
+        duration_s=args.duration,
+        progress=_say(args),
+        seeds=_seeds(args.seeds, (None,)),
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "cadence.json").write_text(json.dumps(rows, indent=1) + "\n")
-    print("| scenario | samples / update | iterations | update every | RMSE cm | max cm "
+    print("| scenario | seed | samples / update | iterations | update every | RMSE cm | max cm "
           "| updates (accepted) | update s p50 |")  # fmt: skip
-    print("|" + "---|" * 8)
+    print("|" + "---|" * 9)
     for r in rows:
         print(
-            f"| {r['scenario']} | {r['samples_per_update']} | {r['iterations_per_update']} | "
+            f"| {r['scenario']} | {r['seed']} | {r['samples_per_update']} | "
+            f"{r['iterations_per_update']} | "
             f"{r['update_period_s']:.2f} s | {100 * r['pos_rmse_m']:.2f} | "
             f"{100 * r['pos_max_m']:.2f} | {r['updates']} ({r['accepted']}) | "
             f"{r['update_s_p50']:.3f} |"
@@ -312,22 +316,36 @@ def _cadence(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ablation(args: argparse.Namespace) -> int:
-    from mpc_pinn.compare import DEFAULT_SCENARIOS, ablation_variants, study
+def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | None, ...]:
+    if not text:
+        return default
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--seeds takes comma-separated integers, got {text!r}") from None
 
-    rows = study(ablation_variants(), args.scenarios or DEFAULT_SCENARIOS, args.duration,
-                 _say(args))  # fmt: skip
+
+def _ablation(args: argparse.Namespace) -> int:
+    from mpc_pinn import compare as cmp
+
+    scenarios = args.scenarios or cmp.DEFAULT_SCENARIOS
+    seeds = _seeds(args.seeds, cmp.TUNING_SEEDS)
+    rows = cmp.study(cmp.ablation_variants(), scenarios, seeds, args.duration, _say(args),
+                     deterministic=True)  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation.json").write_text(json.dumps(rows, indent=1) + "\n")
-    print("| scenario | variant | RMSE cm | max cm | updates (accepted) | real-time factor |")
-    print("|" + "---|" * 6)
-    for r in rows:
-        print(
-            f"| {r['scenario']} | {r['variant']} | {100 * r['pos_rmse_m']:.2f} | "
-            f"{100 * r['pos_max_m']:.2f} | {r['updates']} ({r['accepted']}) | "
-            f"{r['realtime_factor']:.1f} |"
-        )
+    means = {(a["variant"], a["scenario"]): a for a in cmp.aggregate(rows)}
+    names = list(dict.fromkeys(r["scenario"] for r in rows))
+    print(f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, seeds))}")
+    print("| variant | " + " | ".join(names) + " |")
+    print("|" + "---|" * (len(names) + 1))
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        cells = []
+        for sc in names:
+            a = means[(variant, sc)]
+            cells.append(f"{100 * a['pos_rmse_mean_m']:.3f} ± {100 * a['pos_rmse_sd_m']:.3f}")
+        print(f"| {variant} | " + " | ".join(cells) + " |")
     print(f"wrote {out / 'ablation.json'}")
     return 0
 
@@ -354,14 +372,16 @@ def build_parser() -> argparse.ArgumentParser:
     cad.add_argument("scenarios", nargs="*")
     cad.add_argument("--out", default="runs/cadence")
     cad.add_argument("--duration", type=float)
+    cad.add_argument("--seeds", help="comma-separated scenario seeds (default: the scenario's)")
     cad.add_argument("--quiet", action="store_true")
     cad.set_defaults(func=_cadence)
     abl = sub.add_parser(
-        "ablation", help="the learning PINN-MPCs' Jacobian use and the hybrid's learning rate"
+        "ablation", help="the PINN-MPCs' and the observer's design choices, over tuning seeds"
     )
     abl.add_argument("scenarios", nargs="*")
     abl.add_argument("--out", default="runs/ablation")
     abl.add_argument("--duration", type=float)
+    abl.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
     abl.add_argument("--quiet", action="store_true")
     abl.set_defaults(func=_ablation)
     fly = sub.add_parser("fly", help="fly one scenario with one controller")

@@ -8,6 +8,7 @@ to it. Every controller flies the same scenario file with the same seed, so the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -194,33 +195,78 @@ class Variant:
     kwargs: Mapping[str, Any] = field(default_factory=dict)
     info: Mapping[str, Any] = field(default_factory=dict)
 
+    def factory(self, deterministic: bool = False) -> Callable[..., Any]:
+        """The controller factory ``(trajectory, params, dt) -> controller`` of this variant.
+
+        ``deterministic`` (MPCs only) removes what makes two runs of one configuration differ on
+        a busy machine: the QP's wall-clock time limit, and for a learner the latency taken
+        from the measured update time, fixed instead at one control step (what a 20-iteration
+        update of ~17 ms gets here).
+        """
+        from functools import partial
+
+        from mpc_pinn.controllers import MPCController
+        from mpc_pinn.mpc import MPCConfig, OSQPSettings
+
+        cls = CONTROLLERS[self.controller]
+        kwargs = dict(self.kwargs)
+        if deterministic and isinstance(cls, type) and issubclass(cls, MPCController):
+            kwargs.setdefault("config", MPCConfig(osqp=OSQPSettings(time_limit_s=0.0)))
+            if getattr(cls, "learn", False):
+                kwargs.setdefault("latency_steps", 1)
+        return partial(cls, **kwargs)
+
 
 def study(
     variants: Sequence[Variant],
     scenarios: Sequence[str] = DEFAULT_SCENARIOS,
+    seeds: Sequence[int | None] = (None,),
     duration_s: float | None = None,
     progress: Callable[[str], None] | None = None,
+    deterministic: bool = False,
 ) -> list[dict[str, Any]]:
-    """Fly every variant on every scenario: RMSE, max error, learner counts, real-time factor."""
-    from functools import partial
+    """Fly every variant on every scenario and seed (None: the scenario's own).
 
+    Returns:
+        One row per run: scenario, seed, variant, controller, the variant's ``info``, RMSE and
+        max error (m), learner updates and acceptances, update time p50 (s), real-time factor.
+    """
     rows = []
-    for name in scenarios:
+    runs = [(name, seed) for name in scenarios for seed in seeds]
+    for k, (name, seed) in enumerate(runs):
         sc = load_scenario(name)
         if duration_s is not None:
             sc = sc.with_overrides(duration_s=duration_s)
-        for v in variants:
+        if seed is not None:
+            sc = sc.with_overrides(seed=seed)
+        for j, v in enumerate(variants):
             if progress:
-                progress(f"{sc.name}: {v.label}")
-            s = summarize(run(sc, partial(CONTROLLERS[v.controller], **v.kwargs)))
+                done = k * len(variants) + j + 1
+                progress(f"[{done}/{len(runs) * len(variants)}] {sc.name} seed {sc.seed}: "
+                         f"{v.label}")  # fmt: skip
+            s = summarize(run(sc, v.factory(deterministic)))
             rows.append({
-                "scenario": sc.name, "variant": v.label, "controller": v.controller, **v.info,
+                "scenario": sc.name, "seed": sc.seed, "variant": v.label,
+                "controller": v.controller, **v.info,
                 "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
                 "updates": s.get("learner_updates", 0), "accepted": s.get("learner_accepted", 0),
                 "update_s_p50": s.get("learner_update_s_p50", float("nan")),
                 "realtime_factor": s["realtime_factor"],
             })  # fmt: skip
     return rows
+
+
+def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (variant, scenario) over seeds: RMSE mean and standard deviation (m), runs."""
+    groups: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        groups.setdefault((r["variant"], r["scenario"]), []).append(r["pos_rmse_m"])
+    out = []
+    for (variant, scenario), v in groups.items():
+        sd = float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")
+        out.append({"variant": variant, "scenario": scenario, "runs": len(v),
+                    "pos_rmse_mean_m": float(np.mean(v)), "pos_rmse_sd_m": sd})  # fmt: skip
+    return out
 
 
 #: (samples per update, iterations per update) of the cadence study; the first is the paper's.
@@ -233,39 +279,57 @@ def cadence_study(
     controller: str = "pinn-online",
     duration_s: float | None = None,
     progress: Callable[[str], None] | None = None,
+    seeds: Sequence[int | None] = (None,),
 ) -> list[dict[str, Any]]:
-    """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run."""
-    from mpc_pinn.learner import LearnerConfig
+    """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run.
 
+    Every other learner setting is the controller's default. The learner's latency is the
+    measured update time (a 200-iteration update takes ~10 control steps), so these runs are
+    not deterministic.
+    """
+    from mpc_pinn.controllers.pinn import default_learner_config
+
+    cls = CONTROLLERS[controller]
+    base = default_learner_config(cls.cbp, cls.lr)
     hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
+    train_fraction = 1.0 - 1.0 / base.holdout_every  # the rest is held out for the gate
     variants = [
         Variant(
             f"{samples} / {iterations}",
             controller,
-            {"learner": LearnerConfig(batch_samples=samples, iterations=iterations, mode="sync")},
+            {"learner": dataclasses.replace(base, batch_samples=samples, iterations=iterations)},
             {
                 "samples_per_update": samples,
                 "iterations_per_update": iterations,
-                "update_period_s": samples / (0.8 * hz),  # 1 in 5 samples is held out
+                "update_period_s": samples / (train_fraction * hz),
             },
         )
         for samples, iterations in cadences
     ]
-    return study(variants, scenarios, duration_s, progress)
+    return study(variants, scenarios, seeds, duration_s, progress)
 
 
 #: Learning rates of the hybrid's study; the first is the paper's.
 HYBRID_LRS = (2e-3, 5e-4, 2e-4, 1e-4)
 
+#: Observer gains per step of the study, for every controller with the observer.
+OBSERVER_GAINS = (0.3, 0.5, 0.7, 0.9)
+
+#: Seeds the design choices are made on: not the shipped scenarios' seed 0 that ``compare``
+#: reports, so the reported runs are not the ones the choices were tuned on.
+TUNING_SEEDS = (1, 2, 3)
+
 
 def ablation_variants() -> list[Variant]:
-    """The design choices of the learning PINN-MPCs, each measured against its alternatives.
+    """The design choices of the PINN-MPCs and the observer, each against its alternatives.
 
     * How much of the network's Jacobian the MPC uses (:class:`~mpc_pinn.pinn.model.Jacobian`),
       for ``pinn-online`` and ``pinn-online-dob``.
+    * The collocation points redrawn at every update instead of every 10.
     * The hybrid's learning target: the measured next state less the observer's share (the
       default), or the measured next state itself.
-    * The hybrid's learning rate (with the default Jacobian and target).
+    * The hybrid's learning rate.
+    * The observer gain, alike for ``dob`` and both hybrids.
     """
     from mpc_pinn.controllers.pinn import default_learner_config
     from mpc_pinn.pinn.model import Jacobian
@@ -275,6 +339,14 @@ def ablation_variants() -> list[Variant]:
         for c in ("pinn-online", "pinn-online-dob")
         for j in Jacobian
     ]
+    out.append(
+        Variant(
+            "pinn-online collocation redrawn every update",
+            "pinn-online",
+            {"learner": dataclasses.replace(default_learner_config(), collocation_refresh=1)},
+            {"collocation_refresh": 1},
+        )
+    )
     out.append(
         Variant(
             "pinn-online-dob target=x_next",
@@ -291,5 +363,10 @@ def ablation_variants() -> list[Variant]:
             {"lr": lr},
         )
         for lr in HYBRID_LRS
+    ]
+    out += [
+        Variant(f"{c} gain={g:g}", c, {"gain": g}, {"gain": g})
+        for c in ("dob", "pinn-offline-dob", "pinn-online-dob")
+        for g in OBSERVER_GAINS
     ]
     return out

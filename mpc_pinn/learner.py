@@ -223,6 +223,10 @@ class OnlineLearner:
     ) -> None:
         self.config = config or LearnerConfig()
         c = self.config
+        if Mode(c.mode) is Mode.PROCESS:
+            raise ConfigError(
+                "OnlineLearner trains in this process; for mode='process' build a ProcessLearner"
+            )
         self._lock = threading.Lock()
         self._live = net
         self._train = copy.deepcopy(net)
@@ -250,7 +254,7 @@ class OnlineLearner:
         self._count = 0
         self.stats: dict[str, Any] = {
             "samples": 0, "refused": 0, "updates": 0, "accepted": 0, "rejected": 0,
-            "update_s": [], "replaced_units": 0, "last_gate": {},
+            "update_s": [], "replaced_units": 0, "last_gate": {}, "collocation_draws": [],
         }  # fmt: skip
         self._nominal = NominalModel(net.params, net.dt, "plant", net.substeps, 1, jit=False)
         self._worker: threading.Thread | None = None
@@ -258,6 +262,8 @@ class OnlineLearner:
         self._running = False
         self._queued: _Samples | None = None
         self._pool: CollocationPool | None = None
+        self._pool_age = 0  # updates the current pool has served
+        self._pool_flown = 0  # flown samples when it was drawn
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -335,7 +341,8 @@ class OnlineLearner:
     def summary(self) -> dict[str, Any]:
         """Counts and update-time percentiles."""
         t = np.asarray(self.stats["update_s"])
-        return {k: v for k, v in self.stats.items() if k not in ("update_s", "last_gate")} | {
+        lists = ("update_s", "last_gate", "collocation_draws")
+        return {k: v for k, v in self.stats.items() if k not in lists} | {
             "update_s_p50": float(np.percentile(t, 50)) if t.size else float("nan"),
             "update_s_p99": float(np.percentile(t, 99)) if t.size else float("nan"),
         }
@@ -432,25 +439,37 @@ class OnlineLearner:
             if self._cbp is not None:
                 self._cbp.step([h.detach() for h in hidden])
         self._replay.extend(xb, ub, tgt_b, nom_b)
-        self._gate(float(loss.detach()))
+        # The update's time is recorded before the gate publishes its result: a reader that sees
+        # ``accepted`` grow then finds this update's time at ``update_s[-1]``.
         self.stats["update_s"].append(time.perf_counter() - tic)
+        self._gate(float(loss.detach()))
         if self._cbp is not None:
             self.stats["replaced_units"] = int(self._cbp.replaced_total)
 
     def _collocation_pool(self, xb: torch.Tensor, ub: torch.Tensor) -> CollocationPool:
         """The physics loss's points, redrawn every ``collocation_refresh`` updates.
 
-        80% are flown states (the batch and the reservoir) perturbed, the rest uniform over
-        the envelope; their nominal derivatives are computed once per pool.
+        They are also redrawn whenever the flown data they are anchored on has doubled, so the
+        first pools (anchored on the first few samples) do not stay for long. 80% are flown
+        states (the batch and the reservoir) perturbed, the rest uniform over the envelope;
+        their nominal derivatives are computed once per pool.
         """
         c = self.config
-        if self._pool is None or self.stats["updates"] % c.collocation_refresh == 0:
+        flown = self._replay.seen + xb.shape[0]
+        if (
+            self._pool is None
+            or self._pool_age >= c.collocation_refresh
+            or flown >= 2 * self._pool_flown
+        ):
             anchors = (torch.cat((xb, self._replay.x)), torch.cat((ub, self._replay.u)))
             n_pool = max(10 * c.collocation_per_iteration, 500)
             points = sample_collocation(
                 n_pool, self._gen, Envelope(), self._train.params, anchors, 0.8
             )
             self._pool = CollocationPool(self._train, *points)
+            self.stats["collocation_draws"].append(self.stats["updates"] + 1)
+            self._pool_age, self._pool_flown = 0, flown
+        self._pool_age += 1
         return self._pool
 
     def _add_replay(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:

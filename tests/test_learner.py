@@ -37,6 +37,16 @@ def test_updates_come_every_batch_and_holdout_samples_are_not_trained_on(windy: 
     assert s["accepted"] + s["rejected"] == 4 and s["update_s_p50"] > 0
 
 
+def test_collocation_points_follow_the_flown_data(windy: Dataset) -> None:
+    cfg = LearnerConfig(iterations=1, batch_samples=8, holdout_every=1000, collocation_refresh=10)
+    learner = OnlineLearner(PINN("residual"), cfg)
+    stream(learner, windy, 8 * 30)
+    # Redrawn when the flown data has doubled (8, 16, 32, 64, 128 samples), then every 10.
+    assert learner.stats["collocation_draws"] == [1, 2, 4, 8, 16, 26]
+    with pytest.raises(ConfigError, match="ProcessLearner"):
+        OnlineLearner(PINN("residual"), LearnerConfig(mode="process"))
+
+
 def test_absurd_and_nan_samples_are_refused_and_counted(windy: Dataset) -> None:
     learner = OnlineLearner(PINN("full"), LearnerConfig(**FAST))
     x, u, y = windy.x[0], windy.u[0], windy.y[0]

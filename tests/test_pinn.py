@@ -97,27 +97,31 @@ def test_precomputed_loss_equals_the_loss_and_its_gradient(structure: str) -> No
     from mpc_pinn.pinn.checkpoint import shipped_checkpoint
 
     net, _ = load_checkpoint(shipped_checkpoint(structure))  # fitted normalisation, non-zero
-    x, u = random_inputs(64, seed=3)
-    with torch.no_grad():
-        nom = net.nominal_derivative(x, u)
-        target = nom + 0.3 * torch.randn(64, 13, generator=torch.Generator().manual_seed(4))
+    gen = torch.Generator().manual_seed(4)
+    steps = []  # different samples in each of three steps
+    for seed in (3, 5, 6):
+        x, u = random_inputs(64, seed=seed)
+        with torch.no_grad():
+            nom = net.nominal_derivative(x, u)
+        steps.append((x, u, nom + 0.3 * torch.randn(64, 13, generator=gen), nom))
+    stacked = (torch.stack(parts) for parts in zip(*steps, strict=True))
+    pre = PrecomputedDerivativeLoss(net, *stacked)
 
     def grads(loss: torch.Tensor) -> list[torch.Tensor]:
         net.zero_grad()
         loss.backward()
         return [p.grad.clone() for p in net.parameters()]
 
-    want, hidden_want = per_sample_derivative_loss(net, x, u, target, nom)
-    pre = PrecomputedDerivativeLoss(net, x.expand(2, -1, -1), u.expand(2, -1, -1),
-                                    target.expand(2, -1, -1), nom.expand(2, -1, -1))  # fmt: skip
-    got, hidden_got = pre(net, 1)
-    assert got.shape == want.shape == (64, 1) and got.dtype == torch.float32
-    torch.testing.assert_close(got.double(), want, rtol=1e-4, atol=1e-7)
-    for h_got, h_want in zip(hidden_got, hidden_want, strict=True):
-        torch.testing.assert_close(h_got, h_want)
-    g_want, g_got = grads(want.sum()), grads(got.sum())
-    for a, b in zip(g_got, g_want, strict=True):
-        torch.testing.assert_close(a.double(), b.double(), rtol=1e-3, atol=1e-6)
+    for i, (x, u, target, nom) in enumerate(steps):
+        want, hidden_want = per_sample_derivative_loss(net, x, u, target, nom)
+        got, hidden_got = pre(net, i)
+        assert got.shape == want.shape == (64, 1) and got.dtype == torch.float32
+        torch.testing.assert_close(got.double(), want, rtol=1e-4, atol=1e-7)
+        for h_got, h_want in zip(hidden_got, hidden_want, strict=True):
+            torch.testing.assert_close(h_got, h_want)
+        g_want, g_got = grads(want.sum()), grads(got.sum())
+        for a, b in zip(g_got, g_want, strict=True):
+            torch.testing.assert_close(a.double(), b.double(), rtol=1e-3, atol=1e-6)
 
 
 def test_data_loss_is_zero_on_data_the_model_generated(flights: Dataset) -> None:

@@ -14,6 +14,7 @@ from mpc_pinn.controllers import MPCController, PINNController, PINNOnlineContro
 from mpc_pinn.controllers.pid import PIDController
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.learner import LearnerConfig
+from mpc_pinn.models import NominalModel
 from mpc_pinn.mpc import MPCConfig, OSQPSettings
 from mpc_pinn.pinn.checkpoint import load_checkpoint, save_checkpoint, shipped_checkpoint
 from mpc_pinn.pinn.data import fly
@@ -104,6 +105,8 @@ def test_jacobian_options_keep_the_prediction_and_drop_only_the_named_columns(st
         PINNModel(full_net, jit=False, jacobian="velocity")
     with pytest.raises(ConfigError, match="jacobian must be one of"):
         PINNModel(net, jit=False, jacobian="partial")
+    with pytest.raises(ConfigError, match="nominal model steps with rk4"):
+        PINNModel(net, jit=False, nominal=NominalModel(integrator="rk4", jit=False))
 
 
 def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_path: Path) -> None:

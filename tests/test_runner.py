@@ -177,17 +177,22 @@ def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
 
 
 def test_study_flies_each_variant_with_its_arguments() -> None:
-    from mpc_pinn.compare import HYBRID_LRS, Variant, ablation_variants, study
+    from mpc_pinn.compare import HYBRID_LRS, OBSERVER_GAINS, Variant, ablation_variants, study
+    from mpc_pinn.params import CRAZYFLIE
     from mpc_pinn.pinn.model import Jacobian
+    from mpc_pinn.trajectories import Hover
 
-    variants = [
-        Variant("whole", "pinn-online", {"jacobian": "network"}, {"jacobian": "network"}),
-        Variant("none", "pinn-online", {"jacobian": "none"}, {"jacobian": "none"}),
-    ]
-    rows = study(variants, ["square_wind"], duration_s=3.0)
-    assert [(r["variant"], r["jacobian"]) for r in rows] == [("whole", "network"), ("none", "none")]
-    assert all(r["updates"] >= 3 and r["realtime_factor"] > 0 for r in rows)
-    assert rows[0]["pos_rmse_m"] != rows[1]["pos_rmse_m"]  # the argument reached the controller
+    none = Variant("none", "pinn-online", {"jacobian": "none"}, {"jacobian": "none"})
+    ctl = none.factory(deterministic=True)(Hover(), CRAZYFLIE, 1 / 48)
+    assert ctl.model.jacobian is Jacobian.NONE and ctl.latency_steps == 1
+    assert ctl.config.osqp.time_limit_s == 0.0
+    variants = [Variant("whole", "pinn-online", {"jacobian": "network"}), none, none]
+    rows = study(variants, ["square_wind"], seeds=[5], duration_s=3.0, deterministic=True)
+    assert [(r["variant"], r["seed"]) for r in rows] == [("whole", 5), ("none", 5), ("none", 5)]
+    assert rows[1]["jacobian"] == "none" and all(r["updates"] >= 3 for r in rows)
+    # Deterministic: the same variant twice flies the same; another variant does not.
+    assert rows[1]["pos_rmse_m"] == rows[2]["pos_rmse_m"] != rows[0]["pos_rmse_m"]
     labels = [v.label for v in ablation_variants()]
     assert all(f"pinn-online jacobian={j.value}" in labels for j in Jacobian)
     assert all(f"pinn-online-dob lr={lr:g}" in labels for lr in HYBRID_LRS)
+    assert all(f"dob gain={g:g}" in labels for g in OBSERVER_GAINS)

@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.controllers.base import Transition
-from mpc_pinn.controllers.mpc import DOBController, MPCController
+from mpc_pinn.controllers.mpc import DOBController, MPCController, nominal_model
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.learner import LearnerConfig, OnlineLearner, ProcessLearner
 from mpc_pinn.mpc import MPCConfig
@@ -96,7 +96,10 @@ class _PINNMixin:
         path = checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
         net, _ = load_checkpoint(path)
         self.checkpoint = str(path)
-        model = PINNModel(net, config.horizon, config.jit, jacobian)
+        nominal = nominal_model(
+            net.params, net.dt, "plant", net.substeps, config.horizon, config.jit
+        )
+        model = PINNModel(net, config.horizon, config.jit, jacobian, nominal)
         self.learner: OnlineLearner | ProcessLearner | None = None
         self._k = 0
         self._scheduled: list[tuple[int, Any]] = []
@@ -114,7 +117,10 @@ class _PINNMixin:
         if self.learner is None:
             return
         if isinstance(self.learner, ProcessLearner):
-            self.model.set_network(self.learner.net)  # type: ignore[attr-defined]
+            net = self.learner.net
+            if net is not self.model.net:  # type: ignore[attr-defined]
+                self.model.set_network(net)  # type: ignore[attr-defined]
+                self.applied_updates += 1
             return
         while self._scheduled and self._scheduled[0][0] <= self._k:
             _, net = self._scheduled.pop(0)
@@ -144,10 +150,7 @@ class _PINNMixin:
             log.error("%s", err)
             return {"learner_error": str(err)}
         s = self.learner.summary()
-        out = {f"learner_{k}": v for k, v in s.items()}
-        if not isinstance(self.learner, ProcessLearner):
-            out["learner_applied"] = self.applied_updates
-        return out
+        return {f"learner_{k}": v for k, v in s.items()} | {"learner_applied": self.applied_updates}
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
     def step(self, t: float, x: np.ndarray) -> np.ndarray:

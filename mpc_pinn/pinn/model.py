@@ -56,10 +56,19 @@ class PINNModel:
         net: The network (the learner swaps in new ones with :meth:`set_network`).
         horizon: Horizon length the nominal linearisation is compiled for.
         jit: Compile the nominal linearisation (``residual``).
+        jacobian: How much of the network's Jacobian :meth:`linearize` uses
+            (:class:`Jacobian`; only ``network`` for a ``full`` network).
+        nominal: A nominal model to share (compiling one costs ~1 s); it must step like the
+            network's: the plant integrator with the network's parameters, dt and substeps.
     """
 
     def __init__(
-        self, net: PINN, horizon: int = 20, jit: bool = True, jacobian: str = "network"
+        self,
+        net: PINN,
+        horizon: int = 20,
+        jit: bool = True,
+        jacobian: str = "network",
+        nominal: NominalModel | None = None,
     ) -> None:
         try:
             self.jacobian = Jacobian(jacobian)
@@ -73,7 +82,18 @@ class PINNModel:
                 "whole model: its Jacobian cannot be left out)"
             )
         self.dt = net.dt
-        self.nominal = NominalModel(net.params, net.dt, "plant", net.substeps, horizon, jit)
+        if nominal is not None and (
+            nominal.integrator != "plant"
+            or (nominal.params, nominal.dt, nominal.substeps) != (net.params, net.dt, net.substeps)
+        ):
+            raise ConfigError(
+                f"PINNModel nominal model steps with {nominal.integrator} at dt {nominal.dt} s, "
+                f"{nominal.substeps} substeps; the network with plant at dt {net.dt} s, "
+                f"{net.substeps} substeps (and its own parameters)"
+            )
+        self.nominal = nominal or NominalModel(
+            net.params, net.dt, "plant", net.substeps, horizon, jit
+        )
         self._g = net.output_map().numpy()
         # Which of the 17 inputs' (x, u) columns of the network's Jacobian the MPC sees.
         self._columns = np.zeros(NX + NU, dtype=bool)
