@@ -313,7 +313,7 @@ def cadence_study(
 HYBRID_LRS = (2e-3, 5e-4, 2e-4, 1e-4)
 
 #: Observer gains per step of the study, for every controller with the observer.
-OBSERVER_GAINS = (0.3, 0.5, 0.7, 0.9)
+OBSERVER_GAINS = (0.3, 0.5, 0.7, 0.9, 1.0)
 
 #: Seeds the design choices are made on: not the shipped scenarios' seed 0 that ``compare``
 #: reports, so the reported runs are not the ones the choices were tuned on.

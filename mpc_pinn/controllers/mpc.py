@@ -34,6 +34,14 @@ log = logging.getLogger(__name__)
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_PID = 0, 1, 2
 
 
+#: Observer gain L per step of every controller with the disturbance observer (``dob`` and the
+#: PINN hybrids alike). Chosen by ``mpc-pinn ablation`` on tuning seeds: RMSE falls as L grows
+#: (``dob`` 0.11 / 0.12 cm on square / lemniscate wind at 0.3, 0.074 / 0.081 at 0.9, 0.073 /
+#: 0.078 at 1), because the simulated state is measured without noise, so little filtering is
+#: needed. 0.9 (time constant 9 ms) keeps some filtering; with sensor noise it must come down.
+DEFAULT_OBSERVER_GAIN = 0.9
+
+
 @lru_cache(maxsize=8)
 def nominal_model(
     params: CrazyflieParams, dt: float, integrator: str, substeps: int, horizon: int, jit: bool
@@ -180,8 +188,7 @@ class DOBController(MPCController):
         d̂ ← d̂ + L (v_meas − v_pred) / dt  =  (1 − L) d̂ + L a_resid
 
     i.e. a first-order low-pass of the residual acceleration a_resid the nominal model failed to
-    predict. With the default L = 0.3 at 48 Hz its time constant is −dt / ln(1 − L) ≈ 58 ms:
-    fast enough to follow gusts, slow enough to average the per-step randomness.
+    predict, with time constant −dt / ln(1 − L) at 48 Hz (see :data:`DEFAULT_OBSERVER_GAIN`).
 
     Args:
         trajectory: Reference trajectory.
@@ -201,7 +208,7 @@ class DOBController(MPCController):
         dt: float,
         config: MPCConfig | None = None,
         model: PredictionModel | None = None,
-        gain: float = 0.3,
+        gain: float = DEFAULT_OBSERVER_GAIN,
     ) -> None:
         if not 0 < gain <= 1:
             raise ConfigError(f"DOBController gain must be in (0, 1], got {gain!r}")

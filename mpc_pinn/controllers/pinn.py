@@ -34,7 +34,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.controllers.base import Transition
-from mpc_pinn.controllers.mpc import DOBController, MPCController, nominal_model
+from mpc_pinn.controllers.mpc import (
+    DEFAULT_OBSERVER_GAIN,
+    DOBController,
+    MPCController,
+    nominal_model,
+)
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.learner import LearnerConfig, OnlineLearner, ProcessLearner
 from mpc_pinn.mpc import MPCConfig
@@ -263,7 +268,7 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         config: MPCConfig | None = None,
         checkpoint: str | Path | None = None,
         learner: LearnerConfig | None = None,
-        gain: float = 0.3,
+        gain: float = DEFAULT_OBSERVER_GAIN,
         latency_steps: int | None = None,
         jacobian: str = DEFAULT_JACOBIAN,
         observer_in_target: bool = True,
