@@ -18,9 +18,10 @@ the velocity columns (:data:`DEFAULT_JACOBIAN`). Learned from closed-loop data, 
 slopes in position, attitude, rates and thrust are not identifiable: the controller's commands
 are correlated with the very disturbance they answer, so a regression on (x, u) credits the
 commands with part of the wind. Planned against those slopes the MPC tracks worse
-(``mpc-pinn ablation``, README: ``pinn-online`` 1.2–1.4 cm on the wind scenarios with the whole
-Jacobian, 0.8–0.9 cm with the velocity columns or none). Offline, on dithered excitation, the
-whole Jacobian does no harm (``pinn-offline`` tracks the same either way).
+(``mpc-pinn ablation``, README: ``pinn-online`` 0.90 / 0.83 cm on square / lemniscate wind with
+the whole Jacobian, 0.72 / 0.57 with the velocity columns, 0.71 / 0.68 with none). Offline, on
+dithered excitation, the whole Jacobian does no harm (``pinn-offline`` tracks the same either
+way).
 """
 
 from __future__ import annotations
@@ -256,8 +257,8 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
     learn: ClassVar[bool] = True
     cbp: ClassVar[bool] = True
     #: A tenth of the paper's: the observer follows what changes fast, so the network is left
-    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``, README:
-    #: ~0.10 / 0.09 cm on square / lemniscate wind, against ~0.14 / 0.15 at 2e-3).
+    #: to learn slowly what a function of (x, u) can know (``mpc-pinn ablation``, README: at
+    #: 2e-3 one tuning seed of the square went wrong; from 5e-4 down the rates are alike).
     lr: ClassVar[float] = 2e-4
 
     def __init__(
