@@ -193,7 +193,9 @@ class PINNController(_PINNMixin, MPCController):
         dt: Control period, s.
         config: MPC settings (the same defaults as every MPC here).
         checkpoint: PINN checkpoint; default the shipped residual one.
-        learner: Online-learning settings (learning controllers only).
+        learner: Online-learning settings (learning controllers only); default
+            ``default_learner_config(cls.cbp, cls.lr)``. A config given here is used as is,
+            its ``lr`` included.
         latency_steps: Steps between an update's batch and its weights reaching the controller
             (synchronous learner); None: the update's measured wall time over dt.
         jacobian: How much of the network's Jacobian the linearisation uses
@@ -244,7 +246,8 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         dt: Control period, s.
         config: MPC settings.
         checkpoint: PINN checkpoint; default the shipped residual one.
-        learner: Online-learning settings.
+        learner: Online-learning settings; default ``default_learner_config(True, 2e-4)``
+            (:attr:`lr`). A config given here is used as is, its ``lr`` included.
         gain: Observer gain per step (as ``dob``).
         latency_steps: As for :class:`PINNController`.
         jacobian: As for :class:`PINNController`.
