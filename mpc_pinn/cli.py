@@ -10,6 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mpc_pinn.controllers import CONTROLLERS, make_controller
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.metrics import summarize
@@ -290,27 +292,35 @@ def _say(args: argparse.Namespace) -> Callable[[str], None]:
 
 
 def _cadence(args: argparse.Namespace) -> int:
-    from mpc_pinn.compare import DEFAULT_SCENARIOS, cadence_study
+    from mpc_pinn import compare as cmp
 
-    rows = cadence_study(
-        args.scenarios or DEFAULT_SCENARIOS,
+    seeds = _seeds(args.seeds, cmp.TUNING_SEEDS)
+    rows = cmp.cadence_study(
+        args.scenarios or cmp.DEFAULT_SCENARIOS,
         duration_s=args.duration,
         progress=_say(args),
-        seeds=_seeds(args.seeds, (None,)),
+        seeds=seeds,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "cadence.json").write_text(json.dumps(rows, indent=1) + "\n")
-    print("| scenario | seed | samples / update | iterations | update every | RMSE cm | max cm "
-          "| updates (accepted) | update s p50 |")  # fmt: skip
-    print("|" + "---|" * 9)
+    means = {(a["variant"], a["scenario"]): a for a in cmp.aggregate(rows)}
+    print(f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, seeds))}")
+    print("| scenario | samples / update | iterations | update every | RMSE cm "
+          "| updates (accepted, mean) | update s p50 |")  # fmt: skip
+    print("|" + "---|" * 7)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
+        groups.setdefault((r["variant"], r["scenario"]), []).append(r)
+    for (variant, scenario), group in groups.items():
+        a, r = means[(variant, scenario)], group[0]
+        accepted = np.mean([g["accepted"] for g in group])
+        update_s = np.median([g["update_s_p50"] for g in group])
         print(
-            f"| {r['scenario']} | {r['seed']} | {r['samples_per_update']} | "
-            f"{r['iterations_per_update']} | "
-            f"{r['update_period_s']:.2f} s | {100 * r['pos_rmse_m']:.2f} | "
-            f"{100 * r['pos_max_m']:.2f} | {r['updates']} ({r['accepted']}) | "
-            f"{r['update_s_p50']:.3f} |"
+            f"| {scenario} | {r['samples_per_update']} | {r['iterations_per_update']} | "
+            f"{r['update_period_s']:.2f} s | "
+            f"{100 * a['pos_rmse_mean_m']:.3f} ± {100 * a['pos_rmse_sd_m']:.3f} | "
+            f"{r['updates']} ({accepted:.0f}) | {update_s:.3f} |"
         )
     print(f"wrote {out / 'cadence.json'}")
     return 0
@@ -372,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     cad.add_argument("scenarios", nargs="*")
     cad.add_argument("--out", default="runs/cadence")
     cad.add_argument("--duration", type=float)
-    cad.add_argument("--seeds", help="comma-separated scenario seeds (default: the scenario's)")
+    cad.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
     cad.add_argument("--quiet", action="store_true")
     cad.set_defaults(func=_cadence)
     abl = sub.add_parser(

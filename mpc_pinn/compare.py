@@ -206,12 +206,14 @@ class Variant:
         from functools import partial
 
         from mpc_pinn.controllers import MPCController
-        from mpc_pinn.mpc import MPCConfig, OSQPSettings
+        from mpc_pinn.mpc import MPCConfig
 
         cls = CONTROLLERS[self.controller]
         kwargs = dict(self.kwargs)
         if deterministic and isinstance(cls, type) and issubclass(cls, MPCController):
-            kwargs.setdefault("config", MPCConfig(osqp=OSQPSettings(time_limit_s=0.0)))
+            config = kwargs.get("config") or MPCConfig()
+            no_limit = dataclasses.replace(config.osqp, time_limit_s=0.0)
+            kwargs["config"] = dataclasses.replace(config, osqp=no_limit)
             if getattr(cls, "learn", False):
                 kwargs.setdefault("latency_steps", 1)
         return partial(cls, **kwargs)
@@ -309,8 +311,8 @@ def cadence_study(
     return study(variants, scenarios, seeds, duration_s, progress)
 
 
-#: Learning rates of the hybrid's study; the first is the paper's.
-HYBRID_LRS = (2e-3, 5e-4, 2e-4, 1e-4)
+#: Learning rates of the study, for ``pinn-online`` and the hybrid; the first is the paper's.
+LEARNING_RATES = (2e-3, 5e-4, 2e-4, 1e-4)
 
 #: Observer gains per step of the study, for every controller with the observer.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 0.9, 1.0)
@@ -324,11 +326,12 @@ def ablation_variants() -> list[Variant]:
     """The design choices of the PINN-MPCs and the observer, each against its alternatives.
 
     * How much of the network's Jacobian the MPC uses (:class:`~mpc_pinn.pinn.model.Jacobian`),
-      for ``pinn-online`` and ``pinn-online-dob``.
+      for ``pinn-offline``, ``pinn-online`` and ``pinn-online-dob``.
+    * Continual backprop against plain Adam (``pinn-online-adam`` as it is).
     * The collocation points redrawn at every update instead of every 10.
+    * The learning rate of ``pinn-online`` and of the hybrid.
     * The hybrid's learning target: the measured next state less the observer's share (the
       default), or the measured next state itself.
-    * The hybrid's learning rate.
     * The observer gain, alike for ``dob`` and both hybrids.
     """
     from mpc_pinn.controllers.pinn import default_learner_config
@@ -336,9 +339,10 @@ def ablation_variants() -> list[Variant]:
 
     out = [
         Variant(f"{c} jacobian={j.value}", c, {"jacobian": j.value}, {"jacobian": j.value})
-        for c in ("pinn-online", "pinn-online-dob")
+        for c in ("pinn-offline", "pinn-online", "pinn-online-dob")
         for j in Jacobian
     ]
+    out.append(Variant("pinn-online-adam", "pinn-online-adam", {}, {"cbp": False}))
     out.append(
         Variant(
             "pinn-online collocation redrawn every update",
@@ -356,13 +360,9 @@ def ablation_variants() -> list[Variant]:
         )
     )
     out += [
-        Variant(
-            f"pinn-online-dob lr={lr:g}",
-            "pinn-online-dob",
-            {"learner": default_learner_config(lr=lr)},
-            {"lr": lr},
-        )
-        for lr in HYBRID_LRS
+        Variant(f"{c} lr={lr:g}", c, {"learner": default_learner_config(lr=lr)}, {"lr": lr})
+        for c in ("pinn-online", "pinn-online-dob")
+        for lr in LEARNING_RATES
     ]
     out += [
         Variant(f"{c} gain={g:g}", c, {"gain": g}, {"gain": g})

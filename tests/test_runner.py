@@ -177,7 +177,8 @@ def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
 
 
 def test_study_flies_each_variant_with_its_arguments() -> None:
-    from mpc_pinn.compare import HYBRID_LRS, OBSERVER_GAINS, Variant, ablation_variants, study
+    from mpc_pinn.compare import LEARNING_RATES, OBSERVER_GAINS, Variant, ablation_variants, study
+    from mpc_pinn.mpc import MPCConfig
     from mpc_pinn.params import CRAZYFLIE
     from mpc_pinn.pinn.model import Jacobian
     from mpc_pinn.trajectories import Hover
@@ -186,6 +187,9 @@ def test_study_flies_each_variant_with_its_arguments() -> None:
     ctl = none.factory(deterministic=True)(Hover(), CRAZYFLIE, 1 / 48)
     assert ctl.model.jacobian is Jacobian.NONE and ctl.latency_steps == 1
     assert ctl.config.osqp.time_limit_s == 0.0
+    own = Variant("own", "dob", {"config": MPCConfig(horizon=15)}).factory(deterministic=True)
+    ctl = own(Hover(), CRAZYFLIE, 1 / 48)  # a variant's own config keeps all but the limit
+    assert ctl.config.horizon == 15 and ctl.config.osqp.time_limit_s == 0.0
     variants = [Variant("whole", "pinn-online", {"jacobian": "network"}), none, none]
     rows = study(variants, ["square_wind"], seeds=[5], duration_s=3.0, deterministic=True)
     assert [(r["variant"], r["seed"]) for r in rows] == [("whole", 5), ("none", 5), ("none", 5)]
@@ -194,5 +198,5 @@ def test_study_flies_each_variant_with_its_arguments() -> None:
     assert rows[1]["pos_rmse_m"] == rows[2]["pos_rmse_m"] != rows[0]["pos_rmse_m"]
     labels = [v.label for v in ablation_variants()]
     assert all(f"pinn-online jacobian={j.value}" in labels for j in Jacobian)
-    assert all(f"pinn-online-dob lr={lr:g}" in labels for lr in HYBRID_LRS)
+    assert all(f"pinn-online-dob lr={lr:g}" in labels for lr in LEARNING_RATES)
     assert all(f"dob gain={g:g}" in labels for g in OBSERVER_GAINS)
