@@ -12,9 +12,16 @@ discarded and the training copy returns to the live weights. Every rejection is 
 counted. The swap is one reference assignment under a lock, so a reader sees the old or the new
 network, never a mix.
 
-Modes: ``sync`` trains inside :meth:`OnlineLearner.push` (deterministic under a seed; for tests
-and the paper's experiments); ``background`` trains in a worker thread, and ``push`` never waits
-for it (a batch that completes while an update runs is merged into the next one).
+Modes: ``sync`` trains inside :meth:`OnlineLearner.push` (deterministic under a seed; for tests,
+the paper's experiments and the controllers' emulated background learning); ``background``
+trains in a worker thread, and ``push`` never waits for it (a batch that completes while an
+update runs is merged into the next one); ``process`` is :class:`ProcessLearner`, a synchronous
+learner in a child process.
+
+An update costs ~17 ms for the controllers' 10 samples / 20 iterations here: what does not
+depend on the weights (nominal predictions, replay draws, collocation points and their
+targets) is computed once per sample, pool or update, and a step runs only the layers, the loss
+(:class:`~mpc_pinn.pinn.losses.PrecomputedDerivativeLoss`), Adam and continual backprop.
 """
 
 from __future__ import annotations
@@ -77,7 +84,8 @@ class LearnerConfig:
         replay_capacity: Size of the reservoir of older samples.
         replay_per_iteration: Replay samples mixed into each step.
         collocation_per_iteration: Collocation points of the physics loss per step.
-        collocation_refresh: Updates between redraws of the pool of collocation points.
+        collocation_refresh: Updates between redraws of the pool of collocation points (it is
+            also redrawn whenever the flown data it is anchored on has doubled).
         physics_weight: Weight of the physics loss.
         disturbance: Disturbance model f̂ of the physics loss.
         holdout_every: Every this-many-th sample is held out for the acceptance gate.

@@ -63,10 +63,11 @@ DEFAULT_JACOBIAN = "velocity"
 def default_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
     """The closed loop's learning cadence: 10 samples per update, 20 iterations each.
 
-    Chosen from ``mpc-pinn cadence`` (README table): on the wind scenarios, position RMSE falls
-    monotonically as updates get more frequent, from ~1.5 cm with the paper's 100 / 200 (an
-    update every 2.6 s, slower than the turbulence) to ~0.8–0.9 cm with 10 / 20 (every 0.26 s,
-    ~17 ms of training each). ``lr`` is Adam's learning rate (the paper's 2e-3 by default).
+    Chosen from ``mpc-pinn cadence`` (README table, tuning seeds): on the wind scenarios,
+    position RMSE falls monotonically as updates get more frequent, from ~1.3 cm with the
+    paper's 100 / 200 (an update every 2.6 s, slower than the wind changes) to ~0.6–0.7 cm with
+    10 / 20 (every 0.26 s, ~18 ms of training each). ``lr`` is Adam's learning rate (the
+    paper's 2e-3 by default).
 
     The default ``sync`` learner is *emulated background learning* (see
     :class:`_PINNMixin`): it trains between control steps, outside the timed control step, and
