@@ -319,11 +319,17 @@ def _cadence(args: argparse.Namespace) -> int:
         print(
             f"| {scenario} | {r['samples_per_update']} | {r['iterations_per_update']} | "
             f"{r['update_period_s']:.2f} s | "
-            f"{100 * a['pos_rmse_mean_m']:.3f} ± {100 * a['pos_rmse_sd_m']:.3f} | "
+            f"{_mean_sd(a)} | "
             f"{r['updates']} ({accepted:.0f}) | {update_s:.3f} |"
         )
     print(f"wrote {out / 'cadence.json'}")
     return 0
+
+
+def _mean_sd(agg: dict[str, Any]) -> str:
+    """RMSE mean ± sd in cm (the mean alone from a single run)."""
+    mean, sd = 100 * agg["pos_rmse_mean_m"], 100 * agg["pos_rmse_sd_m"]
+    return f"{mean:.3f}" if agg["runs"] < 2 else f"{mean:.3f} ± {sd:.3f}"
 
 
 def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | None, ...]:
@@ -354,7 +360,7 @@ def _ablation(args: argparse.Namespace) -> int:
         cells = []
         for sc in names:
             a = means[(variant, sc)]
-            cells.append(f"{100 * a['pos_rmse_mean_m']:.3f} ± {100 * a['pos_rmse_sd_m']:.3f}")
+            cells.append(_mean_sd(a))
         print(f"| {variant} | " + " | ".join(cells) + " |")
     print(f"wrote {out / 'ablation.json'}")
     return 0
@@ -378,22 +384,18 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
     cmp_.add_argument("--quiet", action="store_true")
     cmp_.set_defaults(func=_compare)
-    cad = sub.add_parser("cadence", help="pinn-online's learning cadence against the wind")
-    cad.add_argument("scenarios", nargs="*")
-    cad.add_argument("--out", default="runs/cadence")
-    cad.add_argument("--duration", type=float)
-    cad.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
-    cad.add_argument("--quiet", action="store_true")
-    cad.set_defaults(func=_cadence)
-    abl = sub.add_parser(
-        "ablation", help="the PINN-MPCs' and the observer's design choices, over tuning seeds"
-    )
-    abl.add_argument("scenarios", nargs="*")
-    abl.add_argument("--out", default="runs/ablation")
-    abl.add_argument("--duration", type=float)
-    abl.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
-    abl.add_argument("--quiet", action="store_true")
-    abl.set_defaults(func=_ablation)
+    for name, func, text in (
+        ("cadence", _cadence, "pinn-online's learning cadence against the wind"),
+        ("ablation", _ablation, "the PINN-MPCs' and the observer's design choices"),
+    ):
+        study = sub.add_parser(name, help=f"{text}, over tuning seeds")
+        study.add_argument("scenarios", nargs="*", help="default: the square and the lemniscate "
+                           "in wind")  # fmt: skip
+        study.add_argument("--out", default=f"runs/{name}", help="output folder")
+        study.add_argument("--duration", type=float, help="override each scenario's duration, s")
+        study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+        study.add_argument("--quiet", action="store_true")
+        study.set_defaults(func=func)
     fly = sub.add_parser("fly", help="fly one scenario with one controller")
     known = ", ".join(sorted(p.stem for p in SIMS_DIR.glob("*.toml")))
     fly.add_argument(

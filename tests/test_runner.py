@@ -200,3 +200,18 @@ def test_study_flies_each_variant_with_its_arguments() -> None:
     assert all(f"pinn-online jacobian={j.value}" in labels for j in Jacobian)
     assert all(f"pinn-online-dob lr={lr:g}" in labels for lr in LEARNING_RATES)
     assert all(f"dob gain={g:g}" in labels for g in OBSERVER_GAINS)
+
+
+def test_cli_cadence_runs_every_cadence_on_every_seed(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    out = tmp_path / "cad"
+    argv = ["cadence", "square_wind", "--duration", "3", "--seeds", "1,2", "--out", str(out)]
+    assert main([*argv, "--quiet"]) == 0
+    rows = json.loads((out / "cadence.json").read_text())
+    assert sorted((r["seed"], r["samples_per_update"]) for r in rows) == sorted(
+        (seed, n) for seed in (1, 2) for n in (100, 50, 25, 10)
+    )
+    assert "mean ± sd over seeds 1, 2" in capsys.readouterr().out
+    assert main(["cadence", "--seeds", "1,x", "--out", str(out), "--quiet"]) == 2
+    assert "--seeds takes comma-separated integers, got '1,x'" in capsys.readouterr().err
