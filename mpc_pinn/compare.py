@@ -12,6 +12,7 @@ import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mpc_pinn.controllers import CONTROLLERS
+from mpc_pinn.controllers import CONTROLLERS, MPCController
+from mpc_pinn.controllers.pinn import default_learner_config
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.log import Log
 from mpc_pinn.metrics import position_error, summarize
+from mpc_pinn.mpc import MPCConfig
+from mpc_pinn.pinn.model import Jacobian
 from mpc_pinn.runner import ProgressFn, run
 from mpc_pinn.scenario import load_scenario
 
@@ -49,8 +54,6 @@ def compare(
     (out / "logs").mkdir(parents=True, exist_ok=True)
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
-        from mpc_pinn.errors import ConfigError
-
         raise ConfigError(f"unknown controllers {unknown}; available: {sorted(CONTROLLERS)}")
     loaded = [load_scenario(s) for s in scenarios]
     if duration_s is not None:
@@ -203,11 +206,6 @@ class Variant:
         from the measured update time, fixed instead at one control step (what a 20-iteration
         update of ~17 ms gets here).
         """
-        from functools import partial
-
-        from mpc_pinn.controllers import MPCController
-        from mpc_pinn.mpc import MPCConfig
-
         cls = CONTROLLERS[self.controller]
         kwargs = dict(self.kwargs)
         if deterministic and isinstance(cls, type) and issubclass(cls, MPCController):
@@ -289,8 +287,6 @@ def cadence_study(
     measured update time (a 200-iteration update takes ~10 control steps), so these runs are
     not deterministic.
     """
-    from mpc_pinn.controllers.pinn import default_learner_config
-
     cls = CONTROLLERS[controller]
     base = default_learner_config(cls.cbp, cls.lr)
     hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
@@ -334,9 +330,6 @@ def ablation_variants() -> list[Variant]:
       default), or the measured next state itself.
     * The observer gain, alike for ``dob`` and both hybrids.
     """
-    from mpc_pinn.controllers.pinn import default_learner_config
-    from mpc_pinn.pinn.model import Jacobian
-
     out = [
         Variant(f"{c} jacobian={j.value}", c, {"jacobian": j.value}, {"jacobian": j.value})
         for c in ("pinn-offline", "pinn-online", "pinn-online-dob")
