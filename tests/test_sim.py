@@ -1,4 +1,5 @@
-"""The PyBullet plant is the nominal physics; conversions, clipping, crashes, bad input."""
+"""The PyBullet plant is the nominal physics; conversions, clipping, crashes, bad input; delay,
+rate limit, ground effect, the substep states and what the plant reports."""
 
 from __future__ import annotations
 
@@ -10,9 +11,13 @@ from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.experiments.modelcheck import plant_model_gap
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state, quat_to_rotmat
+from mpc_pinn.world.plant import PlantConfig, ground_effect_ratio
 from mpc_pinn.world.simulator import QuadSim, SimConfig, pybullet_from_state, state_from_pybullet
+from mpc_pinn.world.wind import ConstantWind, LinearDrag, RotorDrag
 
 DT = 1.0 / 48.0
+H = 1.0 / 240.0
+HOVER = CRAZYFLIE.hover_input()
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +99,8 @@ def test_crash_detection_keeps_state_and_stops(sim: QuadSim) -> None:
             break
     assert info.crashed and "ground" in info.crash_reason
     assert np.all(np.isfinite(x))
+    assert 1 <= len(info.states) <= 5  # the physics steps done before the crash
+    np.testing.assert_array_equal(info.states[-1], x)
     with pytest.raises(RuntimeError, match="after a crash"):
         sim.step(np.zeros(4))
     # Tilt: a strong roll torque flips it.
@@ -145,5 +152,134 @@ def test_bad_config_is_refused(sim: QuadSim) -> None:
         SimConfig(physics_hz=240.0, control_hz=50.0)
     with pytest.raises(ConfigError, match="motor_tau_s"):
         SimConfig(motor_tau_s=-1.0)
+    with pytest.raises(ConfigError, match="thrust_rate_limit"):
+        SimConfig(thrust_rate_limit=0.0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="command_delay_steps"):
+            SimConfig(command_delay_steps=bad)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="unit norm"):
         sim.reset(0, np.r_[np.zeros(3), 2.0, np.zeros(9)])
+
+
+def test_states_of_every_physics_step(sim: QuadSim) -> None:
+    sim.reset(0, make_state(pos=[0, 0, 1]))
+    x1, info = sim.step(1.5 * HOVER)
+    assert info.states.shape == (5, 13)
+    np.testing.assert_array_equal(info.states[-1], x1)
+    # Constant thrust, semi-implicit Euler: vz grows by the same amount each physics step.
+    a = 4 * 1.5 * CRAZYFLIE.hover_thrust / CRAZYFLIE.mass - CRAZYFLIE.gravity
+    np.testing.assert_allclose(info.states[:, 9], a * H * np.arange(1, 6), rtol=1e-9)
+    np.testing.assert_allclose(np.diff(info.states[:, 2]), a * H * H * np.arange(2, 6), rtol=1e-9)
+
+
+@pytest.mark.parametrize("delay", [0, 2, 7])
+def test_command_reaches_the_motors_delay_steps_later(delay: int) -> None:
+    with QuadSim(SimConfig(command_delay_steps=delay)) as s:
+        s.reset(0, make_state(pos=[0, 0, 1]))
+        _, first = s.step(1.5 * HOVER)
+        _, second = s.step(1.5 * HOVER)
+    vz = np.concatenate([first.states[:, 9], second.states[:, 9]])
+    # Until the command arrives the motors hold the hover thrust: vz stays 0 to rounding.
+    assert np.all(np.abs(vz[:delay]) < 1e-12)
+    assert np.all(vz[delay:] > 1e-3)
+    # The mean applied thrust counts the physics steps after the arrival.
+    arrived = min(max(5 - delay, 0), 5) / 5
+    np.testing.assert_allclose(first.applied_thrust, HOVER * (1 + 0.5 * arrived), rtol=1e-12)
+
+
+def test_delayed_commands_arrive_in_order() -> None:
+    with QuadSim(SimConfig(command_delay_steps=3)) as s:
+        s.reset(0, make_state(pos=[0, 0, 1]))
+        s.step(np.full(4, 0.05))
+        _, info = s.step(np.full(4, 0.08))
+    # The second command (sent at physics step 5) acts from step 8: steps 5-7 still hold 0.05.
+    np.testing.assert_allclose(info.applied_thrust, np.full(4, (3 * 0.05 + 2 * 0.08) / 5))
+
+
+def test_thrust_rate_limit_caps_each_physics_step() -> None:
+    rate = 1.0  # N/s: 4.2 mN per physics step
+    with QuadSim(SimConfig(thrust_rate_limit=rate)) as s:
+        s.reset(0, make_state(pos=[0, 0, 1]))
+        _, info = s.step(np.full(4, CRAZYFLIE.max_thrust))
+        _, down = s.step(np.zeros(4))
+    # Mean of hover + k r h, k = 1..5.
+    np.testing.assert_allclose(info.applied_thrust, HOVER + 3 * rate * H, rtol=1e-12)
+    np.testing.assert_allclose(down.applied_thrust, HOVER + 5 * rate * H - 3 * rate * H)
+    # After a lag the limit still binds on the change: lagged steps are smaller, not larger.
+    with QuadSim(SimConfig(thrust_rate_limit=rate, motor_tau_s=0.05)) as s:
+        s.reset(0, make_state(pos=[0, 0, 1]))
+        _, lagged = s.step(np.full(4, CRAZYFLIE.max_thrust))
+    np.testing.assert_allclose(lagged.applied_thrust, HOVER + 3 * rate * H, rtol=1e-12)
+
+
+def test_ground_effect_lifts_near_the_ground_and_is_reported() -> None:
+    z0 = 0.06
+    with QuadSim(ground_effect=True) as s:
+        x0 = s.reset(0, make_state(pos=[0, 0, z0]))
+        x1, info = s.step(HOVER)
+    heights = np.r_[x0[2], info.states[:-1, 2]]  # level: the rotors are at the COM's height
+    excess = 4 * CRAZYFLIE.hover_thrust * (ground_effect_ratio(heights) - 1).mean()
+    assert excess / (4 * CRAZYFLIE.hover_thrust) == pytest.approx(0.1056, abs=2e-3)
+    np.testing.assert_allclose(info.external_force, [0, 0, excess], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(info.applied_thrust, HOVER)  # before the ground effect
+    assert x1[9] == pytest.approx(excess / CRAZYFLIE.mass * DT, rel=2e-3)
+    with QuadSim() as off:
+        off.reset(0, make_state(pos=[0, 0, z0]))
+        x_off, info_off = off.step(HOVER)
+    assert not info_off.external_force.any() and abs(x_off[9]) < 1e-12
+
+
+def test_ground_effect_uses_each_rotor_height_and_stops_upside_down() -> None:
+    def roll(deg: float) -> np.ndarray:
+        half = np.radians(deg) / 2
+        return np.array([np.cos(half), np.sin(half), 0.0, 0.0])
+
+    config = SimConfig(max_tilt_deg=180.0)
+    with QuadSim(config, ground_effect=True) as s, QuadSim(config) as plain:
+        x0 = s.reset(0, make_state(pos=[0, 0, 0.1], quat=roll(30.0)))
+        x1, tilted = s.step(HOVER)
+        plain.reset(0, x0)
+        x1_plain, _ = plain.step(HOVER)
+        # First physics step: rotor heights z + (R r_i)_z from the initial attitude.
+        rot = quat_to_rotmat(x0[3:7])
+        heights = x0[2] + CRAZYFLIE.rotor_positions @ rot[2]
+        assert np.ptp(heights) > 0.02
+        first = CRAZYFLIE.hover_thrust * (ground_effect_ratio(heights) - 1).sum() * rot[:, 2]
+        np.testing.assert_allclose(tilted.external_force, first, rtol=0.05, atol=1e-12)
+        # Rolled +30°, the rotors at -y are lower and push harder: a torque back towards level.
+        assert x1[10] < x1_plain[10] - 1e-3
+        s.reset(0, make_state(pos=[0, 0, 0.3], quat=roll(120.0)))
+        _, inverted = s.step(HOVER)
+    assert not inverted.external_force.any()
+
+
+class _RecordingDrag:
+    def __init__(self) -> None:
+        self.thrusts: list[np.ndarray] = []
+
+    def force(self, rotation: np.ndarray, airspeed: np.ndarray, thrusts: np.ndarray) -> np.ndarray:
+        self.thrusts.append(np.array(thrusts))
+        return np.zeros(3)
+
+
+def test_drag_gets_the_actual_thrusts() -> None:
+    drag = _RecordingDrag()
+    gains = (1.1, 1.0, 0.9, 1.0)
+    with QuadSim(SimConfig(motor_tau_s=0.05), drag=drag, plant=PlantConfig(motor_gains=gains)) as s:
+        s.reset(0, make_state(pos=[0, 0, 1]))
+        _, info = s.step(np.full(4, 0.1))
+    assert len(drag.thrusts) == 5
+    np.testing.assert_allclose(np.mean(drag.thrusts, axis=0), info.applied_thrust, rtol=1e-14)
+    assert drag.thrusts[0][0] > drag.thrusts[0][2]  # the gains are in
+
+
+def test_rotor_drag_in_the_plant_matches_linear_drag_at_hover() -> None:
+    wind = (2.0, -1.0, 0.0)
+    forces = {}
+    for name, drag in (("linear", LinearDrag()), ("rotor", RotorDrag(CRAZYFLIE.kf))):
+        with QuadSim(wind=ConstantWind(wind), drag=drag) as s:
+            s.reset(0, make_state(pos=[0, 0, 1]))
+            _, info = s.step(HOVER)
+            forces[name] = info.external_force
+    np.testing.assert_allclose(forces["rotor"], forces["linear"], rtol=1e-2)
+    assert forces["rotor"][0] > 0.01  # along the wind

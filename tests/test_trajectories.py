@@ -20,6 +20,7 @@ from mpc_pinn.world.trajectories import (
     Line,
     Square,
     Trajectory,
+    TrajectorySequence,
     flatness_reference,
     make_trajectory,
     reference,
@@ -53,6 +54,10 @@ def _cases() -> dict[str, Trajectory]:
             amplitude=(1.5, -0.8), height=2.0, period_s=4.0, center=(1, 2)
         ),
         "yawed_circle": YawedCircle(center=(0.5, 0.0, 1.5), radius=1.0, period_s=2.0),
+        # Segments of 4 + 1 s and 10 + 1 s: the joins at 5, 16, 21 s sit on the grid below.
+        "sequence": TrajectorySequence(
+            segments=({"kind": "lemniscate", "period_s": 4.0}, {"kind": "square"}), ramp_s=1.0
+        ),
     }
 
 
@@ -61,7 +66,12 @@ CASES = _cases()
 # Dense grid plus the points where the square's and line's profile pieces meet (corners at
 # multiples of 2.5 s, ramp ends 0.5 s either side of them), so stencils straddle every joint.
 _JOINTS = np.concatenate(
-    [np.arange(2.5, 21.0, 2.5), np.arange(0.5, 21.0, 2.5), np.arange(2.0, 21, 2.5)]
+    [
+        np.arange(2.5, 21.0, 2.5),
+        np.arange(0.5, 21.0, 2.5),
+        np.arange(2.0, 21, 2.5),
+        [1.0, 4.0, 5.0, 6.0, 15.0, 16.0, 20.0],  # the sequence's ramp ends and joins
+    ]
 )
 TIMES = np.unique(np.concatenate([np.linspace(1e-3, 21.0, 2501), _JOINTS]))
 DERIVS = ("pos", "vel", "acc", "jerk", "snap")
@@ -302,7 +312,7 @@ def test_flat_output_shape_mismatch_is_rejected() -> None:
 
 
 def test_registry_and_factory() -> None:
-    assert set(TRAJECTORIES) == {"hover", "line", "circle", "square", "lemniscate"}
+    assert set(TRAJECTORIES) == {"hover", "line", "circle", "square", "lemniscate", "sequence"}
     for name, cls in TRAJECTORIES.items():
         traj = make_trajectory(name)
         assert type(traj) is cls and traj.name == name
@@ -326,7 +336,17 @@ def test_registry_and_factory() -> None:
         (lambda: Square(corners=((0, 0), (1, 0), (1, 0.1))), "Square side 1 -> 2"),
         (lambda: Line(start=(0, 0, 1), end=(0, 0, 1)), "Line from start to end"),
         (lambda: Hover(position=(0, 1)), "Hover.position"),
-        (lambda: make_trajectory("spiral"), "'spiral'.*circle, hover, lemniscate, line, square"),
+        (lambda: make_trajectory("spiral"), "'spiral'.*circle, hover, lemniscate, line, seq"),
+        (lambda: TrajectorySequence(segments=()), "non-empty"),
+        (lambda: TrajectorySequence(segments=[{"kind": "line"}]), "not periodic"),
+        (lambda: TrajectorySequence(segments=[{"kind": "square", "laps": 0.5}]), "laps"),
+        (
+            lambda: TrajectorySequence(
+                segments=[{"kind": "square"}, {"kind": "lemniscate", "center": (1, 0)}]
+            ),
+            r"segments\[1\] starts at",
+        ),
+        (lambda: TrajectorySequence(segments=[{"kind": "circle", "radius": -1}]), r"\[0\]"),
         (lambda: make_trajectory("square", sped=0.5), "'sped'"),
         (lambda: make_trajectory("circle", speed=1.0), "'speed'"),
     ],
@@ -340,3 +360,16 @@ def test_bad_configuration_raises_config_error(build, match: str) -> None:
 def test_bad_times_raise_input_error(t) -> None:
     with pytest.raises(InputError, match="times"):
         Square().flat(t)
+
+
+def test_sequence_rests_at_every_join_and_flies_each_segment() -> None:
+    seq = TrajectorySequence(segments=({"kind": "lemniscate"}, {"kind": "square", "laps": 2}))
+    assert seq.period_s == pytest.approx(11.0 + 21.0)
+    joins = np.array([0.0, 11.0, 32.0, 43.0])
+    flat = seq.flat(joins)
+    np.testing.assert_allclose(flat.vel, 0.0, atol=1e-12)
+    np.testing.assert_allclose(flat.acc, 0.0, atol=1e-12)
+    np.testing.assert_allclose(flat.pos, np.tile([0.0, 0.0, 1.0], (4, 1)), atol=1e-12)
+    # Past the ramp the segment runs at its own speed: the square's cruise is 0.5 m/s.
+    cruise = seq.flat(np.linspace(12.2, 12.9, 8))
+    np.testing.assert_allclose(np.linalg.norm(cruise.vel, axis=1), 0.5, rtol=1e-9)

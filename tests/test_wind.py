@@ -12,12 +12,15 @@ from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.wind import (
     DEFAULT_DRAG_COEFFS,
+    ROTOR_DRAG_COEFFS,
     CompositeWind,
     ConstantWind,
     DrydenTurbulence,
     GaussianForce,
     Gust,
     LinearDrag,
+    RotorDrag,
+    ScheduledWind,
     WindComponent,
 )
 
@@ -184,6 +187,26 @@ def test_constant_wind() -> None:
     np.testing.assert_array_equal(wind.velocity(100.0), (1.0, -2.0, 0.25))
 
 
+def test_scheduled_wind_steps_at_its_times() -> None:
+    # Changes given out of order are taken in time order.
+    wind = ScheduledWind((1.0, 0.0, 0.0), [(2.0, (0.0, 0.0, 1.0)), (1.0, (0.0, 3.0, 0.0))])
+    wind.reset(np.random.default_rng(0))
+    expected = {0.0: (1, 0, 0), 0.999: (1, 0, 0), 1.0: (0, 3, 0), 1.5: (0, 3, 0), 2.5: (0, 0, 1)}
+    for t, v in expected.items():
+        np.testing.assert_array_equal(wind.velocity(t), v)
+    # A clock that sums 1/240 s steps reaches 1.0 s a few ulp short: it still counts.
+    wind.reset(np.random.default_rng(0))
+    t = sum([DT] * 240)
+    assert t < 1.0
+    np.testing.assert_array_equal(wind.velocity(t), (0, 3, 0))
+    # A reset starts again from the initial wind.
+    wind.reset(np.random.default_rng(0))
+    np.testing.assert_array_equal(wind.velocity(0.5), (1, 0, 0))
+    # A jump over several changes lands on the last one.
+    wind.reset(np.random.default_rng(0))
+    np.testing.assert_array_equal(wind.velocity(10.0), (0, 0, 1))
+
+
 # ------------------------------------------------------------------------------ seeding
 
 
@@ -312,6 +335,51 @@ def test_default_drag_coeffs_match_hover_rotor_drag() -> None:
     np.testing.assert_array_equal(LinearDrag().coeffs, DEFAULT_DRAG_COEFFS)
 
 
+def test_rotor_drag_at_hover_equals_the_default_linear_drag() -> None:
+    rotor = RotorDrag(CRAZYFLIE.kf)
+    np.testing.assert_array_equal(rotor.coeffs, (9.1785e-7, 9.1785e-7, 10.311e-7))
+    hover = CRAZYFLIE.hover_input()
+    # Σω = 4 · 2π/60 · sqrt(F / kf) rad/s.
+    expected_sum = 4 * 2 * math.pi / 60 * math.sqrt(CRAZYFLIE.hover_thrust / CRAZYFLIE.kf)
+    assert rotor.rotor_speed_sum(hover) == pytest.approx(expected_sum, rel=1e-12)
+    q, _ = np.linalg.qr(np.random.default_rng(5).standard_normal((3, 3)))
+    for rotation in (np.eye(3), q * np.sign(np.linalg.det(q))):
+        v = np.array([1.5, -2.0, 0.7])
+        np.testing.assert_allclose(
+            rotor.force(rotation, v, hover), LinearDrag().force(rotation, v), rtol=1e-2
+        )
+
+
+def test_rotor_drag_grows_with_rotor_speed_and_acts_along_body_axes() -> None:
+    rotor = RotorDrag(CRAZYFLIE.kf, coeffs=(1e-6, 2e-6, 3e-6))
+    hover = CRAZYFLIE.hover_input()
+    v = np.array([1.0, 1.0, 1.0])
+    base = rotor.force(np.eye(3), v, hover)
+    sum_omega = rotor.rotor_speed_sum(hover)
+    np.testing.assert_allclose(base, np.array([1e-6, 2e-6, 3e-6]) * sum_omega, rtol=1e-12)
+    # Four times the thrust: twice the rotor speed, twice the drag.
+    np.testing.assert_allclose(rotor.force(np.eye(3), v, 4 * hover), 2 * base, rtol=1e-12)
+    # One motor at zero thrust drops its rotor from the sum.
+    one_off = np.r_[0.0, hover[1:]]
+    np.testing.assert_allclose(rotor.force(np.eye(3), v, one_off), 0.75 * base, rtol=1e-12)
+    yaw90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    f = rotor.force(yaw90, np.array([1.0, 0.0, 0.0]), hover)  # world x is body -y
+    np.testing.assert_allclose(f, [2e-6 * sum_omega, 0.0, 0.0], atol=1e-18)
+    assert ROTOR_DRAG_COEFFS == (9.1785e-7, 9.1785e-7, 10.311e-7)
+
+
+def test_rotor_drag_needs_the_thrusts() -> None:
+    rotor = RotorDrag(CRAZYFLIE.kf)
+    with pytest.raises(ValueError, match="thrusts"):
+        rotor.force(np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="thrusts"):
+        rotor.force(np.eye(3), np.zeros(3), np.array([0.1, 0.1, np.nan, 0.1]))
+    # The linear law takes them and ignores them.
+    drag = LinearDrag()
+    v = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(drag.force(np.eye(3), v, np.ones(4)), drag.force(np.eye(3), v))
+
+
 def test_linear_drag_identity_rotation() -> None:
     drag = LinearDrag(coeffs=(1.0, 2.0, 3.0))
     v = np.array([0.5, -1.0, 2.0])
@@ -379,6 +447,11 @@ def test_drag_pushes_along_the_wind_for_a_vehicle_at_rest() -> None:
         (lambda: ConstantWind("abc"), "velocity"),  # type: ignore[arg-type]
         (lambda: LinearDrag(coeffs=(1.0, -1.0, 1.0)), "coeffs"),
         (lambda: LinearDrag(quadratic=-0.1), "quadratic"),
+        (lambda: RotorDrag(0.0), "kf"),
+        (lambda: RotorDrag(3e-10, coeffs=(1e-7, -1e-7, 1e-7)), "coeffs"),
+        (lambda: ScheduledWind((1.0, 0.0)), "velocity"),
+        (lambda: ScheduledWind((1.0, 0.0, 0.0), [(1.0, (1.0, 2.0))]), "velocity"),
+        (lambda: ScheduledWind((1.0, 0.0, 0.0), [(math.nan, (1.0, 2.0, 0.0))]), "time"),
     ],
 )
 def test_bad_parameters_raise_config_error_naming_them(
@@ -399,6 +472,7 @@ def test_config_error_message_shows_the_value() -> None:
         lambda: DrydenTurbulence((0.5, 0.4, 0.3), (7.8, 7.8, 3.0), 3.0, DT),
         lambda: Gust(0.0, 1.0, (1.0, 0.0, 0.0)),
         lambda: ConstantWind((1.0, 0.0, 0.0)),
+        lambda: ScheduledWind((1.0, 0.0, 0.0), [(0.7, (0.0, 1.0, 0.0))]),
         _composite,
     ],
 )

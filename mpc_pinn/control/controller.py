@@ -4,8 +4,8 @@ A controller is built from the reference trajectory, the vehicle parameters, the
 period and its settings (a frozen dataclass, :attr:`Controller.Settings`); it never builds or
 sees the simulator. The runner calls, each control step::
 
-    u = controller.step(t, x)            # measured state in, motor thrusts (N) out
-    controller.observe(transition)       # the step's measured outcome, for learning / observers
+    u = controller.step(t, x_hat)        # state estimate in, motor thrusts (N) out
+    controller.observe(transition)       # the step's estimated outcome, for learning / observers
 
 Per-step numbers a controller wants logged come from :meth:`Controller.step_info`, run totals
 from :meth:`Controller.summary`.
@@ -15,13 +15,16 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.trajectories import Trajectory, flatness_reference
+
+if TYPE_CHECKING:
+    from mpc_pinn.control.estimator import Estimator, EstimatorConfig
 
 #: Reference samples computed at once by :class:`ReferenceWindow` (10 s at 48 Hz).
 _CHUNK = 480
@@ -33,9 +36,9 @@ class Transition:
 
     Attributes:
         t: Time at the start of the step, s.
-        x: Measured state at ``t``.
+        x: Estimated state at ``t`` (the estimator's, as the controller got it).
         u: Thrusts commanded over the step, N.
-        x_next: Measured state one control period later.
+        x_next: Estimated state one control period later.
         external_force: The simulator's true mean disturbance force over the step, world, N.
             Only oracle baselines may read it: a real vehicle has no such measurement.
     """
@@ -123,12 +126,24 @@ class Controller(ABC):
             )
         return settings
 
+    def estimator_config(self, config: EstimatorConfig) -> EstimatorConfig:
+        """The estimator this controller flies with, given the scenario's (default: that one).
+
+        A controller whose design includes its estimator (``offset-free``: disturbance states
+        in the Kalman filter) returns its own; the runner builds it and hands it over with
+        :meth:`attach_estimator`.
+        """
+        return config
+
+    def attach_estimator(self, estimator: Estimator) -> None:
+        """Take the estimator the runner built (default: ignore it; the estimates arrive anyway)."""
+
     def reset(self, t0: float, x0: np.ndarray) -> None:
         """Forget all internal state before a run starting at ``t0`` (s) from ``x0``."""
 
     @abstractmethod
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Motor thrusts (N, shape (4,), finite, within [0, F_max]) for measured state ``x``."""
+        """Motor thrusts (N, shape (4,), finite, in [0, F_max]) for the estimated state ``x``."""
 
     def observe(self, transition: Transition) -> None:
         """Take the outcome of the last step (default: ignore it)."""

@@ -12,18 +12,23 @@ from mpc_pinn.control.pid import PIDController
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.learning.dataset import Dataset
-from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
+from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.scenario import Scenario, TrajectoryConfig
 from mpc_pinn.world.trajectories import Trajectory
 
 
 def dataset_from_log(log: Log, name: str | None = None) -> Dataset:
-    """The transitions of a flight."""
+    """The transitions of a flight, as the controller saw them: estimated states, commands.
+
+    A learner is trained on what a real vehicle gives it, the estimates (equal to the true
+    states only where the scenario's sensing is perfect); the true force is kept as ``force``
+    for evaluation, never for training.
+    """
     n = log.n_steps
     return Dataset(
-        x=log.x[:n].copy(),
+        x=log.x_est[:n].copy(),
         u=log.u.copy(),
-        y=log.x[1 : n + 1].copy(),
+        y=log.x_est[1 : n + 1].copy(),
         t=log.t[:n].copy(),
         force=log.external_force.copy(),
         source=np.full(n, name or log.scenario, dtype=object),
@@ -73,7 +78,7 @@ OFFLINE_TRAJECTORIES = ("line", "circle", "square", "lemniscate")
 def fly(
     scenario: Scenario,
     controller: type[Controller] | Any = DitheredPID,
-    params: CrazyflieParams = CRAZYFLIE,
+    params: CrazyflieParams | None = None,
     name: str | None = None,
 ) -> Dataset:
     """Fly ``scenario`` and return its transitions (raises if the flight crashed)."""

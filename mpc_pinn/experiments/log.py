@@ -12,9 +12,10 @@ import numpy as np
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.experiments.provenance import jsonable
 
-LOG_VERSION = 2
+LOG_VERSION = 3
 _ARRAYS = (
-    "t", "x", "x_ref", "u", "u_ff", "external_force", "wind_velocity", "applied_thrust",
+    "t", "x", "x_est", "y", "x_ref", "u", "u_ff", "external_force", "wind_velocity",
+    "applied_thrust",
     "step_time_s", "clipped",
 )  # fmt: skip
 
@@ -30,7 +31,10 @@ class Log:
         dt: Control period, s.
         metric_start_s: Metrics ignore samples before this time, s.
         t: Times of the states, s, (n + 1,).
-        x: Measured states, (n + 1, 13).
+        x: True states of the plant, (n + 1, 13); metrics use these.
+        x_est: The estimator's states, what the controller was given, (n + 1, 13).
+        y: The newest measurement available at each control step in the state layout (the
+            gyro in the rate slots), NaN where nothing was measured, (n + 1, 13).
         x_ref: Reference states at the same times, (n + 1, 13).
         u: Commanded thrusts, N, (n, 4).
         u_ff: Feed-forward (flatness) thrusts of the reference, N, (n, 4).
@@ -55,6 +59,8 @@ class Log:
     metric_start_s: float
     t: np.ndarray
     x: np.ndarray
+    x_est: np.ndarray
+    y: np.ndarray
     x_ref: np.ndarray
     u: np.ndarray
     u_ff: np.ndarray
@@ -120,6 +126,9 @@ class Log:
         return cls(**meta, **arrays, info=info)
 
 
+_STATES = frozenset({"t", "x", "x_est", "y", "x_ref"})
+
+
 class LogBuilder:
     """Preallocated arrays filled step by step; :meth:`finish` truncates at a crash."""
 
@@ -128,6 +137,8 @@ class LogBuilder:
         self.k = 0
         self.t = np.zeros(n + 1)
         self.x = np.zeros((n + 1, 13))
+        self.x_est = np.zeros((n + 1, 13))
+        self.y = np.full((n + 1, 13), np.nan)
         self.x_ref = np.zeros((n + 1, 13))
         self.u = np.zeros((n, 4))
         self.u_ff = np.zeros((n, 4))
@@ -142,8 +153,7 @@ class LogBuilder:
         """The :class:`Log` of the ``k`` steps recorded so far."""
         k = self.k
         arrays = {
-            name: getattr(self, name)[: k + 1 if name in ("t", "x", "x_ref") else k].copy()
-            for name in _ARRAYS
+            name: getattr(self, name)[: k + 1 if name in _STATES else k].copy() for name in _ARRAYS
         }
         info = {key: v[:k].copy() for key, v in self.info.items()}
         return Log(**meta, **arrays, info=info)

@@ -31,6 +31,10 @@ def summarize(log: Log) -> dict[str, Any]:
         "seed": log.seed,
         "pos_rmse_m": float(np.sqrt(np.mean(tracked**2))) if tracked.size else float("nan"),
         "pos_max_m": float(tracked.max()) if tracked.size else float("nan"),
+        "est_pos_rmse_m": _rms(np.linalg.norm(log.x_est[window, 0:3] - log.x[window, 0:3], axis=1)),
+        "est_vel_rmse_mps": _rms(
+            np.linalg.norm(log.x_est[window, 7:10] - log.x[window, 7:10], axis=1)
+        ),
         "metric_start_s": log.metric_start_s,
         "crashed": log.crashed,
         "crash_reason": log.crash_reason,
@@ -54,6 +58,10 @@ def summarize(log: Log) -> dict[str, Any]:
     out.setdefault("fallbacks", 0)
     out.update(log.controller_summary)
     return out
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
 
 
 def _pct(values: np.ndarray, q: float) -> float:

@@ -10,12 +10,15 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.control.controller import Controller, Transition
+from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
 from mpc_pinn.errors import InputError
 from mpc_pinn.experiments.log import Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
+from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
-from mpc_pinn.vehicle.state import check_input
+from mpc_pinn.vehicle.state import check_input, check_state
 from mpc_pinn.world.scenario import Scenario
+from mpc_pinn.world.sensors import Sensor
 from mpc_pinn.world.trajectories import flatness_reference
 
 log = logging.getLogger(__name__)
@@ -36,18 +39,30 @@ def initial_state(scenario: Scenario, params: CrazyflieParams = CRAZYFLIE) -> np
 def run(
     scenario: Scenario,
     controller_factory: Callable[..., Controller],
-    params: CrazyflieParams = CRAZYFLIE,
+    params: CrazyflieParams | None = None,
     progress: ProgressFn | None = None,
 ) -> Log:
     """Fly ``scenario`` with a controller built by ``controller_factory(traj, params, dt)``.
 
+    The plant is built from the scenario's plant parameters, the controller from the nominal
+    ones (``params``; default :meth:`Scenario.nominal_params`), here and nowhere else. Each
+    control step the sensor's measurements reach the estimator, the controller gets the
+    estimate, and its command goes to the plant::
+
+        y = sensor.read(t);  x̂ = estimator.update(t, y);  u = controller.step(t, x̂)
+        estimator.command(t, u);  plant steps (the sensor samples every physics step)
+        controller.observe(Transition(t, x̂, u, x̂_next, true external force))
+
     The run stops early if the vehicle crashes or the controller returns an invalid command;
-    either way the returned Log holds every step flown and says why it ended. The log's
-    ``provenance`` records the resolved scenario and the controller's resolved settings.
+    either way the returned Log holds every step flown (true state, measurement, estimate,
+    command) and says why it ended. Its ``provenance`` records the resolved scenario and the
+    controller's resolved settings.
     """
+    params = scenario.nominal_params() if params is None else params
     traj = scenario.build_trajectory()
     n = scenario.n_steps
     dt = scenario.sim.dt
+    h = scenario.sim.physics_dt
     t_grid = np.arange(n + 1) * dt
     x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
     controller = controller_factory(traj, params, dt)
@@ -63,20 +78,32 @@ def run(
     crash_reason = ""
     wall = 0.0
     try:
-        sim = scenario.build_sim(params)
+        estimator = make_estimator(
+            controller.estimator_config(estimator_config(scenario)),
+            scenario.sensors,
+            params,
+            dt,
+            scenario.sim.physics_hz,
+        )
+        controller.attach_estimator(estimator)
+        sensor = Sensor(scenario.sensors, scenario.sim.physics_hz)
+        sim = scenario.build_sim()
     except BaseException:
         controller.close()
         raise
     try:
         x = sim.reset(scenario.seed, x0)
+        sensor.reset(np.random.default_rng(sensor_seed(scenario.seed)), 0.0, x)
+        estimator.reset(0.0, x)
+        x_hat = _estimate(estimator, sensor, 0.0, rec, 0)
         rec.x[0] = x
-        controller.reset(0.0, x)
+        controller.reset(0.0, x_hat)
         wall0 = time.perf_counter()
         for k in range(n):
             t = k * dt
             tic = time.perf_counter()
             try:
-                u = check_input(controller.step(t, x))
+                u = check_input(controller.step(t, x_hat))
             except InputError as err:
                 crash_reason = f"controller {controller.name!r} sent an invalid command: {err}"
                 log.error("t = %.3f s: %s", t, crash_reason)
@@ -86,10 +113,14 @@ def run(
                 log.exception("t = %.3f s: %s", t, crash_reason)
                 break
             rec.step_time_s[k] = time.perf_counter() - tic
+            estimator.command(t, u)
             x_next, info = sim.step(u)
+            for i, x_sub in enumerate(info.states):
+                sensor.sample(t + (i + 1) * h, x_sub)
+            x_hat_next = _estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
             try:
                 controller.observe(
-                    Transition(t, x, np.asarray(u, float), x_next, info.external_force)
+                    Transition(t, x_hat, np.asarray(u, float), x_hat_next, info.external_force)
                 )
             except Exception as err:  # as for step: the run ends, the log is kept
                 crash_reason = (
@@ -105,7 +136,7 @@ def run(
                 rec.info[key][k] = value
             rec.x[k + 1] = x_next
             rec.k = k + 1
-            x = x_next
+            x_hat = x_hat_next
             if progress is not None:
                 progress(k + 1, n, (k + 1) * dt)
             if info.crashed:
@@ -114,7 +145,9 @@ def run(
             if crash_reason:
                 break
         wall = time.perf_counter() - wall0
-        summary = controller.summary()
+        summary = controller.summary() | {
+            f"estimator_{key}": value for key, value in estimator.summary().items()
+        }
     finally:
         sim.close()
         controller.close()
@@ -131,6 +164,29 @@ def run(
         controller_summary=summary,
         provenance=record,
     )
+
+
+def estimator_config(scenario: Scenario) -> EstimatorConfig:
+    """The scenario's ``[estimator]`` table as settings, errors naming the file and the key."""
+    source = scenario.source or f"scenario {scenario.name!r}"
+    return build(EstimatorConfig, dict(scenario.estimator), "estimator.", source)
+
+
+def sensor_seed(seed: int) -> np.random.SeedSequence:
+    """The sensor's noise stream of run ``seed``: a child the simulator's streams never use."""
+    return np.random.SeedSequence(seed).spawn(4)[3]
+
+
+def _estimate(
+    estimator: Estimator, sensor: Sensor, t: float, rec: LogBuilder, k: int
+) -> np.ndarray:
+    """The estimate at ``t`` from the measurements available then; logs both at index ``k``."""
+    measurements = sensor.read(t)
+    if measurements:
+        rec.y[k] = measurements[-1].as_vector()
+    x_hat = check_state(estimator.update(t, measurements), "state estimate")
+    rec.x_est[k] = x_hat
+    return x_hat
 
 
 def _log_fallbacks(scenario: str, controller: str, summary: dict[str, Any]) -> None:

@@ -90,6 +90,7 @@ def study(
                 "scenario": sc.name, "seed": sc.seed, "variant": v.label,
                 "controller": v.controller, **v.info,
                 "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
+                "crashed": s["crashed"],
                 "updates": s.get("learner_updates", 0), "accepted": s.get("learner_accepted", 0),
                 "update_s_p50": s.get("learner_update_s_p50", float("nan")),
                 "realtime_factor": s["realtime_factor"], "controller_config": settings,
@@ -204,4 +205,57 @@ def ablation_variants() -> list[Variant]:
         for c in ("dob", "pinn-offline-dob", "pinn-online-dob")
         for g in OBSERVER_GAINS
     ]
+    return out
+
+
+#: Scenarios the observers are tuned for: the realistic suite, and the ideal one beside it.
+TUNING_SCENARIOS = ("square_real", "lemniscate_real", "square_wind", "lemniscate_wind")
+#: Observer gains per step tried for ``dob`` (the hybrids share its gain).
+TUNING_GAINS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+#: Random-walk intensities (m/s² per √s) tried for ``offset-free``'s disturbance states.
+TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+
+
+def observer_variants(
+    gains: Sequence[float] = TUNING_GAINS, walks: Sequence[float] = TUNING_WALKS
+) -> list[Variant]:
+    """``dob``'s observer gain and ``offset-free``'s random walk, each over its grid."""
+    out = [Variant(f"dob gain={g:g}", "dob", {"observer.gain": g}, {"gain": g}) for g in gains]
+    out += [
+        Variant(
+            f"offset-free walk={w:g}",
+            "offset-free",
+            {"offset_free.disturbance_walk": w},
+            {"walk": w},
+        )
+        for w in walks
+    ]
+    return out
+
+
+def best_variants(rows: Sequence[dict[str, Any]], groups: Mapping[str, Sequence[str]]) -> dict:
+    """Per controller and scenario group, the variant of lowest mean RMSE over all its runs.
+
+    A variant with a crashed run scores infinity.
+
+    Args:
+        rows: Rows of :func:`study`.
+        groups: Scenario groups by label, e.g. ``{"realistic": ("square_real", …)}``.
+
+    Returns:
+        ``{controller: {group: (variant label, mean RMSE m)}}``.
+    """
+    out: dict[str, dict[str, tuple[str, float]]] = {}
+    for group, names in groups.items():
+        scores: dict[tuple[str, str], list[float]] = {}
+        for r in rows:
+            if r["scenario"] in names:
+                # A crash disqualifies the variant, whatever its error before the crash.
+                rmse = float("inf") if r.get("crashed") else r["pos_rmse_m"]
+                scores.setdefault((r["controller"], r["variant"]), []).append(rmse)
+        for (controller, variant), values in scores.items():
+            mean = float(np.mean(values))
+            best = out.setdefault(controller, {}).get(group)
+            if best is None or mean < best[1]:
+                out[controller][group] = (variant, mean)
     return out

@@ -39,6 +39,9 @@ class CrazyflieParams:
         gravity: Gravitational acceleration (acting along -z world), m/s².
         collision_radius: Radius of the collision cylinder used by the simulator, m.
         collision_height: Height of the collision cylinder used by the simulator, m.
+        motor_tau_s: Time constant of the first-order lag from commanded to actual motor
+            thrust, s; 0: the motors respond at once. Controllers whose parameters have a
+            non-zero constant predict with motor states (:mod:`mpc_pinn.vehicle.motors`).
 
     """
 
@@ -51,6 +54,7 @@ class CrazyflieParams:
     gravity: float = 9.8
     collision_radius: float = 0.06
     collision_height: float = 0.025
+    motor_tau_s: float = 0.0
     _mix: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -66,6 +70,10 @@ class CrazyflieParams:
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"CrazyflieParams.{name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.motor_tau_s) and self.motor_tau_s >= 0.0):
+            raise ConfigError(
+                f"CrazyflieParams.motor_tau_s must be finite and >= 0 s, got {self.motor_tau_s!r}"
+            )
         if len(self.inertia) != 3 or not all(math.isfinite(i) and i > 0 for i in self.inertia):
             raise ConfigError(
                 f"CrazyflieParams.inertia must be three finite values > 0 (kg·m²), "

@@ -20,9 +20,34 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     duration_s = 1.0
     amplitude = [0.0, 1.0, 0.0]
     [drag]
+    kind = "linear"          # linear (coeffs, quadratic) | rotor (rotor_coeffs)
     coeffs = [5.56e-3, 5.56e-3, 6.25e-3]
     [force]                  # the paper's per-step Gaussian force
     sigma_n = 0.006
+    [model]                  # the controllers' nominal CrazyflieParams, changed
+    motor_tau_s = 0.045
+    [plant]                  # the simulated vehicle: nominal parameters times these
+    mass_factor = 1.1
+    inertia_factor = 1.2     # or [fx, fy, fz]
+    motor_gains = [1.0, 0.97, 1.0, 1.0]
+    motor_gain_spread = 0.02 # each run: gains × U[1 − s, 1 + s], from the seed
+    com_offset_m = [0.002, 0.0, 0.0]
+    [ground_effect]
+    enabled = true
+    [battery]                # thrust gain start + (end − start) · min(t / duration_s, 1)^shape
+    gain_end = 0.9
+    [[events]]
+    at_s = 8.0
+    kind = "mass"            # the plant mass becomes mass_factor × its initial mass
+    mass_factor = 1.15
+    [[events]]
+    at_s = 12.0
+    kind = "wind"            # the steady wind steps to this velocity, m/s
+    steady = [0.0, 2.0, 0.0]
+
+The plant's motor lag, thrust-rate limit and command delay are ``[sim]`` keys (``motor_tau_s``,
+``thrust_rate_limit``, ``command_delay_steps``); ``[model] motor_tau_s`` is only what the
+controllers are told.
 """
 
 from __future__ import annotations
@@ -43,16 +68,22 @@ from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
+from mpc_pinn.world.plant import BatterySag, GroundEffectConfig, MassEvent, PlantConfig
+from mpc_pinn.world.plant import plant_params as _plant_params
+from mpc_pinn.world.sensors import SensorConfig, sample_interval_steps
 from mpc_pinn.world.simulator import QuadSim, SimConfig
 from mpc_pinn.world.trajectories import TRAJECTORIES, Trajectory, make_trajectory
 from mpc_pinn.world.wind import (
     DEFAULT_DRAG_COEFFS,
+    ROTOR_DRAG_COEFFS,
     CompositeWind,
     ConstantWind,
     DrydenTurbulence,
     GaussianForce,
     Gust,
     LinearDrag,
+    RotorDrag,
+    ScheduledWind,
 )
 
 Vec3 = tuple[float, float, float]
@@ -101,19 +132,61 @@ class WindConfig:
     gusts: tuple[GustConfig, ...] = ()
 
 
+DRAG_KINDS = ("linear", "rotor")
+
+
 @dataclass(frozen=True)
 class DragConfig:
-    """Drag law turning airspeed into force (:class:`mpc_pinn.world.wind.LinearDrag`).
+    """Drag law turning airspeed into force (:mod:`mpc_pinn.world.wind`).
 
     Attributes:
         enabled: Apply drag at all (off reproduces a drag-free plant such as the paper's).
-        coeffs: Linear body-frame drag coefficients, N·s/m.
-        quadratic: Quadratic drag coefficient, N·s²/m².
+        kind: ``"linear"`` (:class:`~mpc_pinn.world.wind.LinearDrag`: fixed coefficients) or
+            ``"rotor"`` (:class:`~mpc_pinn.world.wind.RotorDrag`: proportional to the summed
+            rotor speed, as gym-pybullet-drones).
+        coeffs: Linear body-frame drag coefficients, N·s/m (kind "linear").
+        quadratic: Quadratic drag coefficient, N·s²/m² (kind "linear").
+        rotor_coeffs: Body-frame coefficients per rad/s of summed rotor speed, N·s/m per rad/s
+            (kind "rotor").
     """
 
     enabled: bool = True
+    kind: str = "linear"
     coeffs: Vec3 = DEFAULT_DRAG_COEFFS
     quadratic: float = 0.0
+    rotor_coeffs: Vec3 = ROTOR_DRAG_COEFFS
+
+    def __post_init__(self) -> None:
+        if self.kind not in DRAG_KINDS:
+            raise ConfigError(f"kind must be one of {list(DRAG_KINDS)}, got {self.kind!r}")
+        if self.kind == "rotor" and (
+            self.quadratic != 0.0 or tuple(self.coeffs) != DEFAULT_DRAG_COEFFS
+        ):
+            raise ConfigError(
+                "coeffs and quadratic are for kind = 'linear'; kind = 'rotor' takes rotor_coeffs"
+            )
+        if self.kind == "linear" and tuple(self.rotor_coeffs) != ROTOR_DRAG_COEFFS:
+            raise ConfigError("rotor_coeffs is for kind = 'rotor'; kind = 'linear' takes coeffs")
+
+
+@dataclass(frozen=True)
+class WindEvent:
+    """At ``at_s`` (s) the steady wind steps to ``steady`` (world frame, m/s); kind "wind"."""
+
+    at_s: float
+    steady: Vec3
+    kind: str = "wind"
+
+    def __post_init__(self) -> None:
+        if self.kind != "wind":
+            raise ConfigError(f"WindEvent.kind must be 'wind', got {self.kind!r}")
+        if not (math.isfinite(self.at_s) and self.at_s >= 0):
+            raise ConfigError(f"WindEvent.at_s must be finite and >= 0 s, got {self.at_s!r}")
+
+
+#: ``[[events]]`` kinds and the event each builds.
+EVENT_KINDS: dict[str, type] = {"mass": MassEvent, "wind": WindEvent}
+Event = MassEvent | WindEvent
 
 
 @dataclass(frozen=True)
@@ -153,6 +226,16 @@ class Scenario:
         wind: Wind velocity field.
         drag: Drag law.
         force: Direct Gaussian force disturbance, or None.
+        model: The controllers' nominal vehicle parameters (``[model]``: changes of
+            :data:`~mpc_pinn.vehicle.params.CRAZYFLIE`).
+        plant: How the simulated vehicle differs from ``model``.
+        ground_effect: Ground effect on the rotors.
+        battery: Thrust gain over the run.
+        events: Mass and wind changes at given times (``[[events]]``).
+        sensors: What the vehicle measures of its state, how often, how noisily, how late.
+        estimator: The ``[estimator]`` table, turning measurements into the state estimate
+            every controller gets (:class:`~mpc_pinn.control.estimator.EstimatorConfig`
+            fields; built and checked by the runner, as the estimator is the controller side's).
         controller: Controller settings for every controller flown here, as a nested table
             (``{"mpc": {"horizon": 30}}``); a key a controller does not have is skipped for it.
             Checked against the controllers' settings when they are built
@@ -172,6 +255,13 @@ class Scenario:
     wind: WindConfig = field(default_factory=WindConfig)
     drag: DragConfig = field(default_factory=DragConfig)
     force: ForceConfig | None = None
+    model: CrazyflieParams = CRAZYFLIE
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    ground_effect: GroundEffectConfig = field(default_factory=GroundEffectConfig)
+    battery: BatterySag = field(default_factory=BatterySag)
+    events: tuple[Event, ...] = ()
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    estimator: Mapping[str, Any] = field(default_factory=dict)
     controller: Mapping[str, Any] = field(default_factory=dict)
     controllers: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     source: str = ""
@@ -196,6 +286,20 @@ class Scenario:
                 f"trajectory.kind {self.trajectory.kind!r}{where} is not one of "
                 f"{sorted(TRAJECTORIES)}"
             )
+        for i, event in enumerate(self.events):
+            if not isinstance(event, MassEvent | WindEvent):
+                raise ConfigError(
+                    f"events[{i}]{where} must be a MassEvent or WindEvent, got {event!r}"
+                )
+        prefix = f"{self.source}: " if self.source else ""
+        try:
+            self.plant_params()
+        except ConfigError as err:
+            raise ConfigError(f"{prefix}[plant] {err}") from err
+        try:
+            sample_interval_steps(self.sensors, self.sim.physics_hz)
+        except ConfigError as err:
+            raise ConfigError(f"{prefix}[sensors] {err}") from err
 
     @property
     def n_steps(self) -> int:
@@ -214,10 +318,25 @@ class Scenario:
             where = f" ({self.source})" if self.source else ""
             raise ConfigError(f"[trajectory]{where}: {err}") from err
 
+    def nominal_params(self) -> CrazyflieParams:
+        """The controllers' vehicle parameters: :data:`CRAZYFLIE` with ``[model]``'s changes."""
+        return self.model
+
+    def plant_params(self) -> CrazyflieParams:
+        """The simulated vehicle's rigid body: the nominal parameters times ``[plant]``'s factors.
+
+        Its motor lag is ``[sim] motor_tau_s``, not this object's ``motor_tau_s``.
+        """
+        return _plant_params(self.nominal_params(), self.plant)
+
     def build_disturbances(
         self,
-    ) -> tuple[CompositeWind | None, LinearDrag | None, GaussianForce | None]:
+    ) -> tuple[CompositeWind | None, LinearDrag | RotorDrag | None, GaussianForce | None]:
         """Fresh wind field, drag law and direct force of this scenario (None where absent).
+
+        Wind events make the steady part a :class:`~mpc_pinn.world.wind.ScheduledWind`, put
+        where the :class:`~mpc_pinn.world.wind.ConstantWind` would be (first; last if the
+        initial steady wind is zero), so the turbulence keeps its random stream.
 
         Raises:
             ConfigError: A value is impossible; the message names the file and the table.
@@ -225,30 +344,55 @@ class Scenario:
         where = f"{self.source}: " if self.source else ""
         w = self.wind
         wind_parts: list[Any] = []
-        with _table(f"{where}[wind]"):
-            if any(w.steady):
-                wind_parts.append(ConstantWind(w.steady))
+        steady: Any = None
+        wind_events = [e for e in self.events if isinstance(e, WindEvent)]
+        with _table(f"{where}[wind] / [[events]]"):
+            if wind_events:
+                steady = ScheduledWind(w.steady, [(e.at_s, e.steady) for e in wind_events])
+            elif any(w.steady):
+                steady = ConstantWind(w.steady)
+        if steady is not None and any(w.steady):
+            wind_parts.append(steady)
         if w.dryden is not None:
             with _table(f"{where}[wind.dryden]"):
                 wind_parts.append(self._dryden())
         for i, g in enumerate(w.gusts):
             with _table(f"{where}[[wind.gusts]] #{i + 1}"):
                 wind_parts.append(Gust(g.start_s, g.duration_s, g.amplitude))
+        if steady is not None and not any(w.steady):
+            wind_parts.append(steady)
         wind = CompositeWind(wind_parts) if wind_parts else None
-        drag = None
+        drag: LinearDrag | RotorDrag | None = None
         if self.drag.enabled:
             with _table(f"{where}[drag]"):
-                drag = LinearDrag(self.drag.coeffs, self.drag.quadratic)
+                if self.drag.kind == "rotor":
+                    drag = RotorDrag(self.plant_params().kf, self.drag.rotor_coeffs)
+                else:
+                    drag = LinearDrag(self.drag.coeffs, self.drag.quadratic)
         force = None
         if self.force is not None:
             with _table(f"{where}[force]"):
                 force = GaussianForce(self.force.sigma_n, self.sim.dt, self.force.mean_n)
         return wind, drag, force
 
-    def build_sim(self, params: CrazyflieParams = CRAZYFLIE) -> QuadSim:
-        """A fresh simulator with this scenario's wind, drag and force disturbance."""
+    def build_sim(self) -> QuadSim:
+        """A fresh simulator of this scenario's plant, wind, drag, force and events.
+
+        The plant is :meth:`plant_params` (the nominal parameters times ``[plant]``'s factors,
+        with its per-motor gains and centre-of-mass offset), never the controllers' object.
+        """
         wind, drag, force = self.build_disturbances()
-        return QuadSim(self.sim, params, wind=wind, drag=drag, force_disturbance=force)
+        return QuadSim(
+            self.sim,
+            self.nominal_params(),
+            wind=wind,
+            drag=drag,
+            force_disturbance=force,
+            plant=self.plant,
+            battery=self.battery,
+            ground_effect=self.ground_effect.enabled,
+            mass_events=[e for e in self.events if isinstance(e, MassEvent)],
+        )
 
     def _dryden(self) -> DrydenTurbulence:
         d = self.wind.dryden
@@ -315,17 +459,28 @@ def scenario_from_dict(
         raise ConfigError(f"{source}: 'trajectory.kind' must be a string, got {kind!r}")
     data.setdefault("name", default_name)
     controller, controllers = _controller_tables(data, source)
+    estimator = data.pop("estimator", {})
+    if not isinstance(estimator, dict):
+        raise ConfigError(f"{source}: 'estimator' must be a table, got {estimator!r}")
+    events = _events(data.pop("events", []), source)
+    plant = data.get("plant")
+    if isinstance(plant, dict) and _is_number(plant.get("inertia_factor")):
+        data["plant"] = {**plant, "inertia_factor": [plant["inertia_factor"]] * 3}
     fields = build(
         Scenario,
         data,
         "",
         source,
-        skip=frozenset({"trajectory", "source", "controller", "controllers"}),
+        skip=frozenset(
+            {"trajectory", "source", "controller", "controllers", "events", "estimator"}
+        ),
     )
     try:
         scenario = Scenario(
             **fields,
             trajectory=TrajectoryConfig(kind, traj),
+            events=events,
+            estimator=estimator,
             controller=controller,
             controllers=controllers,
             source=source,
@@ -337,6 +492,27 @@ def scenario_from_dict(
     scenario.build_trajectory()
     scenario.build_disturbances()
     return scenario
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _events(raw: Any, source: str) -> tuple[Event, ...]:
+    """The ``[[events]]`` array: each table's ``kind`` picks the event, the rest its fields."""
+    if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
+        raise ConfigError(
+            f"{source}: 'events' must be an array of tables ([[events]]), got {raw!r}"
+        )
+    out = []
+    for i, table in enumerate(raw):
+        kind = table.get("kind")
+        if kind not in EVENT_KINDS:
+            raise ConfigError(
+                f"{source}: events[{i}].kind must be one of {list(EVENT_KINDS)}, got {kind!r}"
+            )
+        out.append(build(EVENT_KINDS[kind], table, f"events[{i}].", source))
+    return tuple(out)
 
 
 def _controller_tables(

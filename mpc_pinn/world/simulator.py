@@ -1,13 +1,24 @@
 """The simulated plant: a Crazyflie 2.0 in PyBullet with wind. The only module importing pybullet.
 
-Each control step holds the commanded motor thrusts for ``substeps`` physics steps. At every
-physics step the simulator applies, in this order of computation:
+Each control step holds the commanded motor thrusts for ``substeps`` physics steps. A command
+is clipped to [0, F_max] when sent and reaches the motors ``command_delay_steps`` physics steps
+later (until then they follow the previous command). At every physics step the simulator, in
+this order of computation:
 
-* each motor's thrust along body z at its rotor position (``LINK_FRAME``), after clipping to
-  [0, F_max] and an optional first-order motor lag;
-* the yaw reaction torque ``(km/kf) · Σ ±F_i`` about body z;
-* the external disturbance force at the centre of mass (world frame): drag from the airspeed
-  (wind velocity minus vehicle velocity) plus any direct random force.
+* applies any mass event due (:class:`~mpc_pinn.world.plant.MassEvent`);
+* moves each motor's thrust towards its command through the first-order lag
+  (:func:`~mpc_pinn.vehicle.motors.physics_step_gain`), then limits the change to
+  ``thrust_rate_limit`` · h;
+* multiplies it by the motor's gain and the battery gain: the *actual* thrust F_i;
+* applies F_i along body z at the rotor position relative to the centre of mass
+  (``LINK_FRAME``; PyBullet's base frame is the centre-of-mass frame), times the ground-effect
+  ratio of the rotor's height if enabled;
+* applies the yaw reaction torque ``(km/kf) · Σ ±F_i`` about body z;
+* applies the external disturbance force at the centre of mass (world frame): drag from the
+  airspeed (wind velocity minus vehicle velocity) and the actual thrusts, plus any direct force.
+
+The plant's parameters (:func:`~mpc_pinn.world.plant.plant_params`) are the nominal ones times
+the :class:`~mpc_pinn.world.plant.PlantConfig` factors; the controllers never see them.
 
 PyBullet's default linear and angular damping (0.04 each) is switched off unless
 ``SimConfig.pybullet_damping`` is set: the paper's platform (gym-pybullet-drones) kept it, so
@@ -26,6 +37,8 @@ import math
 import os
 import sys
 import tempfile
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -34,8 +47,18 @@ from typing import Any, Protocol
 import numpy as np
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.vehicle.motors import physics_step_gain
 from mpc_pinn.vehicle.params import CRAZYFLIE, YAW_SIGNS, CrazyflieParams
 from mpc_pinn.vehicle.state import OMEGA, QUAT, check_input, check_state, quat_to_rotmat, tilt_angle
+from mpc_pinn.world.plant import (
+    BatterySag,
+    MassEvent,
+    PlantConfig,
+    draw_motor_gains,
+    ground_effect_ratio,
+    plant_params,
+    sorted_mass_events,
+)
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +67,9 @@ pb: Any = None
 
 _PYBULLET_DEFAULT_DAMPING = 0.04
 _PYBULLET_SPEED_CAP = 99.9
+# An event at at_s fires at the first physics step starting at t >= at_s - this: the clock sums
+# 1/240 s steps and reaches 1.0 s as 0.99999999999999 s.
+_EVENT_SLACK_S = 1e-9
 
 
 class WindVelocity(Protocol):
@@ -57,10 +83,12 @@ class WindVelocity(Protocol):
 
 
 class DragLaw(Protocol):
-    """Turns airspeed into force; see :class:`mpc_pinn.world.wind.LinearDrag`."""
+    """Turns airspeed into force; see :class:`mpc_pinn.world.wind.LinearDrag`, ``RotorDrag``."""
 
-    def force(self, rotation: np.ndarray, airspeed_world: np.ndarray) -> np.ndarray:
-        """Drag force, world frame, N, from body->world rotation and airspeed (m/s)."""
+    def force(
+        self, rotation: np.ndarray, airspeed_world: np.ndarray, thrusts: np.ndarray
+    ) -> np.ndarray:
+        """Drag force, world frame, N, from body->world rotation, airspeed (m/s) and thrusts (N)."""
 
 
 class ForceDisturbance(Protocol):
@@ -80,11 +108,14 @@ class SimConfig:
     Attributes:
         physics_hz: Physics rate, Hz (PyBullet's fixed time step is its inverse).
         control_hz: Control rate, Hz; ``physics_hz / control_hz`` must be an integer.
-        motor_tau_s: Time constant of a first-order motor lag, s; 0 disables the lag.
+        motor_tau_s: Time constant of the plant's first-order motor lag, s; 0 disables the
+            lag (the controllers are told ``CrazyflieParams.motor_tau_s``, which may differ).
         pybullet_damping: Keep PyBullet's default 0.04 linear and angular damping.
         max_tilt_deg: Tilt of body z from world z beyond which the run counts as crashed, deg.
         floor_z: Height below which the vehicle counts as crashed, m.
         gui: Open PyBullet's GUI instead of the headless DIRECT mode.
+        thrust_rate_limit: Largest change of each motor's thrust, N/s (None: no limit).
+        command_delay_steps: Physics steps from sending a command to the motors receiving it.
 
     """
 
@@ -95,6 +126,8 @@ class SimConfig:
     max_tilt_deg: float = 90.0
     floor_z: float = 0.0
     gui: bool = False
+    thrust_rate_limit: float | None = None
+    command_delay_steps: int = 0
     substeps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -113,6 +146,16 @@ class SimConfig:
         if not 0 < self.max_tilt_deg <= 180:
             raise ConfigError(
                 f"SimConfig.max_tilt_deg must be in (0, 180], got {self.max_tilt_deg}"
+            )
+        rate = self.thrust_rate_limit
+        if rate is not None and not (math.isfinite(rate) and rate > 0):
+            raise ConfigError(
+                f"SimConfig.thrust_rate_limit must be finite and > 0 N/s (or None), got {rate!r}"
+            )
+        delay = self.command_delay_steps
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ConfigError(
+                f"SimConfig.command_delay_steps must be an integer >= 0, got {delay!r}"
             )
         object.__setattr__(self, "substeps", round(ratio))
 
@@ -188,12 +231,16 @@ class StepInfo:
     """What one control step of the plant did, beyond the state.
 
     Attributes:
-        external_force: Mean disturbance force over the step (drag + direct force), world, N.
-        wind_velocity: Wind velocity at the end of the step, world, m/s.
-        applied_thrust: Mean thrust the motors produced over the step (after clip and lag), N.
+        external_force: Mean over the step of every force outside the rigid-body model but
+            parameter errors: drag + direct force + the ground effect's thrust excess, world, N.
+        wind_velocity: Wind velocity at the last physics step, world, m/s.
+        applied_thrust: Mean actual thrust of each motor over the step (after clip, delay, lag,
+            rate limit, motor gain and battery; before ground effect), N.
         clipped: Number of motors whose command was clipped to [0, F_max] this step.
         crashed: Whether the vehicle crashed during the step.
         crash_reason: Why, if it crashed.
+        states: The 13-state after each physics step done, shape (steps done, 13); the last row
+            is the returned state.
 
     """
 
@@ -203,6 +250,7 @@ class StepInfo:
     clipped: int
     crashed: bool
     crash_reason: str = ""
+    states: np.ndarray = field(default_factory=lambda: np.zeros((0, 13)))
 
 
 class QuadSim:
@@ -210,10 +258,20 @@ class QuadSim:
 
     Args:
         config: Simulator settings.
-        params: Vehicle parameters (also written into the URDF it loads).
+        params: The vehicle's parameters before the plant's deviations; the plant's rigid body
+            (also written into the URDF it loads) is ``plant_params(params, plant)``.
         wind: Wind velocity field, or None for still air.
-        drag: Drag law turning airspeed into force, or None for no drag.
+        drag: Drag law turning airspeed and rotor thrusts into force, or None for no drag.
         force_disturbance: Direct random force (the paper's wind), or None.
+        plant: Deviations of the plant from ``params`` (None: none).
+        battery: Thrust gain over the run (None: none).
+        ground_effect: Multiply each rotor's thrust by its ground-effect ratio
+            (:func:`~mpc_pinn.world.plant.ground_effect_ratio`) while roll and pitch are
+            within ±90°.
+        mass_events: Changes of the plant mass during the run.
+
+    Attributes:
+        params: The plant's parameters (mass, inertia and arm at the start of a run).
 
     """
 
@@ -224,23 +282,46 @@ class QuadSim:
         wind: WindVelocity | None = None,
         drag: DragLaw | None = None,
         force_disturbance: ForceDisturbance | None = None,
+        *,
+        plant: PlantConfig | None = None,
+        battery: BatterySag | None = None,
+        ground_effect: bool = False,
+        mass_events: Sequence[MassEvent] = (),
     ) -> None:
         self.config = config or SimConfig()
-        self.params = params
+        self.plant = plant or PlantConfig()
+        self.params = plant_params(params, self.plant)
         self.wind = wind
         self.drag = drag
         self.force_disturbance = force_disturbance
+        self.battery = battery if battery is not None and battery.active else None
+        self.ground_effect = bool(ground_effect)
+        self.mass_events = sorted_mass_events(mass_events)
+        cfg = self.config
+        self._lag_gain = physics_step_gain(cfg.motor_tau_s, cfg.physics_dt)
+        rate = cfg.thrust_rate_limit
+        self._rate_step = None if rate is None else rate * cfg.physics_dt  # N per physics step
         _import_pybullet()
-        self._client = pb.connect(pb.GUI if self.config.gui else pb.DIRECT)
+        self._client = pb.connect(pb.GUI if cfg.gui else pb.DIRECT)
         if self._client < 0:
             raise RuntimeError("could not connect to PyBullet")
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mpc_pinn_urdf_")
-        self._urdf = _write_urdf(params, Path(self._tmpdir.name))
+        self._urdf = _write_urdf(self.params, Path(self._tmpdir.name))
         self._body = -1
         self._plane = -1
-        self._rotor_pos = [list(r) for r in params.rotor_positions]
-        self._yaw_coef = params.torque_to_thrust * np.asarray(YAW_SIGNS)
-        self._thrust = np.zeros(4)
+        # Rotor positions relative to the centre of mass, body frame, m.
+        self._rotor_arm = self.params.rotor_positions - np.asarray(self.plant.com_offset_m)
+        self._rotor_pos = [list(r) for r in self._rotor_arm]
+        self._yaw_coef = self.params.torque_to_thrust * np.asarray(YAW_SIGNS)
+        self._gains = np.ones(4)
+        self._unit_gains = True
+        self._thrust = np.zeros(4)  # motor thrusts before gains and battery, N
+        self._target = np.zeros(4)  # the command the motors follow now, N
+        self._queue: deque[tuple[int, np.ndarray]] = deque()  # (arrival step, command)
+        self._k_phys = 0  # physics steps since reset
+        self._event = 0  # next mass event
+        self._next_event_t = math.inf
+        self.mass = self.params.mass
         self.t = 0.0
         self.crashed = False
         self.crash_reason = ""
@@ -252,7 +333,9 @@ class QuadSim:
     def reset(self, seed: int, x0: np.ndarray) -> np.ndarray:
         """Start a run from state ``x0`` at t = 0 with all randomness seeded by ``seed``.
 
-        The motors start at the thrust that balances gravity (so a motor lag has no transient).
+        The motors start at the plant's hover thrust (so a motor lag has no transient), and
+        until the first command reaches them they hold it. ``SeedSequence(seed)``'s children 0,
+        1 and 2 seed the wind, the direct force and the motor-gain draw.
         """
         x0 = check_state(x0, "initial state x0")
         if not (isinstance(seed, int | np.integer) and seed >= 0):
@@ -273,12 +356,20 @@ class QuadSim:
         )
         pb.resetBaseVelocity(self._body, vel, omega, physicsClientId=c)
         root = np.random.SeedSequence(seed)
-        wind_seq, force_seq = root.spawn(2)
+        wind_seq, force_seq, gains_seq = root.spawn(3)  # the first two as spawn(2) gives
         if self.wind is not None:
             self.wind.reset(np.random.default_rng(wind_seq))
         if self.force_disturbance is not None:
             self.force_disturbance.reset(np.random.default_rng(force_seq))
+        self._gains = draw_motor_gains(self.plant, np.random.default_rng(gains_seq))
+        self._unit_gains = bool(np.all(self._gains == 1.0))
         self._thrust = self.params.hover_input()
+        self._target = self._thrust.copy()
+        self._queue.clear()
+        self._k_phys = 0
+        self._event = 0
+        self._next_event_t = self._event_time(0)
+        self.mass = self.params.mass
         self.t = 0.0
         self.crashed = False
         self.crash_reason = ""
@@ -291,8 +382,13 @@ class QuadSim:
         """Current 13-state (a copy)."""
         return self._x.copy()
 
+    @property
+    def motor_gains(self) -> np.ndarray:
+        """This run's per-motor thrust gains (drawn at reset), shape (4,) (a copy)."""
+        return self._gains.copy()
+
     def step(self, u: np.ndarray) -> tuple[np.ndarray, StepInfo]:
-        """Hold motor thrusts ``u`` (N, shape (4,)) for one control period.
+        """Send motor thrusts ``u`` (N, shape (4,)) and run one control period.
 
         Returns:
             The next 13-state and a :class:`StepInfo`.
@@ -313,21 +409,41 @@ class QuadSim:
         self.clip_count += clipped
         cfg, c, body = self.config, self._client, self._body
         h = cfg.physics_dt
-        alpha = 1.0 - math.exp(-h / cfg.motor_tau_s) if cfg.motor_tau_s > 0 else 1.0
+        a = self._lag_gain
+        rate_step = self._rate_step
+        queue = self._queue
+        queue.append((self._k_phys + cfg.command_delay_steps, u_cmd))
         f_ext_sum = np.zeros(3)
         thrust_sum = np.zeros(4)
+        states = np.empty((cfg.substeps, 13))
         wind_v = np.zeros(3)
         x = self._x
         done = 0
         for _ in range(cfg.substeps):
-            self._thrust = self._thrust + alpha * (u_cmd - self._thrust)
-            f_ext, wind_v = self._disturbance(x)
+            while queue and queue[0][0] <= self._k_phys:
+                self._target = queue.popleft()[1]
+            if self.t >= self._next_event_t:
+                self._apply_mass_events()
+            thrust = self._thrust + a * (self._target - self._thrust)
+            if rate_step is not None:  # minimum/maximum: np.clip's wrapper costs more here
+                change = np.minimum(np.maximum(thrust - self._thrust, -rate_step), rate_step)
+                thrust = self._thrust + change
+            self._thrust = thrust
+            actual = thrust if self._unit_gains else thrust * self._gains
+            if self.battery is not None:
+                actual = actual * self.battery.gain(self.t)
+            rot = quat_to_rotmat(x[QUAT]) if self.drag is not None or self.ground_effect else None
+            f_ext, wind_v = self._disturbance(x, rot, actual)
+            rotor = actual
+            if self.ground_effect:
+                rotor, excess = self._ground_effect(x, rot, actual)
+                f_ext_sum += excess
             for i in range(4):
                 pb.applyExternalForce(
-                    body, -1, [0.0, 0.0, self._thrust[i]], self._rotor_pos[i], pb.LINK_FRAME,
+                    body, -1, [0.0, 0.0, rotor[i]], self._rotor_pos[i], pb.LINK_FRAME,
                     physicsClientId=c,
                 )  # fmt: skip
-            yaw = float(self._yaw_coef @ self._thrust)
+            yaw = float(self._yaw_coef @ actual)
             pb.applyExternalTorque(body, -1, [0.0, 0.0, yaw], pb.LINK_FRAME, physicsClientId=c)
             if f_ext.any():
                 pb.applyExternalForce(
@@ -335,10 +451,12 @@ class QuadSim:
                 )
             pb.stepSimulation(physicsClientId=c)
             self.t += h
+            self._k_phys += 1
             f_ext_sum += f_ext
-            thrust_sum += self._thrust
-            done += 1
+            thrust_sum += actual
             x = self._read_state()
+            states[done] = x
+            done += 1
             reason = self._crash_check(x)
             if reason:
                 self.crashed, self.crash_reason = True, reason
@@ -353,6 +471,7 @@ class QuadSim:
             clipped=clipped,
             crashed=self.crashed,
             crash_reason=self.crash_reason,
+            states=states[:n],
         )
         return x.copy(), info
 
@@ -376,15 +495,54 @@ class QuadSim:
         vel, omega = pb.getBaseVelocity(self._body, physicsClientId=c)
         return state_from_pybullet(pos, quat, vel, omega)
 
-    def _disturbance(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """External force (world, N) and wind velocity (world, m/s) at the current substep."""
+    def _disturbance(
+        self, x: np.ndarray, rot: np.ndarray | None, thrusts: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """External force (world, N) and wind velocity (world, m/s) at the current substep.
+
+        ``rot`` is the body->world rotation of ``x`` (None without drag); ``thrusts`` the
+        actual rotor thrusts, N.
+        """
         force = np.zeros(3)
         wind_v = self.wind.velocity(self.t) if self.wind is not None else np.zeros(3)
         if self.drag is not None:
-            force += self.drag.force(quat_to_rotmat(x[QUAT]), wind_v - x[7:10])
+            force += self.drag.force(rot, wind_v - x[7:10], thrusts)
         if self.force_disturbance is not None:
             force += self.force_disturbance.force(self.t)
         return force, wind_v
+
+    def _ground_effect(
+        self, x: np.ndarray, rot: np.ndarray, thrusts: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Rotor thrusts with ground effect (N) and their excess over ``thrusts`` (world, N).
+
+        gym-pybullet-drones applies it while |roll| and |pitch| < 90°; with roll and pitch in
+        ZYX Euler angles (pitch within ±90°), R_zz = cos(roll) cos(pitch) > 0 says the same.
+        """
+        if rot[2, 2] <= 0.0:
+            return thrusts, np.zeros(3)
+        heights = x[2] + self._rotor_arm @ rot[2]  # world z of each rotor, m
+        boosted = thrusts * ground_effect_ratio(heights)
+        return boosted, rot[:, 2] * float((boosted - thrusts).sum())
+
+    def _event_time(self, index: int) -> float:
+        """Time from which mass event ``index`` is due, s (inf: none left)."""
+        if index >= len(self.mass_events):
+            return math.inf
+        return self.mass_events[index].at_s - _EVENT_SLACK_S
+
+    def _apply_mass_events(self) -> None:
+        """Apply every mass event due at the current time (the inertia is kept)."""
+        while self.t >= self._next_event_t:
+            event = self.mass_events[self._event]
+            self.mass = self.params.mass * event.mass_factor
+            # Given the mass alone, PyBullet recomputes the inertia from the collision shape.
+            pb.changeDynamics(
+                self._body, -1, mass=self.mass, localInertiaDiagonal=list(self.params.inertia),
+                physicsClientId=self._client,
+            )  # fmt: skip
+            self._event += 1
+            self._next_event_t = self._event_time(self._event)
 
     def _crash_check(self, x: np.ndarray) -> str:
         if not np.all(np.isfinite(x)):

@@ -466,9 +466,109 @@ class Lemniscate(Trajectory):
         return tuple(out)
 
 
+class TrajectorySequence(Trajectory):
+    """Periodic trajectories flown one after the other, each from rest to rest, cycled.
+
+    Segment i flies its trajectory for ``laps`` of its period along a time warp τ(t): the
+    rest-to-rest profile of :class:`Square`'s sides at unit speed, so τ̇ ramps 0 -> 1 over
+    ``ramp_s`` by the septic smoothstep, holds 1, and ramps back to 0. The vehicle starts and
+    ends each segment at rest, and position and its first four derivatives stay continuous
+    across the joins (chain rule up to the snap, with p⁽ᵏ⁾ the segment's own derivatives)::
+
+        v = p⁽¹⁾ τ̇,  a = p⁽²⁾ τ̇² + p⁽¹⁾ τ̈,  j = p⁽³⁾ τ̇³ + 3 p⁽²⁾ τ̇ τ̈ + p⁽¹⁾ τ⁽³⁾,
+        s = p⁽⁴⁾ τ̇⁴ + 6 p⁽³⁾ τ̇² τ̈ + p⁽²⁾ (3 τ̈² + 4 τ̇ τ⁽³⁾) + p⁽¹⁾ τ⁽⁴⁾
+
+    A segment takes ``laps · period_s + ramp_s`` seconds. Whole laps end where they start, so
+    every segment must start at the same point (checked).
+
+    Args:
+        segments: One table per segment: ``kind`` (a periodic trajectory), optional ``laps``
+            (a whole number >= 1, default 1), and that trajectory's own arguments. Default:
+            one default lemniscate, then one default square (22 s in all).
+        ramp_s: Duration of each ramp of the time warp, s (at most one segment's span).
+    """
+
+    name: ClassVar[str] = "sequence"
+
+    def __init__(
+        self,
+        segments: Sequence[Mapping[str, Any]] = ({"kind": "lemniscate"}, {"kind": "square"}),
+        ramp_s: float = 1.0,
+    ) -> None:
+        if isinstance(segments, Mapping) or not segments:
+            raise ConfigError(
+                f"TrajectorySequence.segments must be a non-empty list of tables, got {segments!r}"
+            )
+        self.ramp_s = _positive(ramp_s, "TrajectorySequence.ramp_s", "s")
+        self.segments: list[Trajectory] = []
+        spans = []
+        for i, seg in enumerate(segments):
+            where = f"TrajectorySequence.segments[{i}]"
+            if not isinstance(seg, Mapping) or "kind" not in seg:
+                raise ConfigError(f"{where} must be a table with a 'kind', got {seg!r}")
+            opts = dict(seg)
+            kind, laps = opts.pop("kind"), opts.pop("laps", 1)
+            if kind == self.name:
+                raise ConfigError(f"{where}: a sequence cannot contain a sequence")
+            if not (isinstance(laps, int) and not isinstance(laps, bool) and laps >= 1):
+                raise ConfigError(f"{where}.laps must be a whole number >= 1, got {laps!r}")
+            try:
+                traj = make_trajectory(kind, **opts)
+            except ConfigError as err:
+                raise ConfigError(f"{where}: {err}") from err
+            if traj.period_s is None:
+                raise ConfigError(f"{where}: {kind!r} is not periodic; a sequence needs laps")
+            span = laps * traj.period_s
+            if span < self.ramp_s:
+                raise ConfigError(f"{where} lasts {span} s, shorter than ramp_s = {self.ramp_s} s")
+            self.segments.append(traj)
+            spans.append(span)
+        self.spans = np.asarray(spans, dtype=float)
+        self.durations = self.spans + self.ramp_s
+        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)[:-1]])
+        self.period_s = float(np.sum(self.durations))
+        first = self.segments[0].flat(0.0).pos[0]
+        for i, traj in enumerate(self.segments):
+            for which, t in (("starts", 0.0), ("ends", float(self.spans[i]))):
+                p = traj.flat(t).pos[0]
+                if np.linalg.norm(p - first) > 1e-6:
+                    raise ConfigError(
+                        f"TrajectorySequence.segments[{i}] {which} at {p.round(6).tolist()} m, "
+                        f"not at the first segment's start {first.round(6).tolist()} m: the "
+                        "joins would jump"
+                    )
+
+    def __repr__(self) -> str:
+        return f"TrajectorySequence(segments={self.segments!r}, spans={self.spans.tolist()})"
+
+    def _translation(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+        phase = np.mod(t, self.period_s)
+        index = np.clip(
+            np.searchsorted(self.starts, phase, side="right") - 1, 0, len(self.segments) - 1
+        )
+        out = [np.zeros((t.size, 3)) for _ in range(5)]
+        for i, traj in enumerate(self.segments):
+            sel = np.flatnonzero(index == i)
+            if sel.size == 0:
+                continue
+            tau = _rest_to_rest(
+                phase[sel] - self.starts[i], np.full(sel.size, self.spans[i]), 1.0, self.ramp_s
+            )
+            w1, w2, w3, w4 = (c[:, None] for c in tau[1:])
+            p = traj._translation(tau[0])
+            out[0][sel] = p[0]
+            out[1][sel] = p[1] * w1
+            out[2][sel] = p[2] * w1**2 + p[1] * w2
+            out[3][sel] = p[3] * w1**3 + 3 * p[2] * w1 * w2 + p[1] * w3
+            out[4][sel] = (
+                p[4] * w1**4 + 6 * p[3] * w1**2 * w2 + p[2] * (3 * w2**2 + 4 * w1 * w3) + p[1] * w4
+            )
+        return tuple(out)
+
+
 #: Registry of the trajectory kinds by name.
 TRAJECTORIES: Mapping[str, type[Trajectory]] = MappingProxyType(
-    {cls.name: cls for cls in (Hover, Line, Circle, Square, Lemniscate)}
+    {cls.name: cls for cls in (Hover, Line, Circle, Square, Lemniscate, TrajectorySequence)}
 )
 
 
@@ -476,7 +576,8 @@ def make_trajectory(name: str, **kwargs: Any) -> Trajectory:
     """Build a registered trajectory by name.
 
     Args:
-        name: One of :data:`TRAJECTORIES` ("hover", "line", "circle", "square", "lemniscate").
+        name: One of :data:`TRAJECTORIES` ("hover", "line", "circle", "square", "lemniscate",
+            "sequence").
         **kwargs: Constructor arguments of that trajectory (SI units, see each class).
 
     Raises:

@@ -2,9 +2,9 @@
 
 Conventions: SI units, world frame with z up, time ``t`` in seconds from the start of an
 episode. A wind component is a *velocity field* (m/s, world frame) that is uniform in space and
-depends on time only; :class:`LinearDrag` turns the resulting airspeed into a force on the
-vehicle. :class:`GaussianForce` is the source paper's disturbance, a random *force* applied
-directly, with no wind model behind it.
+depends on time only; :class:`LinearDrag` or :class:`RotorDrag` turns the resulting airspeed
+into a force on the vehicle. :class:`GaussianForce` is the source paper's disturbance, a random
+*force* applied directly, with no wind model behind it.
 
 Randomness: every stochastic component draws only from the ``numpy.random.Generator`` given to
 its ``reset(rng)``, so equal seeds give identical sequences. Random draws are consumed in a
@@ -28,12 +28,15 @@ from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
 
 __all__ = [
     "DEFAULT_DRAG_COEFFS",
+    "ROTOR_DRAG_COEFFS",
     "CompositeWind",
     "ConstantWind",
     "DrydenTurbulence",
     "GaussianForce",
     "Gust",
     "LinearDrag",
+    "RotorDrag",
+    "ScheduledWind",
     "WindComponent",
 ]
 
@@ -46,8 +49,18 @@ __all__ = [
 #: coefficients are then held constant: the dependence on rotor speed is dropped.
 DEFAULT_DRAG_COEFFS: tuple[float, float, float] = (5.56e-3, 5.56e-3, 6.25e-3)
 
+#: gym-pybullet-drones' rotor-drag coefficients (cf2x.urdf ``drag_coeff_xy``, ``drag_coeff_z``):
+#: body-frame drag per unit airspeed and per rad/s of summed rotor speed, N·s/m per rad/s.
+ROTOR_DRAG_COEFFS: tuple[float, float, float] = (9.1785e-7, 9.1785e-7, 10.311e-7)
+
+# rad/s per rpm.
+_RPM = 2.0 * math.pi / 60.0
+
 # Slack for float rounding in query times, s.
 _TIME_TOL = 1e-12
+# A scheduled change at at_s takes effect from t >= at_s - this: a clock summing 1/240 s steps
+# reaches 1.0 s as 0.99999999999999 s.
+_EVENT_SLACK_S = 1e-9
 # Metres per foot: MIL-F-8785C gives heights and scale lengths in feet.
 _FT = 0.3048
 # Random normals are drawn in blocks of this many rows; the block size is fixed so that the
@@ -249,6 +262,73 @@ class ConstantWind:
             InputError: If ``t`` is not finite or goes backwards.
         """
         self._last_t = _query_time("ConstantWind.velocity", t, self._last_t)
+        return self._v.copy()
+
+
+class ScheduledWind:
+    """Steady, uniform wind that steps to new values at given times.
+
+    The velocity at t is that of the last change with ``at_s <= t`` (with 1e-9 s of slack for
+    float rounding in the caller's clock), or ``velocity`` before the first change.
+
+    Args:
+        velocity: Wind velocity (x, y, z) from t = 0, world frame, m/s.
+        changes: (at_s, velocity) pairs: from ``at_s`` (s) on, the wind is ``velocity`` (m/s);
+            taken in time order (equal times: the later one given wins).
+
+    Raises:
+        ConfigError: If a velocity is not exactly three finite values or a time is not finite.
+    """
+
+    def __init__(
+        self,
+        velocity: Sequence[float],
+        changes: Sequence[tuple[float, Sequence[float]]] = (),
+    ) -> None:
+        owner = "ScheduledWind"
+        self._v0 = _vector3(owner, "velocity", velocity, unit=" (m/s)")
+        steps = [
+            (
+                _scalar(owner, f"changes[{i}] time", at_s, unit=" (s)"),
+                _vector3(owner, f"changes[{i}] velocity", v, unit=" (m/s)"),
+            )
+            for i, (at_s, v) in enumerate(changes)
+        ]
+        steps.sort(key=lambda c: c[0])
+        self._times = [t - _EVENT_SLACK_S for t, _ in steps]
+        self._values = [v for _, v in steps]
+        self._next = 0
+        self._v = self._v0
+        self._last_t: float | None = None
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start a new episode at the initial velocity; ``rng`` is not used.
+
+        Args:
+            rng: Unused; accepted to satisfy :class:`WindComponent`.
+        """
+        del rng
+        self._next = 0
+        self._v = self._v0
+        self._last_t = None
+
+    def velocity(self, t: float) -> np.ndarray:
+        """Wind velocity at time ``t``.
+
+        Args:
+            t: Time, s; non-decreasing across calls after a reset.
+
+        Returns:
+            The steady wind velocity in force at ``t``, world frame, shape (3,), m/s.
+
+        Raises:
+            InputError: If ``t`` is not finite or goes backwards.
+        """
+        t = _query_time("ScheduledWind.velocity", t, self._last_t)
+        self._last_t = t
+        while self._next < len(self._times) and t >= self._times[self._next]:
+            self._v = self._values[self._next]
+            self._next += 1
         return self._v.copy()
 
 
@@ -757,13 +837,19 @@ class LinearDrag:
         """Quadratic drag coefficient, N·s²/m²."""
         return self._quadratic
 
-    def force(self, rotation: np.ndarray, airspeed_world: np.ndarray) -> np.ndarray:
+    def force(
+        self,
+        rotation: np.ndarray,
+        airspeed_world: np.ndarray,
+        thrusts: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Aerodynamic force on the vehicle.
 
         Args:
             rotation: Rotation matrix from body to world frame, shape (3, 3). Orthonormality is
                 not checked.
             airspeed_world: Wind velocity minus vehicle velocity, world frame, shape (3,), m/s.
+            thrusts: The rotors' actual thrusts, N; ignored (the coefficients hold at hover).
 
         Returns:
             Drag force in the world frame, shape (3,), N.
@@ -771,18 +857,93 @@ class LinearDrag:
         Raises:
             InputError: If an argument has the wrong shape or is not finite.
         """
-        R = np.asarray(rotation, dtype=float)
-        v = np.asarray(airspeed_world, dtype=float)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            raise InputError(
-                f"LinearDrag.force: rotation must be a finite (3, 3) matrix, got {rotation!r}"
-            )
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise InputError(
-                "LinearDrag.force: airspeed_world must be 3 finite values (m/s), "
-                f"got {airspeed_world!r}"
-            )
+        del thrusts
+        R, v = _drag_arguments("LinearDrag.force", rotation, airspeed_world)
         f = R @ (self._coeffs * (R.T @ v))
         if self._quadratic > 0.0:
             f = f + self._quadratic * float(np.linalg.norm(v)) * v
         return f
+
+
+class RotorDrag:
+    """Rotor drag as gym-pybullet-drones' ``DRAG`` mode: proportional to the summed rotor speed.
+
+    Body-frame force −k ⊙ (Σ_i ω_i) · Rᵀ (v − w), with v the vehicle and w the wind velocity
+    (so ``airspeed_world`` = w − v enters with a plus sign), ω_i = (2π/60) √(F_i / kf) the rotor
+    speed of motor i in rad/s from its actual thrust F_i, and k per body axis. At hover the
+    coefficient k Σω equals :data:`DEFAULT_DRAG_COEFFS` (to 0.1 %); it grows as √thrust.
+
+    Args:
+        kf: Thrust coefficient of the plant's rotors, N/rpm²; > 0.
+        coeffs: k along the body x, y, z axes, N·s/m per rad/s; >= 0. The default is
+            :data:`ROTOR_DRAG_COEFFS`.
+
+    Raises:
+        ConfigError: If ``kf`` or a coefficient is not finite or has the wrong sign.
+    """
+
+    def __init__(self, kf: float, coeffs: Sequence[float] = ROTOR_DRAG_COEFFS) -> None:
+        self._kf = _scalar("RotorDrag", "kf", kf, minimum=0.0, strict=True, unit=" (N/rpm²)")
+        self._speed_per_sqrt_n = _RPM / math.sqrt(self._kf)  # ω = this · √F, rad/s per √N
+        self._coeffs = _vector3(
+            "RotorDrag", "coeffs", coeffs, nonnegative=True, unit=" (N·s/m per rad/s)"
+        )
+
+    @property
+    def coeffs(self) -> np.ndarray:
+        """Coefficients k along the body axes, shape (3,), N·s/m per rad/s (read-only)."""
+        return self._coeffs
+
+    @property
+    def kf(self) -> float:
+        """Thrust coefficient, N/rpm²."""
+        return self._kf
+
+    def rotor_speed_sum(self, thrusts: np.ndarray) -> float:
+        """Σ_i ω_i, rad/s, of rotors producing ``thrusts`` (N, shape (4,); negatives as 0)."""
+        f = np.maximum(np.asarray(thrusts, dtype=float), 0.0)
+        return self._speed_per_sqrt_n * float(np.sqrt(f).sum())
+
+    def force(
+        self,
+        rotation: np.ndarray,
+        airspeed_world: np.ndarray,
+        thrusts: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Aerodynamic force on the vehicle.
+
+        Args:
+            rotation: Rotation matrix from body to world frame, shape (3, 3).
+            airspeed_world: Wind velocity minus vehicle velocity, world frame, shape (3,), m/s.
+            thrusts: The rotors' actual thrusts, N, shape (4,) (required).
+
+        Returns:
+            Drag force in the world frame, shape (3,), N.
+
+        Raises:
+            InputError: If an argument has the wrong shape or is not finite, or ``thrusts`` is
+                missing.
+        """
+        R, v = _drag_arguments("RotorDrag.force", rotation, airspeed_world)
+        f = None if thrusts is None else np.asarray(thrusts, dtype=float)
+        if f is None or f.shape != (4,) or not np.isfinite(f).all():
+            raise InputError(
+                "RotorDrag.force: thrusts must be the 4 rotors' finite thrusts (N), "
+                f"got {thrusts!r}"
+            )
+        return R @ ((self.rotor_speed_sum(f) * self._coeffs) * (R.T @ v))
+
+
+def _drag_arguments(
+    owner: str, rotation: np.ndarray, airspeed_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and airspeed as float arrays, checked for shape and finiteness."""
+    R = np.asarray(rotation, dtype=float)
+    v = np.asarray(airspeed_world, dtype=float)
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        raise InputError(f"{owner}: rotation must be a finite (3, 3) matrix, got {rotation!r}")
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise InputError(
+            f"{owner}: airspeed_world must be 3 finite values (m/s), got {airspeed_world!r}"
+        )
+    return R, v

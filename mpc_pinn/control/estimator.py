@@ -1,0 +1,540 @@
+"""The state estimate every controller flies on, from the sensors' measurements.
+
+The runner calls, each control step at time t::
+
+    x_hat = estimator.update(t, sensor.read(t))   # measurements in, state estimate out
+    u = controller.step(t, x_hat)
+    estimator.command(t, u)                       # thrusts held until the next command
+
+Two kinds (:class:`EstimatorConfig` ``kind``):
+
+* ``"perfect"``: the newest measurement is the state (with a ``"perfect"`` sensor, the true
+  state exactly). A lost pose keeps the last one received.
+* ``"kalman"``: :class:`KalmanEstimator`. Position and velocity by a linear Kalman filter on the
+  nominal model at the physics step h, shared by the three axes (same model, noise and
+  measurement times, so one covariance serves all three)::
+
+      v' = v + (a + d) h,   p' = p + v' h = p + v h + (a + d) h²
+      a  = R(q̂) (0, 0, ΣF / m) − g e3
+
+  (the plant's own semi-implicit Euler step, so that a noise-free sensor is tracked exactly),
+  with F the motor thrusts the commands imply through the nominal first-order lag (motors start
+  at hover thrust), and the optional disturbance d (world, m/s²) a random walk. Measured
+  position (and velocity, if the sensor has it) update the filter. Attitude: a Mahony-style
+  complementary filter; between gyro samples the rates are predicted by the nominal rotational
+  dynamics with the commanded torques, at a gyro sample they are reset to gyro − b̂.
+
+Latency: with ``compensate_latency`` a measurement is applied at its sample time and the
+estimate predicted forward to the present with the commands sent since (a short command
+history is kept); without it a measurement is applied when it arrives, as if it were current.
+A lost pose (dropout) only predicts.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.vehicle.motors import physics_step_gain
+from mpc_pinn.vehicle.params import CrazyflieParams
+from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_input, check_state
+from mpc_pinn.world.sensors import Measurement, SensorConfig, sample_interval_steps
+
+#: Estimator kinds (``EstimatorConfig.kind``).
+ESTIMATOR_KINDS = ("perfect", "kalman")
+#: Floors of the measurement noise sds the filter assumes, m and m/s: a noise-free sensor
+#: still gives a well-posed filter (finite gains, invertible innovation covariance).
+POS_NOISE_FLOOR_M = 1e-4
+VEL_NOISE_FLOOR_MPS = 1e-3
+#: Fraction of a physics step within which two times count as equal (float time sums drift).
+_TIME_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The state estimator (scenario table ``[estimator]``).
+
+    Attributes:
+        kind: ``"perfect"`` (the newest measurement is the state; needs a sensor of kind
+            ``"perfect"`` or ``"full"``) or ``"kalman"``.
+        accel_noise: Process noise of the position/velocity filter: the square root of the
+            power spectral density of the unmodelled acceleration, taken as white, m/s²/√Hz
+            (= m·s^-1.5): alone, it makes the velocity drift by ``accel_noise · √t`` m/s.
+        attitude_gain: Complementary-filter gain pulling the attitude towards the measured
+            one, 1/s (0: gyro integration only). Times the sample interval it must be <= 1.
+        bias_gain: Gyro-bias integral gain, 1/s² (0: no bias estimation). With
+            ``attitude_gain`` k_p the attitude error obeys s² + k_p s + bias_gain.
+        compensate_latency: Apply each measurement at its sample time and predict forward to
+            the present with the commands sent since (else: apply it on arrival).
+        disturbance: Augment the position/velocity filter with a disturbance acceleration d
+            (world, m/s²) modelled as a random walk.
+        disturbance_walk: Intensity of d's random walk, m/s² per √s: d's change over t
+            seconds has standard deviation ``disturbance_walk · √t``.
+        disturbance_init: Standard deviation of d at the start of the run, m/s².
+    """
+
+    kind: str = "perfect"
+    accel_noise: float = 0.3
+    attitude_gain: float = 5.0
+    bias_gain: float = 6.25
+    compensate_latency: bool = True
+    disturbance: bool = False
+    disturbance_walk: float = 0.5
+    disturbance_init: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ESTIMATOR_KINDS:
+            raise ConfigError(
+                f"EstimatorConfig.kind must be one of {', '.join(ESTIMATOR_KINDS)}, "
+                f"got {self.kind!r}"
+            )
+        if not (math.isfinite(self.accel_noise) and self.accel_noise > 0):
+            raise ConfigError(
+                f"EstimatorConfig.accel_noise must be finite and > 0 m/s²/√Hz, "
+                f"got {self.accel_noise!r}"
+            )
+        for name in ("attitude_gain", "bias_gain", "disturbance_walk", "disturbance_init"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
+        for name in ("compensate_latency", "disturbance"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(
+                    f"EstimatorConfig.{name} must be true or false, got {getattr(self, name)!r}"
+                )
+
+
+class Estimator(ABC):
+    """Base class of state estimators: measurements and commands in, a state estimate out."""
+
+    @abstractmethod
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        """Forget everything before a run that starts at ``t0`` (s) from the known state ``x0``."""
+
+    def command(self, t: float, u: np.ndarray) -> None:
+        """Motor thrusts ``u`` (N, (4,)) sent at ``t`` (s), held until the next command."""
+
+    @abstractmethod
+    def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
+        """The state estimate at ``t`` (s), (13,) with a unit quaternion, after ``measurements``.
+
+        Args:
+            t: The present, s (a physics-step time, not before the last update).
+            measurements: The samples that became available since the last update, oldest
+                first (:meth:`mpc_pinn.world.sensors.Sensor.read`).
+        """
+
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """Estimated disturbance acceleration d̂ (world, m/s², (3,)); None without such states."""
+        return None
+
+    @property
+    def gyro_bias(self) -> np.ndarray | None:
+        """Estimated gyro bias b̂ (rad/s, (3,)); None if the estimator has none."""
+        return None
+
+    def summary(self) -> dict[str, float]:
+        """Totals over the run so far, for the run summary."""
+        return {}
+
+
+def make_estimator(
+    config: EstimatorConfig,
+    sensor: SensorConfig,
+    params: CrazyflieParams,
+    dt: float,
+    physics_hz: float,
+) -> Estimator:
+    """The estimator ``config`` asks for, designed for the sensor ``sensor`` describes.
+
+    Args:
+        config: Estimator settings.
+        sensor: The sensor's nominal model (kind, rate, noise sds, latency): design knowledge.
+        params: Nominal vehicle parameters (mass, inertia, mixer, motor lag ``motor_tau_s``).
+        dt: Control period, s; a whole number of physics steps.
+        physics_hz: Physics rate, Hz; the filter predicts at its step.
+
+    Raises:
+        ConfigError: The settings do not fit together (named field and value).
+    """
+    interval = sample_interval_steps(sensor, physics_hz)
+    ratio = dt * physics_hz
+    if not (
+        math.isfinite(dt) and dt > 0 and abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1
+    ):
+        raise ConfigError(
+            f"control period dt must be a whole number of physics steps (1 / {physics_hz!r} "
+            f"s), got {dt!r}"
+        )
+    if config.kind == "perfect":
+        if not sensor.measures_velocity:
+            raise ConfigError(
+                f"EstimatorConfig.kind 'perfect' needs a sensor that measures the whole state "
+                f"(SensorConfig.kind 'perfect' or 'full'), got SensorConfig.kind {sensor.kind!r}"
+            )
+        return PerfectEstimator()
+    sample_s = interval / physics_hz
+    a = config.attitude_gain * sample_s
+    if a > 1.0:
+        raise ConfigError(
+            f"EstimatorConfig.attitude_gain ({config.attitude_gain!r} 1/s) times the sensor's "
+            f"sample interval ({sample_s:g} s) must be <= 1"
+        )
+    # The sampled attitude/bias loop has poles z² − (2 − a − c) z + (1 − a), a = k_p Δt,
+    # c = k_i Δt²: stable for 0 < a < 2 and 0 < c < 4 − 2a (Jury); k_i = 0 switches bias off.
+    c = config.bias_gain * sample_s**2
+    if config.bias_gain > 0 and not (a > 0 and c < 4.0 - 2.0 * a):
+        raise ConfigError(
+            f"EstimatorConfig.bias_gain ({config.bias_gain!r} 1/s²) needs attitude_gain > 0 and "
+            f"bias_gain·Δt² < 4 − 2·attitude_gain·Δt at the sensor's sample interval "
+            f"Δt = {sample_s:g} s"
+        )
+    return KalmanEstimator(config, sensor, params, physics_hz)
+
+
+class PerfectEstimator(Estimator):
+    """The newest measurement is the state; a lost pose keeps the last one received."""
+
+    def __init__(self) -> None:
+        self._x = np.zeros(NX)
+        self._count = 0
+        self._dropouts = 0
+
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        """Start from the known state ``x0`` at ``t0`` (s)."""
+        self._x = check_state(x0, "initial state").copy()
+        self._count = 0
+        self._dropouts = 0
+
+    def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
+        """The newest measured parts as the state (13,)."""
+        for m in measurements:
+            self._count += 1
+            if m.pos is None:
+                self._dropouts += 1
+            parts = ((POS, m.pos), (QUAT, m.quat), (VEL, m.vel), (OMEGA, m.gyro))
+            for part, value in parts:
+                if value is not None:
+                    self._x[part] = value
+        return self._x.copy()
+
+    def summary(self) -> dict[str, float]:
+        """Measurements used and pose dropouts seen."""
+        return {"measurements": float(self._count), "pose_dropouts": float(self._dropouts)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Quaternion helpers on (w, x, y, z) tuples of floats: called every physics step, where numpy's
+# per-call overhead on 4-vectors would dominate.
+# ---------------------------------------------------------------------------------------------
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a.tolist()
+    bw, bx, by, bz = b.tolist()
+    return np.array(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        )
+    )
+
+
+def _quat_exp(phi: np.ndarray) -> np.ndarray:
+    """Unit quaternion of the rotation vector ``phi`` (rad)."""
+    x, y, z = phi.tolist()
+    theta = math.sqrt(x * x + y * y + z * z)
+    # sin(θ/2)/θ by its series near zero, where the quotient loses precision.
+    s = 0.5 - theta * theta / 48.0 if theta < 1e-4 else math.sin(theta / 2.0) / theta
+    return np.array((math.cos(theta / 2.0), s * x, s * y, s * z))
+
+
+def _quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of unit quaternion ``q``, the shorter way round."""
+    w, x, y, z = q.tolist()
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 * math.atan2(n, w) / n if n > 1e-12 else 2.0 / max(w, 1e-12)
+    return np.array((scale * x, scale * y, scale * z))
+
+
+def _quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array((1.0, -1.0, -1.0, -1.0))
+
+
+def _rotmat_col_z(q: np.ndarray) -> np.ndarray:
+    """Third column of R(q): the body z axis in the world frame."""
+    w, x, y, z = q.tolist()
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    return np.array((s * (x * z + w * y), s * (y * z - w * x), 1.0 - s * (x * x + y * y)))
+
+
+@dataclass
+class _Filter:
+    """Everything the Kalman estimator carries from one physics step to the next."""
+
+    k: int  # physics step index since reset
+    x: np.ndarray  # (n, 3): rows p, v (, d), one column per world axis
+    cov: np.ndarray  # (n, n), shared by the three axes
+    q: np.ndarray  # (4,) attitude estimate
+    w: np.ndarray  # (3,) body-rate estimate, rad/s
+    bias: np.ndarray  # (3,) gyro-bias estimate, rad/s
+    thrust: np.ndarray  # (4,) motor thrusts, N
+
+    def copy(self) -> _Filter:
+        return _Filter(
+            self.k,
+            self.x.copy(),
+            self.cov.copy(),
+            self.q.copy(),
+            self.w.copy(),
+            self.bias.copy(),
+            self.thrust.copy(),
+        )
+
+
+class KalmanEstimator(Estimator):
+    """Kalman filter for position/velocity, complementary filter for attitude (module doc).
+
+    Args:
+        config: Estimator settings (``kind`` ``"kalman"``).
+        sensor: The sensor's nominal model.
+        params: Nominal vehicle parameters.
+        physics_hz: Physics rate, Hz: the prediction step h = 1 / physics_hz.
+    """
+
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        sensor: SensorConfig,
+        params: CrazyflieParams,
+        physics_hz: float,
+    ) -> None:
+        self.config = config
+        self.sensor = sensor
+        self.params = params
+        self.physics_hz = float(physics_hz)
+        self.h = h = 1.0 / self.physics_hz
+        self._sample_s = sample_interval_steps(sensor, physics_hz) * h
+        self._latency_steps = sensor.latency_steps
+        self._motor_gain = physics_step_gain(params.motor_tau_s, h)
+        self._mix = params.mixing_matrix
+        self._inertia = np.asarray(params.inertia)
+        self._f_max = params.max_thrust
+        n = 3 if config.disturbance else 2
+        # Transition of (p, v, d) per axis (semi-implicit Euler), and the acceleration input.
+        self._F = np.array([[1.0, h, h * h], [0.0, 1.0, h], [0.0, 0.0, 1.0]])[:n, :n]
+        self._G = np.array([h * h, h, 0.0])[:n]
+        # Discrete process noise of white acceleration (psd σa²) and of d's random walk
+        # (psd σd²) over one step: ∫ Φ(s) Qc Φ(s)ᵀ ds.
+        qa = config.accel_noise**2
+        qd = config.disturbance_walk**2 if config.disturbance else 0.0  # none without d
+        q_acc = qa * np.array([[h**3 / 3, h**2 / 2, 0.0], [h**2 / 2, h, 0.0], [0.0, 0.0, 0.0]])
+        q_dist = qd * np.array(
+            [
+                [h**5 / 20, h**4 / 8, h**3 / 6],
+                [h**4 / 8, h**3 / 3, h**2 / 2],
+                [h**3 / 6, h**2 / 2, h],
+            ]
+        )
+        self._Q = (q_acc + q_dist)[:n, :n]
+        self._r_pos = max(sensor.pos_noise_m, POS_NOISE_FLOOR_M) ** 2
+        self._r_vel = max(sensor.vel_noise_mps, VEL_NOISE_FLOOR_MPS) ** 2
+        init = [POS_NOISE_FLOOR_M**2, VEL_NOISE_FLOOR_MPS**2, config.disturbance_init**2]
+        self._cov0 = np.diag(init[:n])
+        self._n = n
+        self._t0 = 0.0
+        self._filter: _Filter | None = None
+        self._present: _Filter | None = None
+        self._cmd_k: list[int] = []
+        self._cmd_u: list[np.ndarray] = []
+        self._stats = {
+            "measurements": 0.0,
+            "pose_dropouts": 0.0,
+            "max_pos_innovation_m": 0.0,
+            "max_att_innovation_rad": 0.0,
+        }
+
+    # -- the interface --------------------------------------------------------------------------
+
+    def reset(self, t0: float, x0: np.ndarray) -> None:
+        """Start from the known state ``x0`` at ``t0`` (s), motors at hover thrust, no bias."""
+        x0 = check_state(x0, "initial state")
+        self._t0 = float(t0)
+        x = np.zeros((self._n, 3))
+        x[0], x[1] = x0[POS], x0[VEL]
+        self._filter = _Filter(
+            k=0,
+            x=x,
+            cov=self._cov0.copy(),
+            q=x0[QUAT] / np.linalg.norm(x0[QUAT]),
+            w=x0[OMEGA].copy(),
+            bias=np.zeros(3),
+            thrust=self.params.hover_input(),
+        )
+        self._present = self._filter.copy()
+        # Until the first command the motors are held at hover.
+        self._cmd_k = [0]
+        self._cmd_u = [self.params.hover_input()]
+        for key in self._stats:
+            self._stats[key] = 0.0
+
+    def command(self, t: float, u: np.ndarray) -> None:
+        """Thrusts ``u`` (N) sent at ``t`` (s); clipped to [0, F_max] as the motors do."""
+        k = self._step(t)
+        u = np.clip(check_input(u), 0.0, self._f_max)
+        if k < self._cmd_k[-1]:
+            raise InputError(f"command at t = {t!r} s is older than the previous command")
+        if k == self._cmd_k[-1]:
+            self._cmd_u[-1] = u
+        else:
+            self._cmd_k.append(k)
+            self._cmd_u.append(u)
+
+    def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
+        """The estimate at ``t`` (s) after applying ``measurements`` (module docstring)."""
+        k_now = self._step(t)
+        filt, present = self._filter, self._present
+        assert filt is not None and present is not None  # _step checked reset
+        if k_now < present.k:
+            raise InputError(f"estimator update at t = {t!r} s is older than the previous one")
+        for m in measurements:
+            k_m = self._step(m.t)
+            if not self.config.compensate_latency:
+                k_m += self._latency_steps  # applied on arrival, as if current
+            # Never before the filter's step nor after the present (not from a sane sensor).
+            self._propagate(filt, min(max(k_m, filt.k), k_now), with_cov=True)
+            self._correct(filt, m)
+        self._prune_commands(filt.k)
+        present = filt.copy()
+        self._propagate(present, k_now, with_cov=False)
+        self._present = present
+        return self._state(present)
+
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """d̂ (world, m/s², (3,)) with ``disturbance`` on, else None."""
+        if not self.config.disturbance or self._present is None:
+            return None
+        return self._present.x[2].copy()
+
+    @property
+    def gyro_bias(self) -> np.ndarray | None:
+        """b̂ (rad/s, (3,))."""
+        return None if self._present is None else self._present.bias.copy()
+
+    def summary(self) -> dict[str, float]:
+        """Measurements used, pose dropouts seen, largest position and attitude innovations."""
+        return dict(self._stats)
+
+    # -- the filter -----------------------------------------------------------------------------
+
+    def _step(self, t: float) -> int:
+        if self._filter is None:
+            raise InputError("estimator used before reset")
+        steps = (float(t) - self._t0) * self.physics_hz
+        k = round(steps)
+        if abs(steps - k) > _TIME_TOL:
+            raise InputError(
+                f"estimator time {t!r} s is not on the physics grid t0 + k / "
+                f"{self.physics_hz:g} Hz (t0 = {self._t0!r} s)"
+            )
+        return k
+
+    def _prune_commands(self, k: int) -> None:
+        """Drop the commands that no step from ``k`` on needs (keep the one in force at k)."""
+        i = bisect.bisect_right(self._cmd_k, k) - 1
+        if i > 0:
+            del self._cmd_k[:i]
+            del self._cmd_u[:i]
+
+    def _propagate(self, f: _Filter, k_to: int, with_cov: bool) -> None:
+        """Predict ``f`` forward to physics step ``k_to`` with the commands in force."""
+        if k_to <= f.k:
+            return
+        h, gain, p = self.h, self._motor_gain, self.params
+        jx, jy, jz = self._inertia.tolist()
+        i = bisect.bisect_right(self._cmd_k, f.k) - 1
+        while f.k < k_to:
+            while i + 1 < len(self._cmd_k) and self._cmd_k[i + 1] <= f.k:
+                i += 1
+            # The plant moves the thrusts towards the command before applying them.
+            f.thrust = f.thrust + gain * (self._cmd_u[i] - f.thrust)
+            wrench = self._mix @ f.thrust
+            acc = _rotmat_col_z(f.q) * (wrench[0] / p.mass)
+            acc[2] -= p.gravity
+            f.x = self._F @ f.x + np.outer(self._G, acc)
+            if with_cov:
+                f.cov = self._F @ f.cov @ self._F.T + self._Q
+            # Rates by the nominal rotational dynamics, then attitude by the new rates.
+            wx, wy, wz = f.w.tolist()
+            tx, ty, tz = wrench[1:].tolist()
+            f.w = np.array(
+                (
+                    wx + h * (tx - (jz - jy) * wy * wz) / jx,
+                    wy + h * (ty - (jx - jz) * wz * wx) / jy,
+                    wz + h * (tz - (jy - jx) * wx * wy) / jz,
+                )
+            )
+            q = _quat_mul(f.q, _quat_exp(h * f.w))
+            f.q = q / math.sqrt(float(q @ q))
+            f.k += 1
+
+    def _correct(self, f: _Filter, m: Measurement) -> None:
+        """Apply one measurement to ``f`` at its step."""
+        cfg, stats = self.config, self._stats
+        stats["measurements"] += 1
+        if m.pos is None:
+            stats["pose_dropouts"] += 1
+        else:
+            if m.vel is not None:
+                z = np.stack((m.pos, m.vel))
+                r = np.diag((self._r_pos, self._r_vel))
+                rows = 2
+            else:
+                z = m.pos[None, :]
+                r = np.array([[self._r_pos]])
+                rows = 1
+            hx = f.x[:rows]  # H selects the leading rows (p, then v)
+            innovation = z - hx
+            dx, dy, dz = innovation[0].tolist()
+            stats["max_pos_innovation_m"] = max(
+                stats["max_pos_innovation_m"], math.sqrt(dx * dx + dy * dy + dz * dz)
+            )
+            ph = f.cov[:, :rows]
+            s = f.cov[:rows, :rows] + r
+            # K = P Hᵀ S⁻¹; S is 1×1 or 2×2
+            gain = ph / s[0, 0] if rows == 1 else ph @ np.linalg.inv(s)
+            f.x = f.x + gain @ innovation
+            # Joseph form keeps the covariance symmetric and positive.
+            ikh = np.eye(self._n)
+            ikh[:, :rows] -= gain
+            f.cov = ikh @ f.cov @ ikh.T + gain @ r @ gain.T
+        if m.quat is not None:
+            # Body-frame rotation from the estimate to the measurement (Mahony's error).
+            e = _quat_log(_quat_mul(_quat_conj(f.q), np.asarray(m.quat, dtype=float)))
+            stats["max_att_innovation_rad"] = max(
+                stats["max_att_innovation_rad"], float(np.linalg.norm(e))
+            )
+            q = _quat_mul(f.q, _quat_exp(cfg.attitude_gain * self._sample_s * e))
+            f.q = q / math.sqrt(float(q @ q))
+            # A bias b > b̂ makes the estimate run ahead of the truth, e opposes it.
+            f.bias = f.bias - cfg.bias_gain * self._sample_s * e
+        if m.gyro is not None:
+            f.w = np.asarray(m.gyro, dtype=float) - f.bias
+
+    def _state(self, f: _Filter) -> np.ndarray:
+        x = np.empty(NX)
+        x[POS], x[VEL] = f.x[0], f.x[1]
+        x[QUAT] = f.q
+        x[OMEGA] = f.w
+        return x
