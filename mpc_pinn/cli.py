@@ -18,6 +18,8 @@ from mpc_pinn.experiments.registry import CONTROLLERS
 from mpc_pinn.world.catalog import shipped_scenarios
 
 DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
+#: ``compare``'s default: the ideal wind scenarios and their realistic twins.
+COMPARE_SCENARIOS = ("square_wind", "lemniscate_wind", "square_real", "lemniscate_real")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -55,10 +57,22 @@ def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
 def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | None, ...]:
     if not text:
         return default
+    seeds: list[int] = []
     try:
-        return tuple(int(v) for v in text.split(","))
+        for part in text.split(","):
+            first, dash, last = part.partition("-")
+            seeds += range(int(first), int(last) + 1) if dash else [int(part)]
     except ValueError:
-        raise ConfigError(f"--seeds takes comma-separated integers, got {text!r}") from None
+        raise ConfigError(
+            f"--seeds takes comma-separated integers or ranges (0-9), got {text!r}"
+        ) from None
+    if not seeds or min(seeds) < 0:
+        raise ConfigError(f"--seeds must name seeds >= 0, got {text!r}")
+    return tuple(seeds)
+
+
+def _seed_text(seeds: tuple[int | None, ...]) -> str:
+    return ", ".join(map(str, seeds))
 
 
 def _mean_sd(agg: dict[str, Any]) -> str:
@@ -87,7 +101,6 @@ def _fly(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.provenance import provenance
     from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
     from mpc_pinn.experiments.runner import run
-    from mpc_pinn.vehicle.params import CRAZYFLIE
     from mpc_pinn.world.scenario import load_scenario
 
     scenario, notes = override_scenario(load_scenario(args.scenario), args.duration, args.seed)
@@ -102,7 +115,7 @@ def _fly(args: argparse.Namespace) -> int:
     )
     progress = None if bar is None else (lambda k, n, t: bar.update(k - bar.n))
     try:
-        log = run(scenario, controller_factory(args.controller, settings), CRAZYFLIE, progress)
+        log = run(scenario, controller_factory(args.controller, settings), progress=progress)
     finally:
         if bar is not None:
             bar.close()
@@ -137,9 +150,10 @@ def _learner_line(summary: dict[str, Any]) -> str:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.compare import DEFAULT_CONTROLLERS, compare, table
+    from mpc_pinn.experiments.compare import DEFAULT_CONTROLLERS, compare, seed_table, table
 
-    scenarios = args.scenarios or list(DEFAULT_SCENARIOS)
+    scenarios = args.scenarios or list(COMPARE_SCENARIOS)
+    seeds = _seeds(args.seeds, ()) or None
     controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
     bars: list[Any] = []
 
@@ -156,12 +170,16 @@ def _compare(args: argparse.Namespace) -> int:
 
     try:
         rows, out = compare(
-            scenarios, controllers, args.out, args.duration, on_run, _overrides(args), _note
+            scenarios, controllers, args.out, args.duration, on_run, _overrides(args), _note, seeds
         )
     finally:
         for b in bars:
             b.close()
-    print("\n".join(table(rows)))
+    if seeds is None:
+        print("\n".join(table(rows)))
+    else:
+        print(f"position RMSE, cm: mean ± sd over seeds {_seed_text(seeds)}")
+        print("\n".join(seed_table(rows)))
     print(f"wrote {out / 'summary.json'}, {out / 'report.md'} and plots in {out}")
     return 1 if any(r["crashed"] for r in rows) else 0
 
@@ -225,6 +243,36 @@ def _ablation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tune_observers(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments import studies
+    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.provenance import provenance
+
+    scenarios = args.scenarios or list(studies.TUNING_SCENARIOS)
+    seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
+    rows = studies.study(studies.observer_variants(), scenarios, seeds, args.duration,
+                         _say(args), deterministic=True, note=_note)  # fmt: skip
+    out = output_dir(args.out, "tune-observers")
+    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
+                        deterministic=studies.DETERMINISTIC)  # fmt: skip
+    write_json(out / "tune-observers.json", {"provenance": record, "runs": rows})
+    means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
+    names = list(dict.fromkeys(r["scenario"] for r in rows))
+    print(f"position RMSE, cm: mean ± sd over seeds {_seed_text(seeds)}")
+    print("| variant | " + " | ".join(names) + " |")
+    print("|" + "---|" * (len(names) + 1))
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        print(f"| {variant} | " + " | ".join(_mean_sd(means[(variant, s)]) for s in names) + " |")
+    real = [s for s in names if s.endswith("_real")]
+    groups = {"realistic": real, "ideal": [s for s in names if s not in real]}
+    for controller, best in studies.best_variants(rows, groups).items():
+        for group, (variant, rmse) in best.items():
+            print(f"best {controller} on the {group} scenarios: {variant} "
+                  f"({100 * rmse:.3f} cm mean)")  # fmt: skip
+    print(f"wrote {out / 'tune-observers.json'}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.bench import bench_controllers, bench_qp_backends
     from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
@@ -243,17 +291,27 @@ def _bench(args: argparse.Namespace) -> int:
         "duration_s": args.duration,
         "controllers": bench_controllers(controllers, sc, progress=say, overrides=overrides),
     }
+    rows = dict(result["controllers"])
+    if args.motor_tau_ms is not None:
+        tau_s = 1e-3 * args.motor_tau_ms
+        if not tau_s > 0:
+            raise ConfigError(f"--motor-tau-ms must be > 0, got {args.motor_tau_ms!r}")
+        result["motor_states"] = bench_controllers(
+            controllers, sc, progress=say, overrides=overrides, motor_tau_s=tau_s
+        )
+        rows |= {f"{n} +motors": e for n, e in result["motor_states"].items()}
     say("QP back-ends: OSQP direct vs CasADi conic (the nominal MPC's settings)")
     result["qp_backends"] = bench_qp_backends(sc, overrides=overrides)
     write_json(out / "bench.json", {"provenance": provenance(scenario=sc, overrides=overrides),
                                     **result})  # fmt: skip
     cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7), ("QP p50", 8),
             ("p99", 7), ("iter", 6), ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
-    print(f"{'controller':<18}" + "".join(f"{h:>{w}}" for h, w in cols) + "   (times in ms)")
-    for name, e in result["controllers"].items():
+    width = max(18, *(len(n) + 2 for n in rows))
+    print(f"{'controller':<{width}}" + "".join(f"{h:>{w}}" for h, w in cols) + "   (times in ms)")
+    for name, e in rows.items():
         lin, qp = e.get("lin_ms"), e.get("qp_ms")
         cells = [e["step_ms"]["p50"], e["step_ms"]["p99"], e["step_ms"]["max"]]
-        line = f"{name:<18}" + "".join(
+        line = f"{name:<{width}}" + "".join(
             f"{v:>{w}.2f}" for v, w in zip(cells, (10, 8, 8), strict=True)
         )
         if lin and qp:
@@ -262,7 +320,12 @@ def _bench(args: argparse.Namespace) -> int:
         else:
             line += " " * 37
         line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}{e['realtime_factor']:>7.1f}"
-        print(line)
+        print(line + ("  CRASHED" if e.get("crashed") else ""))
+    if args.motor_tau_ms is not None:
+        print(
+            f"+motors: plant motor lag {args.motor_tau_ms:g} ms, controllers told it (MPCs with "
+            "17-state motor-state models, the PID compensating the lag)"
+        )
     qb = result["qp_backends"]
     d, c = qb["osqp_direct_ms"], qb["casadi_conic_osqp_ms"]
     print(
@@ -271,6 +334,45 @@ def _bench(args: argparse.Namespace) -> int:
     )
     print(f"wrote {out / 'bench.json'}")
     return 0
+
+
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{option} takes comma-separated numbers, got {text!r}") from None
+
+
+def _lagcheck(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments import lagcheck
+    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.experiments.studies import DETERMINISTIC
+
+    say = _say(args)
+    controllers = args.controllers.split(",") if args.controllers else list(CONTROLLERS)
+    scenarios = args.scenarios or list(lagcheck.SCENARIOS)
+    taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
+    factors = _floats(args.factors, "--factors")
+    overrides = _overrides(args)
+
+    def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
+        say(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag {1e3 * plant:g} ms, "
+            f"told {1e3 * told:.3g} ms")  # fmt: skip
+
+    rows = lagcheck.lag_check(controllers, scenarios, taus_s, factors, args.duration, overrides,
+                              on_run)  # fmt: skip
+    print(f"position RMSE and max after {lagcheck.METRIC_START_S:g} s, {args.duration:g} s "
+          "flights, deterministic settings")  # fmt: skip
+    print("\n".join(lagcheck.table(rows)))
+    crashed = sum(r["crashed"] for r in rows)
+    print(f"{crashed} of {len(rows)} runs crashed")
+    out = output_dir(args.out, "lagcheck")
+    record = provenance(deterministic=DETERMINISTIC, overrides=overrides, duration_s=args.duration,
+                        scenarios_flown=scenarios)  # fmt: skip
+    write_json(out / "lagcheck.json", {"provenance": record, "runs": rows})
+    print(f"wrote {out / 'lagcheck.json'}")
+    return 1 if crashed else 0
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -432,9 +534,12 @@ def build_parser() -> argparse.ArgumentParser:
     known = ", ".join(shipped_scenarios())
 
     cmp_ = sub.add_parser("compare", parents=[common],
-                          help="every controller on the wind scenarios (the main job)")  # fmt: skip
+                          help="every controller on the wind scenarios, ideal and realistic "
+                          "(the main job)")  # fmt: skip
     cmp_.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
-                      f"{' and '.join(DEFAULT_SCENARIOS)}); shipped: {known}")  # fmt: skip
+                      f"{', '.join(COMPARE_SCENARIOS)}); shipped: {known}")  # fmt: skip
+    cmp_.add_argument("--seeds", help="fly each scenario with these seeds, e.g. 0-9 or 0,3,5, "
+                      "and report mean ± sd (default: each scenario's own seed)")  # fmt: skip
     cmp_.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
     cmp_.add_argument("--out", help="output folder (default: a fresh runs/compare-TIMESTAMP)")
     cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
@@ -452,6 +557,17 @@ def build_parser() -> argparse.ArgumentParser:
         study.add_argument("--duration", type=float, help="override each scenario's duration, s")
         study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
         study.set_defaults(func=func)
+
+    tune = sub.add_parser("tune-observers", parents=[common],
+                          help="dob's observer gain and offset-free's disturbance walk, "
+                          "over tuning seeds, on the realistic and ideal wind scenarios",
+                          )  # fmt: skip
+    tune.add_argument("scenarios", nargs="*", help="default: square_real, lemniscate_real, "
+                      "square_wind, lemniscate_wind")  # fmt: skip
+    tune.add_argument("--out", help="output folder (default: a fresh runs/tune-observers-…)")
+    tune.add_argument("--duration", type=float, help="override each scenario's duration, s")
+    tune.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+    tune.set_defaults(func=_tune_observers)
 
     fly = sub.add_parser("fly", parents=[common], help="fly one scenario with one controller")
     fly.add_argument("scenario", nargs="?", default="square_wind",
@@ -473,8 +589,27 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration", type=float, default=12.0,
                        help="seconds flown per controller (576 steps)")  # fmt: skip
     bench.add_argument("--controllers", default="pid,nominal,dob,oracle,pinn-offline,pinn-online")
+    bench.add_argument("--motor-tau-ms", type=float, metavar="MS",
+                       help="also fly every controller with a plant motor lag of MS ms that it "
+                       "is told (MPCs with motor states): rows '+motors'")  # fmt: skip
     _add_set(bench)
     bench.set_defaults(func=_bench)
+
+    lag = sub.add_parser("lagcheck", parents=[common],
+                         help="every controller against plant motor lags, told the constant "
+                         "right and 30%% off")  # fmt: skip
+    lag.add_argument("scenarios", nargs="*",
+                     help="default: square_calm and lemniscate_calm")  # fmt: skip
+    lag.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
+    lag.add_argument("--plant-tau-ms", default="0,30,50,80", metavar="MS,...",
+                     help="plant motor time constants, ms (default: 0,30,50,80)")  # fmt: skip
+    lag.add_argument("--factors", default="1,0.7,1.3", metavar="F,...",
+                     help="factors on the plant's constant that the controllers are told "
+                     "(default: 1,0.7,1.3)")  # fmt: skip
+    lag.add_argument("--duration", type=float, default=20.0, help="seconds per flight")
+    lag.add_argument("--out", help="output folder (default: a fresh runs/lagcheck-TIMESTAMP)")
+    _add_set(lag)
+    lag.set_defaults(func=_lagcheck)
 
     train = sub.add_parser("train", parents=[common],
                            help="train the PINN offline from physics and flown data")  # fmt: skip

@@ -30,6 +30,7 @@ from mpc_pinn.learning.config import (
 from mpc_pinn.learning.network import PINN
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.learning.pinn_mpc import PINNController, PINNOnlineController
+from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.scenario import load_scenario, scenario_from_dict
 
 
@@ -119,14 +120,23 @@ def test_jacobian_options_keep_the_prediction_and_drop_only_the_named_columns(st
         PINNModel(net, jit=False, nominal=NominalModel(integrator="rk4", jit=False))
 
 
-def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(tmp_path: Path) -> None:
+@pytest.mark.parametrize("motor_tau_s", [0.0, 0.05])
+def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(
+    tmp_path: Path, motor_tau_s: float
+) -> None:
+    """Also with motor states (a 50 ms plant lag, told): the same wrapper around either model."""
     ckpt = save_checkpoint(PINN("residual"), tmp_path / "zero.pt")  # output layer starts at zero
     sc = load_scenario("lemniscate_wind").with_overrides(duration_s=3.0)
+    fly_params = {}
+    if motor_tau_s:
+        sc = replace(sc, sim=replace(sc.sim, motor_tau_s=motor_tau_s))
+        fly_params = {"params": CrazyflieParams(motor_tau_s=motor_tau_s)}
     # No solve-time limit: a machine hiccup in one run only would make the runs differ.
     cfg = MPCConfig(osqp=OSQPSettings(time_limit_s=0.0))
-    nominal = run(sc, partial(MPCController, settings=MPCSettings(mpc=cfg)))
+    nominal = run(sc, partial(MPCController, settings=MPCSettings(mpc=cfg)), **fly_params)
     pinn_settings = PINNSettings(mpc=cfg, pinn=PINNConfig(checkpoint=str(ckpt)))
-    pinn = run(sc, partial(PINNController, settings=pinn_settings))
+    pinn = run(sc, partial(PINNController, settings=pinn_settings), **fly_params)
+    assert not nominal.crashed and nominal.n_steps == 144
     np.testing.assert_array_equal(pinn.x, nominal.x)
     np.testing.assert_array_equal(pinn.u, nominal.u)
 

@@ -267,4 +267,6 @@ def test_cli_cadence_runs_every_cadence_on_every_seed(
                for r in rows)  # fmt: skip
     assert "mean ± sd over seeds 1, 2" in capsys.readouterr().out
     assert main(["cadence", "--seeds", "1,x", "--out", str(out), "--quiet"]) == 2
-    assert "--seeds takes comma-separated integers, got '1,x'" in capsys.readouterr().err
+    assert "--seeds takes comma-separated integers or ranges (0-9), got '1,x'" in (
+        capsys.readouterr().err
+    )

@@ -4,6 +4,15 @@ All three share one :class:`~mpc_pinn.control.qp.LTVQP` code path (same QP, weig
 differ only in the prediction model and in the external acceleration d added to the affine term
 of every stage (``c_k += E d``, see :mod:`mpc_pinn.control.prediction`).
 
+Motor states: when the controller's parameters have a motor time constant
+(``params.motor_tau_s > 0``), the prediction model is wrapped in a
+:class:`~mpc_pinn.control.prediction.MotorStateModel` (state z = (x, f), f the actual thrusts,
+input the commanded thrusts). The controller has no thrust measurement: it keeps an open-loop
+estimate f̂ (:class:`~mpc_pinn.control.prediction.MotorEstimate`: the commands it sent run
+through its nominal lag, from the hover thrust the plant's motors start at) and starts every QP
+from z_0 = (x_measured, f̂). With τ = 0 nothing of this exists and the controllers compute
+exactly what they did without it.
+
 Failure handling, every step: OSQP's status is checked; on a failed solve (any status but
 "solved", a non-finite solution, or the solve exceeding its time limit) the controller sends the
 next input of its last valid plan (shifted by one step per failure), and once that plan is used
@@ -13,6 +22,7 @@ run is logged, and the runner logs the run's counts once at its end.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -24,9 +34,16 @@ import numpy as np
 
 from mpc_pinn.control.controller import Controller, ReferenceWindow, Transition
 from mpc_pinn.control.pid import PIDController
-from mpc_pinn.control.prediction import NominalModel, PredictionModel
+from mpc_pinn.control.prediction import (
+    MotorEstimate,
+    MotorStateModel,
+    NominalModel,
+    PredictionModel,
+    with_motor_states,
+)
 from mpc_pinn.control.qp import LTVQP, MPCConfig, QPSolution
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.vehicle.motors import MotorLag
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX, VEL
 from mpc_pinn.world.trajectories import Trajectory
@@ -81,23 +98,55 @@ class DOBSettings(MPCSettings):
     observer: ObserverConfig = field(default_factory=ObserverConfig)
 
 
-@lru_cache(maxsize=8)
 def nominal_model(
     params: CrazyflieParams, dt: float, integrator: str, substeps: int, horizon: int, jit: bool
 ) -> NominalModel:
-    """A shared :class:`NominalModel` (compiling takes a while; runs in one process share it)."""
+    """A shared :class:`NominalModel` (compiling takes a while; runs in one process share it).
+
+    The rigid-body model does not depend on ``params.motor_tau_s`` (the MPC adds motor states
+    around it), so parameters differing only in it share one model.
+    """
+    return _nominal_model(rigid_params(params), dt, integrator, substeps, horizon, jit)
+
+
+@lru_cache(maxsize=8)
+def _nominal_model(
+    params: CrazyflieParams, dt: float, integrator: str, substeps: int, horizon: int, jit: bool
+) -> NominalModel:
     return NominalModel(params, dt, integrator, substeps, horizon, jit)
+
+
+def rigid_params(params: CrazyflieParams) -> CrazyflieParams:
+    """``params`` without the motor lag (the rigid-body part a 13-state model needs)."""
+    return dataclasses.replace(params, motor_tau_s=0.0) if params.motor_tau_s else params
+
+
+def motor_lag(params: CrazyflieParams, dt: float, substeps: int) -> MotorLag | None:
+    """The nominal motor lag over a control period ``dt`` (s) of ``substeps`` physics steps.
+
+    None when ``params.motor_tau_s`` is 0: then the controllers have no motor states.
+    """
+    if not params.motor_tau_s:
+        return None
+    return MotorLag(params.motor_tau_s, dt, substeps)
 
 
 class MPCController(Controller):
     """LTV-MPC with the nominal model (registry name ``nominal``).
 
+    Subclasses change what the MPC assumes by overriding :meth:`disturbance` (an external
+    acceleration, m/s², added as ``E d`` to every stage's affine term) and learn from the
+    measured outcome in :meth:`observe`; :meth:`predict_transition` is the model's prediction of
+    the last step, motor states included, for an observer to compare with the measurement.
+
     Args:
         trajectory: Reference trajectory.
-        params: Vehicle parameters.
+        params: Vehicle parameters; ``params.motor_tau_s > 0`` adds motor states.
         dt: Control period, s.
         settings: Settings (:class:`MPCSettings`, or a subclass's); None: the defaults.
-        model: Prediction model; default the nominal model of ``settings.mpc.integrator``.
+        model: Prediction model with 13 states (wrapped with motor states if the parameters
+            have a motor lag) or a :class:`MotorStateModel` (used as it is, its lag the
+            controller's); default the nominal model of ``settings.mpc.integrator``.
     """
 
     name: ClassVar[str] = "nominal"
@@ -114,10 +163,24 @@ class MPCController(Controller):
         super().__init__(trajectory, params, dt, settings)
         self.config: MPCConfig = self.settings.mpc
         c = self.config
-        self.model = model or nominal_model(
-            params, dt, c.integrator, c.model_substeps, c.horizon, c.jit
+        base = model or nominal_model(params, dt, c.integrator, c.model_substeps, c.horizon, c.jit)
+        self.model: PredictionModel = with_motor_states(
+            base, motor_lag(params, dt, c.model_substeps)
         )
-        self.qp = LTVQP(params, c.horizon, c.weights, c.floor_z, c.osqp)
+        if self.model.nx != NX and not isinstance(self.model, MotorStateModel):
+            raise ConfigError(
+                f"controller {self.name!r}: a prediction model with {self.model.nx} states must "
+                f"be a MotorStateModel (13 states, or 13 + {NU} motor thrusts)"
+            )
+        #: The open-loop motor-thrust estimate (None without motor states).
+        self.motor: MotorEstimate | None = None
+        pattern = None
+        if isinstance(self.model, MotorStateModel):
+            self.motor = MotorEstimate(self.model.lag, params)
+            pattern = self.model.jacobian_pattern
+        self.qp = LTVQP(
+            params, c.horizon, c.weights, c.floor_z, c.osqp, nx=self.model.nx, pattern=pattern
+        )
         self._fallback_pid = PIDController(trajectory, params, dt)
         self._ref = ReferenceWindow(trajectory, params, dt)
         self._e = np.asarray(self.model.disturbance_matrix)
@@ -135,6 +198,8 @@ class MPCController(Controller):
         self._u_prev = self.params.hover_input()
         self.qp.forget_warm_start()
         self._fallback_pid.reset(t0, x0)
+        if self.motor is not None:
+            self.motor.reset()
         self._counts = {
             "fallback_shifted": 0, "fallback_pid": 0, "qp_failures": 0, "qp_inaccurate": 0,
         }  # fmt: skip
@@ -144,16 +209,44 @@ class MPCController(Controller):
         """External acceleration d (m/s², world) assumed over the horizon; zero here."""
         return np.zeros(3)
 
+    def model_state(self, x: np.ndarray) -> np.ndarray:
+        """The model's state for the state ``x`` (13,) the controller got: x, then f̂ if any."""
+        if self.motor is None:
+            return x
+        return np.concatenate((x, self.motor.thrust))
+
+    def predict_transition(self, transition: Transition) -> np.ndarray:
+        """The model's 13-state prediction of ``transition.x_next`` without disturbance.
+
+        From the step's start state, its command and (with motor states) the motor estimate
+        at the step's start; the caller adds ``disturbance_matrix[:13] @ d``.
+        """
+        if self.motor is None:
+            return self.model.step(transition.x, transition.u)
+        z = np.concatenate((transition.x, self.motor.thrust_at_step))
+        return self.model.step(z, transition.u)[:NX]
+
+    def effective_thrust(self, transition: Transition) -> np.ndarray:
+        """The thrusts (N) that acted over the step: the command, or the estimated mean thrust.
+
+        With motor states, the mean actual thrust over the step from the motor estimate at its
+        start; without, the command itself (the same array).
+        """
+        if self.motor is None:
+            return transition.u
+        return self.motor.mean_last(transition.u)
+
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
         """One real-time iteration: linearise along the shifted plan, solve the QP, act."""
         n = self.config.horizon
         x_ref, u_ff = self._ref.window(t, n + 1)
         tic = time.perf_counter()
-        xs_lin, us_lin = self._linearisation_points(x, x_ref, u_ff)
+        z = self.model_state(x)
+        xs_lin, us_lin = self._linearisation_points(z, x_ref, u_ff)
         a, b, c = self.model.linearize(xs_lin, us_lin)
         c = c + self._e @ self.disturbance()
         lin_s = time.perf_counter() - tic
-        sol = self.qp.solve(self.qp.parameters(x, a, b, c, x_ref, u_ff[:n], self._u_prev))
+        sol = self.qp.solve(self.qp.parameters(z, a, b, c, x_ref, u_ff[:n], self._u_prev))
         self._info.update(
             lin_ms=1e3 * lin_s, qp_ms=1e3 * sol.solve_s, qp_iter=sol.iterations, qp_ok=float(sol.ok)
         )
@@ -164,23 +257,31 @@ class MPCController(Controller):
         else:
             u = self._fallback(t, x, sol)
         self._u_prev = u
+        if self.motor is not None:
+            self.motor.advance(u)
         return u
 
     def _linearisation_points(
-        self, x: np.ndarray, x_ref: np.ndarray, u_ff: np.ndarray
+        self, z: np.ndarray, x_ref: np.ndarray, u_ff: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The last plan shifted by one step (x_0 = measured); the reference if none."""
+        """The last plan shifted by one step (z_0 = measured, with f̂); the reference if none.
+
+        Without a plan, the motor states are linearised at the feed-forward thrusts (the
+        actual thrusts the reference needs).
+        """
         n = self.config.horizon
         if self._plan_xs is None or self._plan_age > 0:
             xs = x_ref[:n].copy()
             us = u_ff[:n].copy()
+            if self.motor is not None:
+                xs = np.concatenate((xs, us), axis=1)
         else:
-            xs = np.empty((n, NX))
+            xs = np.empty((n, self.model.nx))
             xs[1:] = self._plan_xs[2:]
             us = np.empty((n, NU))
             us[:-1] = self._plan_us[1:]
             us[-1] = self._plan_us[-1]
-        xs[0] = x
+        xs[0] = z
         return xs, us
 
     def _accept(self, sol: QPSolution) -> np.ndarray:
@@ -203,6 +304,8 @@ class MPCController(Controller):
         self._info["fallback"] = FALLBACK_PID
         self.qp.forget_warm_start()
         self._note(f"t = {t:.3f} s: QP {sol.status} and no valid plan; PID fallback")
+        if self.motor is not None and self._fallback_pid.motor is not None:
+            self._fallback_pid.motor.set(self.motor.thrust)  # the PID compensates from ours
         return self._fallback_pid.step(t, x)
 
     def _note(self, message: str) -> None:
@@ -272,7 +375,7 @@ class DOBController(MPCController):
 
     def observe(self, transition: Transition) -> None:
         """Update d̂ from the measured velocity (the true force is not read)."""
-        pred = self.model.step(transition.x, transition.u) + self._e @ self._d_hat
+        pred = self.predict_transition(transition) + self._e[:NX] @ self._d_hat
         innovation = transition.x_next[VEL] - pred[VEL]
         self._d_hat = self._d_hat + self.gain * innovation / self.dt
         self._info.update(d_hat_x=self._d_hat[0], d_hat_y=self._d_hat[1], d_hat_z=self._d_hat[2])

@@ -10,6 +10,19 @@ of Lee, Leok & McClamroch (2010)::
     R_d from f/|f| and the reference yaw,          T = f · R e3
     e_R = ½ vee(R_dᵀ R − Rᵀ R_d),   e_ω = ω − Rᵀ R_d ω_d
     τ = J (−K_R e_R − K_ω e_ω) + ω × J ω,         F = clip(M⁻¹ (T, τ), 0, F_max)
+
+Motor lag: with a nominal motor time constant (``params.motor_tau_s > 0``), F = M⁻¹ (T, τ) is
+the thrust the motors should *reach*, and the command inverts the nominal first-order lag over
+one control period (:class:`~mpc_pinn.vehicle.motors.MotorLag`) from the estimated actual
+thrust f̂ (the commands sent run through the same lag,
+:class:`~mpc_pinn.control.prediction.MotorEstimate`)::
+
+    u = clip(f̂ + (F − f̂) / α, 0, F_max),          f̂ ← f̂ + α (u − f̂)
+
+so that, were the constant right, the motors would be at F at the end of the period (the
+period's mean thrust gets β/α of the step). Inverting for the end rather than the mean leaves
+f̂ without overshoot: for the mean, f̂ would ring by 1 − α/β per period (−0.58 at 50 ms).
+With τ = 0 the law is the plain one above, unchanged.
 """
 
 from __future__ import annotations
@@ -21,12 +34,17 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.control.controller import Controller, ReferenceWindow
+from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.vehicle.motors import MotorLag
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import OMEGA, POS, QUAT, VEL, quat_to_rotmat
 from mpc_pinn.world.trajectories import Trajectory
 
 Vec3 = tuple[float, float, float]
+#: Physics step the motor lag is composed of, s (the plant's 240 Hz; the controller is not told
+#: the simulator's rate, and the DESIGN fixes it).
+_PHYSICS_DT = 1.0 / 240.0
 
 
 @dataclass(frozen=True)
@@ -106,11 +124,18 @@ class PIDController(Controller):
         self._integral = np.zeros(3)
         self._saturated = 0
         self._ref = ReferenceWindow(trajectory, params, dt)
+        #: The open-loop motor-thrust estimate (None without a nominal motor lag).
+        self.motor: MotorEstimate | None = None
+        if params.motor_tau_s > 0:
+            substeps = max(1, round(dt / _PHYSICS_DT))
+            self.motor = MotorEstimate(MotorLag(params.motor_tau_s, dt, substeps), params)
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
-        """Zero the integrator."""
+        """Zero the integrator (and the motor estimate: hover thrust)."""
         self._integral = np.zeros(3)
         self._saturated = 0
+        if self.motor is not None:
+            self.motor.reset()
 
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
         """Motor thrusts (N) for state ``x`` at time ``t`` (s)."""
@@ -137,8 +162,13 @@ class PIDController(Controller):
         e_w = w - rot.T @ rot_d @ w_d
         torque = self._inertia * (-self._kr * e_r - self._kw * e_w) + np.cross(w, self._inertia * w)
         u = self._mix_inv @ np.concatenate([[thrust], torque])
+        if self.motor is not None:
+            f_hat = self.motor.thrust
+            u = f_hat + (u - f_hat) / self.motor.lag.alpha
         u_clip = np.clip(u, 0.0, p.max_thrust)
         self._saturated += int(np.any(u_clip != u))
+        if self.motor is not None:
+            self.motor.advance(u_clip)
         return u_clip
 
     def summary(self) -> dict[str, Any]:

@@ -3,7 +3,11 @@
 A model predicts the next state over one control period and linearises that prediction along a
 horizon: ``x_{k+1} ≈ A_k x_k + B_k u_k + c_k``. External accelerations (a disturbance estimate,
 or the oracle's true force / mass) enter affinely through :attr:`disturbance_matrix`
-``E`` (13 × 3): ``x_{k+1} += E d``; the MPC adds it to ``c_k``.
+``E`` (nx × 3): ``x_{k+1} += E d``; the MPC adds it to ``c_k``.
+
+A model's state has ``nx`` entries: the 13 of the rigid body, or 17 for a model with motor
+states (:class:`MotorStateModel`: the actual thrusts after the 13). Its input is always the
+four commanded thrusts.
 """
 
 from __future__ import annotations
@@ -16,8 +20,12 @@ import numpy as np
 from mpc_pinn.control.jit import FastFunction, compile_function
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.dynamics_casadi import Integrator, ca_plant, ca_rk4
+from mpc_pinn.vehicle.motors import MotorLag
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX
+
+#: State dimension of a model with motor states: the 13 rigid-body states, then 4 thrusts.
+NX_MOTOR = NX + NU
 
 
 @runtime_checkable
@@ -26,20 +34,22 @@ class PredictionModel(Protocol):
 
     #: Control period the model predicts over, s.
     dt: float
+    #: State dimension: 13 (rigid body) or 17 (rigid body, then the four actual thrusts, N).
+    nx: int
 
     @property
     def disturbance_matrix(self) -> np.ndarray:
-        """E (13, 3): effect on the next state of a constant external acceleration (m/s²)."""
+        """E (nx, 3): effect on the next state of a constant external acceleration (m/s²)."""
         ...
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state (13,) from state ``x`` (13,) and thrusts ``u`` (4,, N)."""
+        """Next state (nx,) from state ``x`` (nx,) and commanded thrusts ``u`` (4,, N)."""
         ...
 
     def linearize(
         self, xs: np.ndarray, us: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Affine models along a horizon: xs (N,13), us (N,4) -> A (N,13,13), B (N,13,4), c (N,13).
+        """Affine models along a horizon: xs (N,nx), us (N,4) -> A (N,nx,nx), B (N,nx,4), c (N,nx).
 
         ``c_k = step(x_k, u_k) − A_k x_k − B_k u_k``, so the affine model is exact at the
         linearisation points.
@@ -62,6 +72,8 @@ class NominalModel:
             are compiled on first use.
         jit: Compile the linearisation to machine code (see :mod:`mpc_pinn.control.jit`).
     """
+
+    nx: int = NX
 
     def __init__(
         self,
@@ -136,3 +148,138 @@ class NominalModel:
         a_np = a_flat.reshape(n, NX, NX).transpose(0, 2, 1)
         b_np = b_flat.reshape(n, NU, NX).transpose(0, 2, 1)
         return a_np, b_np, c_flat.reshape(n, NX)
+
+
+class MotorStateModel:
+    """A 13-state model with first-order motor lag: state z = (x, f), input the commanded thrusts.
+
+    Over one control period with command u held (:class:`~mpc_pinn.vehicle.motors.MotorLag`)::
+
+        x⁺ = base.step(x, f + β (u − f)),      f⁺ = f + α (u − f)
+
+    so the rigid body feels the period's mean thrust, and the motors carry their end thrust to
+    the next period. Linearised exactly by the chain rule from the base's (A, B, c) at the mean
+    thrust f̄ = f + β (u − f)::
+
+        A_z = [[A, (1 − β) B], [0, (1 − α) I]],   B_z = [[β B], [α I]],   c_z = (c, 0)
+
+    With τ = 0 (α = β = 1) it predicts the base model's x⁺ from the command alone.
+
+    Args:
+        base: A 13-state model (``nx`` 13): :class:`NominalModel`, a PINN model, ...
+        lag: The motor lag over one control period of the base model's ``dt``.
+    """
+
+    nx: int = NX_MOTOR
+
+    def __init__(self, base: PredictionModel, lag: MotorLag) -> None:
+        if getattr(base, "nx", None) != NX:
+            raise ConfigError(
+                f"MotorStateModel needs a base model with {NX} states, got nx = "
+                f"{getattr(base, 'nx', None)!r} ({type(base).__name__})"
+            )
+        if abs(lag.dt - base.dt) > 1e-12:
+            raise ConfigError(
+                f"MotorStateModel: the motor lag is over {lag.dt!r} s, the base model predicts "
+                f"over {base.dt!r} s"
+            )
+        self.base = base
+        self.lag = lag
+        self.dt = base.dt
+        dist = np.zeros((NX_MOTOR, 3))
+        dist[:NX] = base.disturbance_matrix
+        dist.setflags(write=False)
+        self._dist = dist
+        self._keep_end = (1.0 - lag.alpha) * np.eye(NU)  # ∂f⁺/∂f
+        self._gain_end = lag.alpha * np.eye(NU)  # ∂f⁺/∂u
+
+    @property
+    def disturbance_matrix(self) -> np.ndarray:
+        """E (17, 3): the base model's E; an acceleration does not move the motors."""
+        return self._dist
+
+    @property
+    def jacobian_pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where A (17, 17) and B (17, 4) can be nonzero: a thrust moves only its own motor."""
+        a_mask = np.zeros((NX_MOTOR, NX_MOTOR), dtype=bool)
+        a_mask[:NX] = True
+        a_mask[NX:, NX:] = np.eye(NU, dtype=bool)
+        b_mask = np.ones((NX_MOTOR, NU), dtype=bool)
+        b_mask[NX:] = np.eye(NU, dtype=bool)
+        return a_mask, b_mask
+
+    def step(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next augmented state (17,) from z (17,) and commanded thrusts ``u`` (4,, N)."""
+        z = np.asarray(z, dtype=float)
+        u = np.asarray(u, dtype=float)
+        f = z[NX:]
+        out = np.empty(NX_MOTOR)
+        out[:NX] = self.base.step(z[:NX], self.lag.mean(f, u))
+        out[NX:] = self.lag.end(f, u)
+        return out
+
+    def linearize(
+        self, zs: np.ndarray, us: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A (N,17,17), B (N,17,4), c (N,17) at zs (N,17), us (N,4); see the class docstring."""
+        n = zs.shape[0]
+        beta = self.lag.beta
+        f_mean = self.lag.mean(zs[:, NX:], us)
+        a_x, b_x, c_x = self.base.linearize(np.ascontiguousarray(zs[:, :NX]), f_mean)
+        a = np.zeros((n, NX_MOTOR, NX_MOTOR))
+        a[:, :NX, :NX] = a_x
+        a[:, :NX, NX:] = (1.0 - beta) * b_x
+        a[:, NX:, NX:] = self._keep_end
+        b = np.empty((n, NX_MOTOR, NU))
+        b[:, :NX] = beta * b_x
+        b[:, NX:] = self._gain_end
+        c = np.zeros((n, NX_MOTOR))
+        # The base's c_x = x⁺ − A x − B f̄ at the points; f⁺ is linear in (f, u): no constant.
+        c[:, :NX] = c_x
+        return a, b, c
+
+
+def with_motor_states(model: PredictionModel, lag: MotorLag | None) -> PredictionModel:
+    """``model`` with motor states if ``lag`` is active (τ > 0) and it has none yet."""
+    if lag is None or not lag.active or model.nx != NX:
+        return model
+    return MotorStateModel(model, lag)
+
+
+class MotorEstimate:
+    """Open-loop estimate of the actual motor thrusts from the commands sent.
+
+    The controller has no thrust measurement, so it runs the commands it sent through its own
+    nominal lag: f̂ ← f̂ + α (u − f̂) per control period. It starts at the hover thrust, where the
+    plant's motors start. An estimator with better knowledge may overwrite it (:meth:`set`).
+
+    Args:
+        lag: The controller's nominal motor lag over one control period.
+        params: Vehicle parameters (the hover thrust the motors start at).
+    """
+
+    def __init__(self, lag: MotorLag, params: CrazyflieParams) -> None:
+        self.lag = lag
+        self._hover = params.hover_input()
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the hover thrust on every motor."""
+        self.thrust = self._hover.copy()
+        self.thrust_at_step = self._hover.copy()
+
+    def set(self, thrust: np.ndarray) -> None:
+        """Overwrite the current estimate (N, (4,)), e.g. from an estimator."""
+        thrust = np.asarray(thrust, dtype=float)
+        if thrust.shape != (NU,) or not np.all(np.isfinite(thrust)):
+            raise ConfigError(f"motor thrust estimate must be 4 finite values (N), got {thrust!r}")
+        self.thrust = thrust.copy()
+
+    def advance(self, u: np.ndarray) -> None:
+        """The command ``u`` (N, (4,)) was sent for one period: remember the thrust at its start."""
+        self.thrust_at_step = self.thrust
+        self.thrust = self.lag.end(self.thrust, np.asarray(u, dtype=float))
+
+    def mean_last(self, u: np.ndarray) -> np.ndarray:
+        """Mean thrust (N) over the last period under command ``u``, from its start thrust."""
+        return self.lag.mean(self.thrust_at_step, np.asarray(u, dtype=float))

@@ -15,6 +15,10 @@ is linear in q, so the attitude cost is exactly quadratic, whichever sign q has.
 Constraints: x_0 = measured state, x_{k+1} = A_k x_k + B_k u_k + c_k, 0 <= u_k <= F_max, and
 optionally p_z >= floor on x_1..x_N.
 
+The state has the prediction model's ``nx`` entries: 13, or 17 with motor states (the actual
+thrusts after the 13, x_0 then holds the controller's estimate of them). The cost is on the
+first 13 only, against a 13-state reference; u_k are the commanded thrusts either way.
+
 Solver choice: OSQP called directly, with ``update`` of the numbers and a warm start, against
 CasADi's ``conic("osqp")`` interface, which sets the solver up again at every call. Both take
 the numbers from the same CasADi function and reach the same first inputs to within the solver
@@ -174,7 +178,7 @@ class QPSolution:
         iterations: ADMM iterations.
         solve_s: Wall time of the QP work: forming its numbers, OSQP's update (which
             refactorises) and solve, s.
-        xs: Planned states (N + 1, 13).
+        xs: Planned states (N + 1, nx).
         us: Planned thrusts (N, 4), N.
     """
 
@@ -197,6 +201,10 @@ class LTVQP:
         weights: Cost weights.
         floor_z: Optional lower bound on predicted height, m.
         settings: OSQP settings.
+        nx: State dimension of the prediction model (13, or 17 with motor states).
+        pattern: Structural nonzeros of every A_k (nx, nx) and B_k (nx, 4), as boolean masks;
+            entries outside them are left out of the QP (their numbers in :meth:`parameters`
+            are ignored), so the model must guarantee they are zero. None: dense blocks.
     """
 
     def __init__(
@@ -206,17 +214,31 @@ class LTVQP:
         weights: MPCWeights,
         floor_z: float | None = None,
         settings: OSQPSettings | None = None,
+        nx: int = NX,
+        pattern: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
+        if not (isinstance(nx, int) and nx >= NX):
+            raise ConfigError(f"LTVQP.nx must be an integer >= {NX}, got {nx!r}")
+        if pattern is not None:
+            a_mask, b_mask = (np.asarray(m, dtype=bool) for m in pattern)
+            if a_mask.shape != (nx, nx) or b_mask.shape != (nx, NU):
+                raise ConfigError(
+                    f"LTVQP.pattern must be masks of shapes ({nx}, {nx}) and ({nx}, {NU}), got "
+                    f"{a_mask.shape} and {b_mask.shape}"
+                )
+            pattern = (a_mask, b_mask)
+        self.pattern = pattern
         self.params = params
         self.n = horizon
+        self.nx = nx
         self.weights = weights
         self.floor_z = floor_z
         self.settings = settings or OSQPSettings()
         n = horizon
-        self.stage = NX + NU
-        self.nz = n * self.stage + NX
-        self.n_rows_stage = NX + NU + (1 if floor_z is not None else 0)
-        self.n_rows = NX + n * self.n_rows_stage
+        self.stage = nx + NU
+        self.nz = n * self.stage + nx
+        self.n_rows_stage = nx + NU + (1 if floor_z is not None else 0)
+        self.n_rows = nx + n * self.n_rows_stage
         self._build_structure()
         self._solver = osqp.OSQP()
         p0 = self._default_parameters()
@@ -248,8 +270,8 @@ class LTVQP:
     @property
     def n_parameters(self) -> int:
         """Length of the parameter vector of :meth:`update`."""
-        n = self.n
-        return NX + n * (NX * NX + NX * NU + NX) + (n + 1) * NX + n * NU + NU
+        n, nx = self.n, self.nx
+        return nx + n * (nx * nx + nx * NU + nx) + (n + 1) * NX + n * NU + NU
 
     @property
     def p_pattern(self) -> tuple[np.ndarray, np.ndarray]:
@@ -263,14 +285,14 @@ class LTVQP:
 
     def x_index(self, k: int) -> slice:
         """Slice of state x_k in z."""
-        return slice(k * self.stage, k * self.stage + NX)
+        return slice(k * self.stage, k * self.stage + self.nx)
 
     def u_index(self, k: int) -> slice:
         """Slice of input u_k in z."""
-        return slice(k * self.stage + NX, (k + 1) * self.stage)
+        return slice(k * self.stage + self.nx, (k + 1) * self.stage)
 
     def _build_structure(self) -> None:
-        n, w = self.n, self.weights
+        n, w, nx = self.n, self.weights, self.nx
         z = ca.SX.sym("z", self.nz)
         p = ca.SX.sym("p", self.n_parameters)
         off = 0
@@ -281,11 +303,17 @@ class LTVQP:
             off += size
             return out
 
-        x_init = take(NX)
-        a_k = [ca.reshape(take(NX * NX), NX, NX).T for _ in range(n)]  # row-major blocks
-        b_k = [ca.reshape(take(NX * NU), NU, NX).T for _ in range(n)]
-        c_k = [take(NX) for _ in range(n)]
-        x_ref = [take(NX) for _ in range(n + 1)]
+        x_init = take(nx)
+        a_k = [ca.reshape(take(nx * nx), nx, nx).T for _ in range(n)]  # row-major blocks
+        b_k = [ca.reshape(take(nx * NU), NU, nx).T for _ in range(n)]
+        if self.pattern is not None:
+            # Known zeros (a motor state's lower-left block) become structural zeros: fewer
+            # nonzeros in OSQP's KKT matrix and its factorisation.
+            a_mask, b_mask = (ca.DM(m.astype(float)) for m in self.pattern)
+            a_k = [ca.sparsify(ca.times(a, a_mask)) for a in a_k]
+            b_k = [ca.sparsify(ca.times(b, b_mask)) for b in b_k]
+        c_k = [take(nx) for _ in range(n)]
+        x_ref = [take(NX) for _ in range(n + 1)]  # the rigid body's 13 only: the cost's
         u_ff = [take(NU) for _ in range(n)]
         u_prev = take(NU)
         assert off == self.n_parameters
@@ -312,13 +340,13 @@ class LTVQP:
         p_triu = ca.triu(hess)
 
         rows = [xs[0] - x_init]
-        lower = [ca.DM.zeros(NX)]
-        upper = [ca.DM.zeros(NX)]
+        lower = [ca.DM.zeros(nx)]
+        upper = [ca.DM.zeros(nx)]
         f_max = self.params.max_thrust
         for k in range(n):
             rows.append(xs[k + 1] - (ca.mtimes(a_k[k], xs[k]) + ca.mtimes(b_k[k], us[k]) + c_k[k]))
-            lower.append(ca.DM.zeros(NX))
-            upper.append(ca.DM.zeros(NX))
+            lower.append(ca.DM.zeros(nx))
+            upper.append(ca.DM.zeros(nx))
             rows.append(us[k])
             lower.append(ca.DM.zeros(NU))
             upper.append(ca.DM.ones(NU) * f_max)
@@ -352,15 +380,16 @@ class LTVQP:
 
     def _default_parameters(self) -> np.ndarray:
         """Hover everywhere: a valid problem to set the solver up with."""
-        x_h = np.zeros(NX)
-        x_h[3] = 1.0
+        nx = self.nx
         u_h = self.params.hover_input()
-        a = np.tile(np.eye(NX), (self.n, 1, 1))
-        b = np.full((self.n, NX, NU), 1e-3)
-        c = np.zeros((self.n, NX))
-        return self.parameters(
-            x_h, a, b, c, np.tile(x_h, (self.n + 1, 1)), np.tile(u_h, (self.n, 1)), u_h
-        )
+        x_h = np.zeros(nx)
+        x_h[3] = 1.0
+        x_h[NX:] = np.resize(u_h, nx - NX)  # motor states (if any) at hover thrust
+        a = np.tile(np.eye(nx), (self.n, 1, 1))
+        b = np.full((self.n, nx, NU), 1e-3)
+        c = np.zeros((self.n, nx))
+        x_ref = np.tile(x_h[:NX], (self.n + 1, 1))
+        return self.parameters(x_h, a, b, c, x_ref, np.tile(u_h, (self.n, 1)), u_h)
 
     def parameters(
         self,
@@ -372,7 +401,7 @@ class LTVQP:
         u_ff: np.ndarray,
         u_prev: np.ndarray,
     ) -> np.ndarray:
-        """Pack the numbers of one QP: x0 (13,), A (N,13,13), B (N,13,4), c (N,13),
+        """Pack the numbers of one QP: x0 (nx,), A (N,nx,nx), B (N,nx,4), c (N,nx),
         x_ref (N+1, 13), u_ff (N, 4), u_prev (4,).
         """  # noqa: D205
         return np.concatenate(
@@ -401,7 +430,11 @@ class LTVQP:
         if ok:
             self._z, self._y = z.copy(), res.y.copy()
             self._have_warm = True
-        xs = np.stack([z[self.x_index(k)] for k in range(self.n + 1)]) if ok else np.empty((0, NX))
+        xs = (
+            np.stack([z[self.x_index(k)] for k in range(self.n + 1)])
+            if ok
+            else np.empty((0, self.nx))
+        )
         us = np.stack([z[self.u_index(k)] for k in range(self.n)]) if ok else np.empty((0, NU))
         return QPSolution(
             ok, inaccurate, str(info.status), int(info.status_val), int(info.iter), solve_s, xs, us

@@ -6,6 +6,7 @@ when a number looks off.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
@@ -16,10 +17,11 @@ import numpy as np
 
 from mpc_pinn.control.mpc import MPCController, MPCSettings
 from mpc_pinn.control.qp import LTVQP
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import summarize
 from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import run
-from mpc_pinn.vehicle.params import CRAZYFLIE
+from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
 ProgressFn = Callable[[str], None]
@@ -39,29 +41,43 @@ def bench_controllers(
     scenario: Scenario | None = None,
     progress: ProgressFn | None = None,
     overrides: Mapping[str, Any] | None = None,
+    motor_tau_s: float = 0.0,
 ) -> dict[str, Any]:
     """Closed-loop step times per controller on ``scenario`` (default: 12 s of lemniscate_wind).
 
     ``overrides`` are controller settings by dotted key (``--set``), applied where a controller
-    has the key.
+    has the key. ``motor_tau_s`` > 0 (s): the plant's motors lag with this time constant and the
+    controllers are told it, so the MPCs predict with motor states (17 states) and the PID
+    compensates the lag; 0: the scenario's plant, controllers without motor states.
 
     Returns:
         Per controller: step, linearisation and QP times in ms (p50, p99, max, mean), QP
         iterations, fallbacks, deadline misses, tracking RMSE, the real-time factor, the
-        learner's counts for the learning controllers, and the ``controller_config``.
+        learner's counts for the learning controllers, the ``motor_tau_s`` the controller was
+        told, and the ``controller_config``.
     """
     sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
     overrides = dict(overrides or {})
     check_overrides(overrides, controllers, "--set")
     settings = {name: resolve_settings(name, sc, overrides) for name in controllers}
+    params = None
+    if motor_tau_s:
+        if not motor_tau_s > 0:
+            raise ConfigError(f"bench motor time constant must be >= 0 s, got {motor_tau_s!r}")
+        sc = dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, motor_tau_s=motor_tau_s))
+        params = CrazyflieParams(motor_tau_s=motor_tau_s)
     out: dict[str, Any] = {}
     for name in controllers:
         if progress:
-            progress(f"flying {sc.name} with {name} ({sc.n_steps} steps)")
-        log = run(sc, controller_factory(name, settings[name]))
+            told = f", motor states at {1e3 * motor_tau_s:g} ms" if motor_tau_s else ""
+            progress(f"flying {sc.name} with {name} ({sc.n_steps} steps{told})")
+        factory = controller_factory(name, settings[name])
+        log = run(sc, factory) if params is None else run(sc, factory, params=params)
         s = summarize(log)
         entry: dict[str, Any] = {
             "steps": log.n_steps,
+            "motor_tau_s": motor_tau_s,
+            "crashed": log.crashed,
             "step_ms": _stats(1e3 * log.step_time_s),
             "pos_rmse_m": s["pos_rmse_m"],
             "realtime_factor": s["realtime_factor"],

@@ -28,7 +28,7 @@ from mpc_pinn.experiments.registry import (
     controller_factory,
     resolve_settings,
 )
-from mpc_pinn.experiments.runner import ProgressFn, run
+from mpc_pinn.experiments.runner import ProgressFn, check_scenario, run
 from mpc_pinn.world.scenario import load_scenario
 
 DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
@@ -49,8 +49,9 @@ def compare(
     on_run: RunStartFn | None = None,
     overrides: Mapping[str, Any] | None = None,
     say: Callable[[str], None] | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> tuple[list[dict[str, Any]], Path]:
-    """Fly every (scenario, controller) pair; write logs, summary.json, report.md and plots.
+    """Fly every (scenario, seed, controller); write logs, summary.json, report.md and plots.
 
     Args:
         scenarios: Scenario names or files.
@@ -61,6 +62,9 @@ def compare(
         overrides: Controller settings by dotted key (``--set``), applied to every controller
             that has the key; a key none of them has is refused.
         say: Receives notes on what the overrides changed.
+        seeds: Fly each scenario with each of these seeds (wind, noise, motor spread); None:
+            the scenario's own. The report then gives mean ± sd over the seeds, and plots the
+            first seed's flights.
 
     Returns:
         One summary row per run (with its ``controller_config``) and the output folder.
@@ -70,13 +74,16 @@ def compare(
     check_overrides(overrides, controllers, "--set")  # also refuses an unknown controller
     loaded = []
     for s in scenarios:
-        sc, notes = override_scenario(load_scenario(s), duration_s)
-        loaded.append(sc)
-        for note in notes:
-            if say:
-                say(note)
+        base = load_scenario(s)
+        check_scenario(base)
+        for seed in seeds if seeds is not None else (None,):
+            sc, notes = override_scenario(base, duration_s, seed)
+            loaded.append(sc)
+            for note in notes if seed is None or seed == seeds[0] else ():
+                if say:
+                    say(note)
     settings = {
-        (sc.name, name): resolve_settings(name, sc, overrides)
+        (sc.name, sc.seed, name): resolve_settings(name, sc, overrides)
         for sc in loaded
         for name in controllers
     }
@@ -88,13 +95,15 @@ def compare(
     for sc in loaded:
         for name in controllers:
             progress = on_run(i, n_runs, sc.name, name, sc.n_steps) if on_run else None
-            config = settings[(sc.name, name)]
+            config = settings[(sc.name, sc.seed, name)]
             log = run(sc, controller_factory(name, config), progress=progress)
             i += 1
-            path = log.save(out / "logs" / f"{sc.name}__{name}.npz")
+            stem = f"{sc.name}__{name}" if seeds is None else f"{sc.name}__s{sc.seed}__{name}"
+            path = log.save(out / "logs" / f"{stem}.npz")
             rows.append(summarize(log) | {"log_file": str(path), "controller_config": config})
-            logs.setdefault(sc.name, []).append(log)
-    record = provenance(scenarios=loaded, overrides=overrides)
+            if seeds is None or sc.seed == seeds[0]:
+                logs.setdefault(sc.name, []).append(log)
+    record = provenance(scenarios=loaded, overrides=overrides, seeds=seeds)
     write_json(out / "summary.json", {"provenance": record, "runs": rows})
     for name, group in logs.items():
         plot_paths(group, out / f"paths_{name}.png")
@@ -123,6 +132,33 @@ def table(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def seed_table(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Markdown lines: RMSE mean ± sd (cm) over seeds per controller (rows) and scenario.
+
+    A crashed run counts in the mean with the error it had when it crashed, and the cell says
+    how many of its runs crashed: a crash is never averaged away.
+    """
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        cells.setdefault((r["controller"], r["scenario"]), []).append(r)
+    lines = ["| controller | " + " | ".join(scenarios) + " |", "|" + "---|" * (len(scenarios) + 1)]
+    for c in controllers:
+        out = []
+        for sc in scenarios:
+            group = cells.get((c, sc), [])
+            if not group:
+                out.append("–")
+                continue
+            v = 100 * np.asarray([g["pos_rmse_m"] for g in group])
+            sd = f" ± {np.std(v, ddof=1):.2f}" if len(v) > 1 else ""
+            crashes = sum(bool(g["crashed"]) for g in group)
+            out.append(f"{v.mean():.2f}{sd}" + (f" ({crashes} crashed)" if crashes else ""))
+        lines.append(f"| {c} | " + " | ".join(out) + " |")
+    return lines
+
+
 def report(rows: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
     """The Markdown report: the table, how to read it, and the figures."""
     parts = [
@@ -138,6 +174,14 @@ def report(rows: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
         *table(rows),
         "",
     ]
+    seeds = sorted({r["seed"] for r in rows})
+    if len(seeds) > 1:
+        parts += [
+            f"Position RMSE, cm, mean ± sd over seeds {', '.join(map(str, seeds))}:",
+            "",
+            *seed_table(rows),
+            "",
+        ]
     for name in scenarios:
         parts += [f"## {name}", ""]
         for fig in ("paths", "errors", "step_times"):

@@ -74,7 +74,8 @@ def noise_floor(data: Dataset, scenario: Scenario, mass: float, dt: float) -> np
         steady = np.asarray(scenario.wind.steady)
         rot = quat_to_rotmat(data.x[:, 3:7])
         for i in range(len(data)):
-            predictable[i] = drag.force(rot[i], steady - data.x[i, 7:10])
+            # The commands stand in for the actual thrusts (rotor drag grows with them).
+            predictable[i] = drag.force(rot[i], steady - data.x[i, 7:10], data.u[i])
     if force is not None:
         predictable += np.asarray(scenario.force.mean_n)
     dv = (data.force - predictable) * dt / mass

@@ -11,7 +11,7 @@ import numpy as np
 
 from mpc_pinn.control.controller import Controller, Transition
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
-from mpc_pinn.errors import InputError
+from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.experiments.log import Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.tables import build
@@ -170,6 +170,26 @@ def estimator_config(scenario: Scenario) -> EstimatorConfig:
     """The scenario's ``[estimator]`` table as settings, errors naming the file and the key."""
     source = scenario.source or f"scenario {scenario.name!r}"
     return build(EstimatorConfig, dict(scenario.estimator), "estimator.", source)
+
+
+def check_scenario(scenario: Scenario) -> None:
+    """Refuse, before any flight, a scenario whose estimator cannot be built for its sensors.
+
+    The ``[estimator]`` table is the controller side's, so loading the scenario (in the world
+    layer) cannot build it; sweeps call this first so that a typo fails once, not every run.
+    """
+    source = scenario.source or f"scenario {scenario.name!r}"
+    try:
+        make_estimator(
+            estimator_config(scenario),
+            scenario.sensors,
+            scenario.nominal_params(),
+            scenario.sim.dt,
+            scenario.sim.physics_hz,
+        )
+    except ConfigError as err:
+        msg = str(err)
+        raise ConfigError(msg if source in msg else f"{source}: [estimator] {msg}") from err
 
 
 def sensor_seed(seed: int) -> np.random.SeedSequence:

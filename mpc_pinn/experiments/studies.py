@@ -17,7 +17,7 @@ from mpc_pinn.experiments.compare import DEFAULT_SCENARIOS
 from mpc_pinn.experiments.metrics import summarize
 from mpc_pinn.experiments.output import override_scenario
 from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
-from mpc_pinn.experiments.runner import run
+from mpc_pinn.experiments.runner import check_scenario, run
 from mpc_pinn.learning.config import Jacobian
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
@@ -72,6 +72,8 @@ def study(
     for v in variants:  # every variant's settings are checked before the first flight
         check_overrides(v.overrides, [v.controller], f"variant {v.label!r}")
         v.settings(deterministic=deterministic)
+    for name in scenarios:
+        check_scenario(load_scenario(name))
     runs = [(name, seed) for name in scenarios for seed in seeds]
     noted: set[str] = set()
     for k, (name, seed) in enumerate(runs):

@@ -50,6 +50,9 @@ class PINNModel:
             network's: the plant integrator with the network's parameters, dt and substeps.
     """
 
+    #: 13 states: the rigid body (``control.prediction.MotorStateModel`` adds motor states).
+    nx: int = NX
+
     def __init__(
         self,
         net: PINN,

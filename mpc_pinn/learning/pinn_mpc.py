@@ -14,6 +14,11 @@ as a learner beside a real-time controller would deliver them (``emulated``); ``
 trains in parallel in a child process. The model in use changes only at the start of a control
 step, to the newest network the learner has handed out.
 
+Motor states (``params.motor_tau_s > 0``): the MPC predicts with the PINN inside a
+:class:`~mpc_pinn.control.prediction.MotorStateModel`, so the network is fed the estimated
+mean actual thrust of each period instead of the command, and the learner is given that same
+effective thrust as the sample's input (it is what acted on the vehicle), never the command.
+
 The MPC sees the learned correction's value at every horizon point, but of its Jacobian only
 the velocity columns (``pinn.jacobian``, :class:`~mpc_pinn.learning.config.PINNConfig`).
 Learned from closed-loop data, the network's slopes in position, attitude, rates and thrust
@@ -32,6 +37,7 @@ import numpy as np
 
 from mpc_pinn.control.controller import Transition
 from mpc_pinn.control.mpc import DOBController, MPCController, nominal_model
+from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
 from mpc_pinn.learning.config import (
@@ -44,6 +50,7 @@ from mpc_pinn.learning.config import (
 from mpc_pinn.learning.learner import Learner, make_learner, set_torch_threads
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.vehicle.params import CrazyflieParams
+from mpc_pinn.vehicle.state import NX
 from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
@@ -64,7 +71,9 @@ class _PINNMixin:
 
     learn: ClassVar[bool] = False
     settings: Any
-    model: PINNModel
+    #: The PINN model (``model`` is this, or it wrapped with motor states).
+    pinn: PINNModel
+    motor: MotorEstimate | None
 
     def __init__(
         self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
@@ -74,7 +83,7 @@ class _PINNMixin:
         super().__init__(trajectory, params, dt, settings, model)  # type: ignore[call-arg]
         # The learner last, so that a settings error above leaves no worker running.
         if self.learn:
-            self.learner = make_learner(self.model.net, self.settings.learner)
+            self.learner = make_learner(self.pinn.net, self.settings.learner)
 
     def _setup_pinn(self, settings: PINNSettings, dt: float) -> PINNModel:
         """The PINN model of ``settings`` (the learner comes once the MPC is built)."""
@@ -99,7 +108,8 @@ class _PINNMixin:
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
-        return PINNModel(net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal)
+        self.pinn = PINNModel(net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal)
+        return self.pinn
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
@@ -107,7 +117,7 @@ class _PINNMixin:
         if self.learner is not None:
             net = self.learner.poll()
             if net is not None:
-                self.model.set_network(net)
+                self.pinn.set_network(net)
                 self.applied_updates += 1
         return super().step(t, x)  # type: ignore[misc]
 
@@ -121,8 +131,15 @@ class _PINNMixin:
         self.learner.push(sample.x, sample.u, sample.x_next)
 
     def _learning_sample(self, transition: Transition) -> Transition:
-        """What the learner is given of a step: here the measured step itself."""
-        return transition
+        """What the learner is given of a step: the measured step with the thrust that acted.
+
+        Without motor states that is the command itself (the transition unchanged); with them,
+        the estimated mean actual thrust over the step, the network's input when it predicts.
+        """
+        if self.motor is None:
+            return transition
+        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+        return dataclasses.replace(transition, u=thrust)
 
     def summary(self) -> dict[str, Any]:
         """MPC counts plus the learner's updates, acceptances, rejections, update times."""
@@ -200,9 +217,10 @@ class PINNOnlineDOBController(_PINNMixin, DOBController):
         prediction actually used, F(x, u) + E d̂, and is left what the observer cannot follow
         (``mpc-pinn ablation``).
         """
+        sample = super()._learning_sample(transition)
         if not self.settings.observer_in_target:
-            return transition
-        return dataclasses.replace(transition, x_next=transition.x_next - self._e @ self._d_hat)
+            return sample
+        return dataclasses.replace(sample, x_next=sample.x_next - self._e[:NX] @ self._d_hat)
 
 
 class PINNOfflineDOBController(PINNOnlineDOBController):

@@ -1,0 +1,154 @@
+"""Motor-lag robustness: every controller against plant motor lags, told the constant or not.
+
+The grid flies each controller on each scenario for each plant motor time constant τ_p
+(the scenario's ``[sim] motor_tau_s``) and each factor κ on the constant the controller is told
+(its nominal ``params.motor_tau_s = κ τ_p``: κ = 1 right, 0.7 and 1.3 thirty per cent off).
+For τ_p = 0 every factor gives the same run, which is flown once. Runs are deterministic
+(:data:`~mpc_pinn.experiments.studies.DETERMINISTIC` where a controller has those keys).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.registry import (
+    CONTROLLERS,
+    check_overrides,
+    controller_factory,
+    resolve_settings,
+)
+from mpc_pinn.experiments.runner import run
+from mpc_pinn.experiments.studies import DETERMINISTIC
+from mpc_pinn.vehicle.params import CrazyflieParams
+from mpc_pinn.world.scenario import Scenario, load_scenario
+
+#: Plant motor time constants of the grid, s (0 and the range of published Crazyflie values).
+PLANT_TAUS_S: tuple[float, ...] = (0.0, 0.03, 0.05, 0.08)
+#: Factors on the plant's constant that the controller is told: right, and 30% off either way.
+NOMINAL_FACTORS: tuple[float, ...] = (1.0, 0.7, 1.3)
+#: The scenarios of the grid (still air: the lag alone).
+SCENARIOS: tuple[str, ...] = ("square_calm", "lemniscate_calm")
+#: Flight length of every run, s.
+DURATION_S = 20.0
+#: Tracking metrics ignore the first this-many seconds (take-off transient), s.
+METRIC_START_S = 2.0
+
+#: Called before each run: (index, runs in all, controller, scenario, plant τ s, nominal τ s).
+RunFn = Callable[[int, int, str, str, float, float], None]
+
+
+def grid(
+    plant_taus_s: Sequence[float] = PLANT_TAUS_S, factors: Sequence[float] = NOMINAL_FACTORS
+) -> list[tuple[float, float]]:
+    """(plant τ, nominal τ) pairs in s, each once (τ_p = 0 gives 0 whatever the factor)."""
+    for tau in plant_taus_s:
+        if not tau >= 0:
+            raise ConfigError(f"plant motor time constants must be >= 0 s, got {tau!r}")
+    for f in factors:
+        if not f >= 0:
+            raise ConfigError(f"nominal-constant factors must be >= 0, got {f!r}")
+    return list(
+        dict.fromkeys((float(t), float(t) * float(f)) for t in plant_taus_s for f in factors)
+    )
+
+
+def lagged(scenario: Scenario, plant_tau_s: float, duration_s: float) -> Scenario:
+    """``scenario`` with plant motor time constant ``plant_tau_s`` (s), flown ``duration_s`` s.
+
+    Its tracking metrics start at 2 s (half the flight if that is shorter).
+    """
+    sim = dataclasses.replace(scenario.sim, motor_tau_s=plant_tau_s)
+    return dataclasses.replace(
+        scenario,
+        sim=sim,
+        duration_s=duration_s,
+        metric_start_s=min(METRIC_START_S, 0.5 * duration_s),
+    )
+
+
+def lag_check(
+    controllers: Sequence[str] = tuple(CONTROLLERS),
+    scenarios: Sequence[str] = SCENARIOS,
+    plant_taus_s: Sequence[float] = PLANT_TAUS_S,
+    factors: Sequence[float] = NOMINAL_FACTORS,
+    duration_s: float = DURATION_S,
+    overrides: Mapping[str, Any] | None = None,
+    on_run: RunFn | None = None,
+    params: CrazyflieParams | None = None,
+) -> list[dict[str, Any]]:
+    """Fly the grid (controllers × scenarios × plant τ × nominal factors).
+
+    Args:
+        controllers: Registry names.
+        scenarios: Scenario names or files.
+        plant_taus_s: Plant motor time constants, s.
+        factors: Factors on the plant's constant the controllers are told.
+        duration_s: Length of every flight, s.
+        overrides: Extra controller settings by dotted key (``--set``), on top of the
+            deterministic ones; each must exist in at least one of the controllers.
+        on_run: Called before each run (progress).
+        params: Nominal parameters the controllers get, their ``motor_tau_s`` replaced by the
+            grid's (default: each scenario's nominal parameters, ``[model]``).
+
+    Returns:
+        One row per run: controller, scenario, plant_tau_s, nominal_tau_s, rmse_cm (position
+        RMSE at t >= 2 s), max_cm, crashed, crash_reason, fallbacks, steps flown, wall_time_s.
+    """
+    if not duration_s > 0:
+        raise ConfigError(f"lag check duration must be > 0 s, got {duration_s!r}")
+    overrides = dict(overrides or {})
+    check_overrides(overrides, controllers, "--set")
+    pairs = grid(plant_taus_s, factors)
+    loaded = {name: load_scenario(name) for name in scenarios}
+    settings = {
+        (c, s): resolve_settings(c, sc, {**DETERMINISTIC, **overrides})
+        for c in controllers
+        for s, sc in loaded.items()
+    }
+    runs = [(c, s, p) for c in controllers for s in scenarios for p in pairs]
+    rows = []
+    for i, (name, sc_name, (plant_tau, nominal_tau)) in enumerate(runs):
+        if on_run is not None:
+            on_run(i, len(runs), name, sc_name, plant_tau, nominal_tau)
+        sc = lagged(loaded[sc_name], plant_tau, duration_s)
+        base = params or sc.nominal_params()
+        told = dataclasses.replace(base, motor_tau_s=nominal_tau)
+        log = run(sc, controller_factory(name, settings[(name, sc_name)]), params=told)
+        s = summarize(log)
+        rows.append(
+            {
+                "controller": name,
+                "scenario": sc.name,
+                "plant_tau_s": plant_tau,
+                "nominal_tau_s": nominal_tau,
+                "rmse_cm": 100 * s["pos_rmse_m"],
+                "max_cm": 100 * s["pos_max_m"],
+                "crashed": s["crashed"],
+                "crash_reason": s["crash_reason"],
+                "fallbacks": s["fallbacks"],
+                "steps": s["steps"],
+                "wall_time_s": s["wall_time_s"],
+            }
+        )
+    return rows
+
+
+def table(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The rows as a Markdown table (times in ms, errors in cm)."""
+    out = [
+        "| controller | scenario | plant τ ms | nominal τ ms | RMSE cm | max cm | fallbacks "
+        "| crashed |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        crashed = f"yes: {r['crash_reason']}" if r["crashed"] else "no"
+        out.append(
+            f"| {r['controller']} | {r['scenario']} | {1e3 * r['plant_tau_s']:.0f} | "
+            f"{1e3 * r['nominal_tau_s']:.0f} | {r['rmse_cm']:.2f} | {r['max_cm']:.2f} | "
+            f"{r['fallbacks']} | {crashed} |"
+        )
+    return out

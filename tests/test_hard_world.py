@@ -1,0 +1,165 @@
+"""The runner in the hard world: plant and controller parameters apart, the controller sees
+estimates only, the log keeps truth, measurement and estimate, and every shipped scenario flies.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+
+from mpc_pinn.control.controller import Transition
+from mpc_pinn.control.offset_free import OffsetFreeController
+from mpc_pinn.control.pid import PIDController
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.registry import CONTROLLERS, controller_factory, resolve_settings
+from mpc_pinn.experiments.runner import check_scenario, estimator_config, run
+from mpc_pinn.world.catalog import shipped_scenarios
+from mpc_pinn.world.scenario import load_scenario, scenario_from_dict
+
+NOISY = {
+    "duration_s": 3.0,
+    "trajectory": {"kind": "square"},
+    "plant": {"mass_factor": 1.2},
+    "sensors": {"kind": "mocap_imu", "pos_noise_m": 0.002, "att_noise_deg": 0.5,
+                "gyro_noise_rps": 0.02, "latency_steps": 2},
+    "estimator": {"kind": "kalman"},
+}  # fmt: skip
+
+
+class Recorder(PIDController):
+    """The PID, keeping what it was built with and every state and transition it was given."""
+
+    built: ClassVar[list[PIDController]] = []
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        Recorder.built.append(self)
+        self.states: list[np.ndarray] = []
+        self.transitions: list[Transition] = []
+
+    def step(self, t: float, x: np.ndarray) -> np.ndarray:
+        self.states.append(x.copy())
+        return super().step(t, x)
+
+    def observe(self, transition: Transition) -> None:
+        self.transitions.append(transition)
+
+
+def test_plant_and_controller_parameters_are_separate_objects() -> None:
+    sc = scenario_from_dict(NOISY | {"model": {"motor_tau_s": 0.02}})
+    Recorder.built.clear()
+    log = run(sc, Recorder)
+    (ctrl,) = Recorder.built
+    assert ctrl.params == sc.nominal_params() and ctrl.params.motor_tau_s == 0.02
+    assert ctrl.params.mass == pytest.approx(0.027)
+    assert sc.plant_params().mass == pytest.approx(1.2 * 0.027)
+    assert sc.plant_params() is not ctrl.params
+    # The heavier plant needs more thrust than the controller's feed-forward: it shows in u.
+    assert log.u[-48:].sum(axis=1).mean() > 1.1 * log.u_ff[-48:].sum(axis=1).mean()
+
+
+def test_the_controller_sees_estimates_and_the_log_keeps_truth_measurement_estimate() -> None:
+    sc = scenario_from_dict(NOISY)
+    Recorder.built.clear()
+    log = run(sc, Recorder)
+    (ctrl,) = Recorder.built
+    n = log.n_steps
+    seen = np.stack(ctrl.states)
+    np.testing.assert_array_equal(seen, log.x_est[:n])
+    # Learners get the same estimates in their transitions (x and x_next), never the truth.
+    np.testing.assert_array_equal(np.stack([tr.x for tr in ctrl.transitions]), log.x_est[:n])
+    np.testing.assert_array_equal(
+        np.stack([tr.x_next for tr in ctrl.transitions]), log.x_est[1 : n + 1]
+    )
+    assert np.abs(log.x_est - log.x).max() > 1e-4  # the estimate is not the truth
+    # The newest measurement: noisy pose, gyro in the rate slots, no velocity for mocap_imu.
+    y = log.y[1:]
+    assert np.all(np.isnan(y[:, 7:10])) and np.all(np.isfinite(y[:, 0:7]))
+    pos_noise = y[:, 0:3] - log.x[1:, 0:3]
+    # Two physics steps (8.3 ms) old and noisy: off by the noise plus the motion since.
+    assert 1e-3 < np.sqrt(np.mean(pos_noise**2)) < 1e-2
+    # Tracking metrics are on the true position.
+    s = summarize(log)
+    err = np.linalg.norm(log.x[:, 0:3] - log.x_ref[:, 0:3], axis=1)[log.t >= 2.0 - 1e-9]
+    assert s["pos_rmse_m"] == pytest.approx(np.sqrt(np.mean(err**2)))
+    assert 0 < s["est_pos_rmse_m"] < 3e-3
+
+
+def test_ideal_scenarios_keep_perfect_sensing() -> None:
+    sc = load_scenario("square_wind").with_overrides(duration_s=1.0, metric_start_s=0.0)
+    log = run(sc, PIDController)
+    np.testing.assert_array_equal(log.x_est, log.x)
+    np.testing.assert_array_equal(log.y[:, 0:7], log.x[:, 0:7])
+
+
+def test_bad_estimator_table_names_the_key() -> None:
+    sc = scenario_from_dict(NOISY | {"estimator": {"kind": "kalman", "gain": 1.0}})
+    with pytest.raises(ConfigError, match=r"estimator\.gain"):
+        estimator_config(sc)
+    perfect = scenario_from_dict(NOISY | {"estimator": {}})
+    with pytest.raises(ConfigError, match="perfect"):
+        check_scenario(perfect)
+    with pytest.raises(ConfigError, match="perfect"):
+        run(perfect, PIDController)
+
+
+def test_offset_free_estimates_a_constant_force_and_removes_the_offset() -> None:
+    force = [0.006, -0.004, 0.0]  # N, held: 0.22 / -0.15 m/s² on the 27 g vehicle
+    sc = scenario_from_dict(
+        {"duration_s": 8.0, "trajectory": {"kind": "hover"}, "drag": {"enabled": False},
+         "force": {"sigma_n": 0.0, "mean_n": force}}
+    )  # fmt: skip
+    built: list[OffsetFreeController] = []
+
+    def factory(*args: Any) -> OffsetFreeController:
+        built.append(OffsetFreeController(*args))
+        return built[-1]
+
+    log = run(sc, factory)
+    d_hat = built[0].disturbance()
+    np.testing.assert_allclose(d_hat, np.asarray(force) / 0.027, atol=0.01)
+    nominal = summarize(run(sc, controller_factory("nominal")))
+    offset_free = summarize(log)
+    assert offset_free["pos_rmse_m"] < 0.1 * nominal["pos_rmse_m"]
+
+
+def test_shipped_scenarios_include_the_hard_world() -> None:
+    names = set(shipped_scenarios())
+    assert {"square_real", "lemniscate_real", "endurance", "ground_skim"} <= names
+    real = load_scenario("lemniscate_real")
+    assert real.plant.mass_factor == pytest.approx(1.10)
+    assert real.sim.motor_tau_s == pytest.approx(0.060)
+    assert real.nominal_params().motor_tau_s == pytest.approx(0.045)
+    assert real.sensors.kind == "mocap_imu" and real.sim.command_delay_steps == 1
+    endurance = load_scenario("endurance")
+    assert endurance.duration_s == 300.0 and endurance.battery.gain_end == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("name", sorted(shipped_scenarios()))
+def test_every_shipped_scenario_flies_briefly(name: str) -> None:
+    sc = load_scenario(name).with_overrides(duration_s=2.5, metric_start_s=0.5)
+    for controller in ("pid", "nominal"):
+        log = run(sc, controller_factory(controller, resolve_settings(controller, sc)))
+        assert not log.crashed, (name, controller, log.crash_reason)
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_every_controller_flies_the_realistic_square(name: str) -> None:
+    sc = load_scenario("square_real").with_overrides(duration_s=4.0)
+    settings = resolve_settings(name, sc, _deterministic(name))
+    s = summarize(run(sc, controller_factory(name, settings)))
+    assert not s["crashed"], s["crash_reason"]
+    assert s["pos_rmse_m"] < 0.15
+
+
+def _deterministic(name: str) -> dict[str, Any]:
+    keys = CONTROLLERS[name].settings_class().__dataclass_fields__
+    out: dict[str, Any] = {}
+    if "mpc" in keys:
+        out["mpc.osqp.time_limit_s"] = 0.0
+    if "learner" in keys:
+        out["learner.latency_steps"] = 1
+    return out
