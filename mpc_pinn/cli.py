@@ -58,16 +58,21 @@ def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | Non
     if not text:
         return default
     seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            first, dash, last = part.partition("-")
-            seeds += range(int(first), int(last) + 1) if dash else [int(part)]
-    except ValueError:
-        raise ConfigError(
-            f"--seeds takes comma-separated integers or ranges (0-9), got {text!r}"
-        ) from None
+    for part in text.split(","):
+        first, dash, last = part.partition("-")
+        try:
+            lo, hi = (int(first), int(last)) if dash else (int(part), int(part))
+        except ValueError:
+            raise ConfigError(
+                f"--seeds takes comma-separated integers or ranges (0-9), got {text!r}"
+            ) from None
+        if lo > hi:
+            raise ConfigError(f"--seeds range {part!r} runs backwards")
+        seeds += range(lo, hi + 1)
     if not seeds or min(seeds) < 0:
         raise ConfigError(f"--seeds must name seeds >= 0, got {text!r}")
+    if len(set(seeds)) < len(seeds):
+        raise ConfigError(f"--seeds names a seed twice: {text!r}")
     return tuple(seeds)
 
 
@@ -244,9 +249,12 @@ def _ablation(args: argparse.Namespace) -> int:
 
 
 def _tune_observers(args: argparse.Namespace) -> int:
+    import math
+
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.world.scenario import load_scenario
 
     scenarios = args.scenarios or list(studies.TUNING_SCENARIOS)
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
@@ -263,12 +271,19 @@ def _tune_observers(args: argparse.Namespace) -> int:
     print("|" + "---|" * (len(names) + 1))
     for variant in dict.fromkeys(r["variant"] for r in rows):
         print(f"| {variant} | " + " | ".join(_mean_sd(means[(variant, s)]) for s in names) + " |")
-    real = [s for s in names if s.endswith("_real")]
+    crashed = sum(bool(r["crashed"]) for r in rows)
+    if crashed:
+        print(f"{crashed} run(s) crashed (their variants cannot be best): see the JSON")
+    # Realistic: a scenario whose controllers get estimates, not the true state.
+    real = [s for s in names if load_scenario(s).sensors.kind != "perfect"]
     groups = {"realistic": real, "ideal": [s for s in names if s not in real]}
     for controller, best in studies.best_variants(rows, groups).items():
         for group, (variant, rmse) in best.items():
-            print(f"best {controller} on the {group} scenarios: {variant} "
-                  f"({100 * rmse:.3f} cm mean)")  # fmt: skip
+            if math.isfinite(rmse):
+                print(f"best {controller} on the {group} scenarios: {variant} "
+                      f"({100 * rmse:.3f} cm mean)")  # fmt: skip
+            else:
+                print(f"best {controller} on the {group} scenarios: none (every variant crashed)")
     print(f"wrote {out / 'tune-observers.json'}")
     return 0
 

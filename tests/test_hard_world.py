@@ -163,3 +163,50 @@ def _deterministic(name: str) -> dict[str, Any]:
     if "learner" in keys:
         out["learner.latency_steps"] = 1
     return out
+
+
+def test_seed_ranges_are_parsed_and_bad_ones_refused() -> None:
+    from mpc_pinn.cli import _seeds
+
+    assert _seeds("0-3,7", ()) == (0, 1, 2, 3, 7)
+    assert _seeds(None, (1, 2)) == (1, 2)
+    for bad, match in (("3-1", "backwards"), ("0-3,2", "twice"), ("1,x", "integers"),
+                       ("-1", "integers")):  # fmt: skip
+        with pytest.raises(ConfigError, match=match):
+            _seeds(bad, ())
+
+
+def test_seed_table_gives_mean_sd_and_never_averages_a_crash_away() -> None:
+    from mpc_pinn.experiments.compare import seed_table
+
+    rows = [
+        {"scenario": "a", "controller": "pid", "seed": 0, "pos_rmse_m": 0.01, "crashed": False},
+        {"scenario": "a", "controller": "pid", "seed": 1, "pos_rmse_m": 0.03, "crashed": False},
+        {"scenario": "a", "controller": "dob", "seed": 0, "pos_rmse_m": 0.02, "crashed": True},
+        {"scenario": "a", "controller": "dob", "seed": 1, "pos_rmse_m": float("nan"),
+         "crashed": True},
+    ]  # fmt: skip
+    lines = seed_table(rows)
+    assert lines[2] == f"| pid | 2.00 ± {100 * np.std([0.01, 0.03], ddof=1):.2f} |"
+    assert lines[3] == "| dob | 2.00 (2 of 2 crashed) |"
+
+
+def test_best_variant_is_the_lowest_mean_and_a_crash_disqualifies() -> None:
+    from mpc_pinn.experiments.studies import best_variants
+
+    def row(variant: str, rmse: float, crashed: bool = False, scenario: str = "r") -> dict:
+        return {"controller": "dob", "variant": variant, "scenario": scenario,
+                "pos_rmse_m": rmse, "crashed": crashed}  # fmt: skip
+
+    rows = [
+        row("g1", 0.01),
+        row("g1", 0.05),
+        row("g2", 0.02),
+        row("g2", 0.03),
+        row("g3", 0.001, crashed=True),
+        row("g3", 0.001),
+        row("g1", 0.5, scenario="i"),
+    ]
+    best = best_variants(rows, {"real": ["r"], "ideal": ["i"]})  # fmt: skip
+    assert best["dob"]["real"] == ("g2", pytest.approx(0.025))
+    assert best["dob"]["ideal"] == ("g1", pytest.approx(0.5))

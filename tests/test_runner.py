@@ -204,7 +204,7 @@ def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
     assert rows[2]["learner_updates"] >= 3 and "step_ms_p99" in rows[2]
     assert 0 < rows[2]["learner_applied"] <= rows[2]["learner_accepted"]
     report = (out / "report.md").read_text()
-    assert "| square_wind | pinn-online |" in report and "paths_square_wind.png" in report
+    assert "| square_wind | 0 | pinn-online |" in report and "paths_square_wind.png" in report
     for fig in ("paths", "errors", "step_times"):
         assert (out / f"{fig}_square_wind.png").stat().st_size > 10_000
 

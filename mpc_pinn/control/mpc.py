@@ -9,7 +9,7 @@ Motor states: when the controller's parameters have a motor time constant
 :class:`~mpc_pinn.control.prediction.MotorStateModel` (state z = (x, f), f the actual thrusts,
 input the commanded thrusts). The controller has no thrust measurement: it keeps an open-loop
 estimate f̂ (:class:`~mpc_pinn.control.prediction.MotorEstimate`: the commands it sent run
-through its nominal lag, from the hover thrust the plant's motors start at) and starts every QP
+through its nominal lag, from the nominal hover thrust) and starts every QP
 from z_0 = (x_measured, f̂). With τ = 0 nothing of this exists and the controllers compute
 exactly what they did without it.
 

@@ -24,9 +24,10 @@ from mpc_pinn.control.estimator import Estimator, EstimatorConfig
 from mpc_pinn.control.mpc import MPCController, MPCSettings
 from mpc_pinn.errors import ConfigError, MpcPinnError
 
-#: Random-walk intensity of the disturbance states, m/s² per √s, chosen by ``mpc-pinn
-#: tune-observers`` on tuning seeds (README).
-DEFAULT_DISTURBANCE_WALK = 0.5
+#: Random-walk intensity of the disturbance states, m/s² per √s: the best of ``mpc-pinn
+#: tune-observers`` on tuning seeds of the ideal wind scenarios (the top of its grid; the
+#: realistic scenarios set their own, README).
+DEFAULT_DISTURBANCE_WALK = 8.0
 
 
 @dataclass(frozen=True)

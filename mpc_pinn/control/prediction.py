@@ -250,8 +250,10 @@ class MotorEstimate:
     """Open-loop estimate of the actual motor thrusts from the commands sent.
 
     The controller has no thrust measurement, so it runs the commands it sent through its own
-    nominal lag: f̂ ← f̂ + α (u − f̂) per control period. It starts at the hover thrust, where the
-    plant's motors start. An estimator with better knowledge may overwrite it (:meth:`set`).
+    nominal lag: f̂ ← f̂ + α (u − f̂) per control period. It starts at the nominal hover thrust
+    (the plant's motors start at the plant's own, which differs when the plant is heavier; the
+    difference decays with the lag). An estimator with better knowledge may overwrite it
+    (:meth:`set`).
 
     Args:
         lag: The controller's nominal motor lag over one control period.

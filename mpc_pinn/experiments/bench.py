@@ -21,7 +21,7 @@ from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import summarize
 from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import run
-from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
+from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
 ProgressFn = Callable[[str], None]
@@ -65,7 +65,7 @@ def bench_controllers(
         if not motor_tau_s > 0:
             raise ConfigError(f"bench motor time constant must be >= 0 s, got {motor_tau_s!r}")
         sc = dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, motor_tau_s=motor_tau_s))
-        params = CrazyflieParams(motor_tau_s=motor_tau_s)
+        params = dataclasses.replace(sc.nominal_params(), motor_tau_s=motor_tau_s)
     out: dict[str, Any] = {}
     for name in controllers:
         if progress:

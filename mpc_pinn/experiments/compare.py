@@ -109,22 +109,22 @@ def compare(
         plot_paths(group, out / f"paths_{name}.png")
         plot_errors(group, out / f"errors_{name}.png")
         plot_step_times(group, out / f"step_times_{name}.png")
-    (out / "report.md").write_text(report(rows, sorted(logs)))
+    (out / "report.md").write_text(report(rows, sorted(logs), seeds))
     return rows, out
 
 
 def table(rows: Sequence[dict[str, Any]]) -> list[str]:
     """Markdown table lines of the runs."""
-    head = ("| scenario | controller | RMSE cm | max cm | step p50 ms | p99 ms | deadline misses "
-            "| fallbacks | updates acc/rej | crashed |")  # fmt: skip
-    lines = [head, "|" + "---|" * 10]
+    head = ("| scenario | seed | controller | RMSE cm | max cm | step p50 ms | p99 ms "
+            "| deadline misses | fallbacks | updates acc/rej | crashed |")  # fmt: skip
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         upd = "–"
         if "learner_updates" in r:
             acc, rej = r.get("learner_accepted", 0), r.get("learner_rejected", 0)
             upd = f"{r['learner_updates']} ({acc}/{rej})"
         lines.append(
-            f"| {r['scenario']} | {r['controller']} | {100 * r['pos_rmse_m']:.2f} | "
+            f"| {r['scenario']} | {r['seed']} | {r['controller']} | {100 * r['pos_rmse_m']:.2f} | "
             f"{100 * r['pos_max_m']:.2f} | {r['step_ms_p50']:.2f} | {r['step_ms_p99']:.2f} | "
             f"{r['deadline_misses']} | {r['fallbacks']} | {upd} | "
             f"{'yes' if r['crashed'] else 'no'} |"
@@ -151,15 +151,19 @@ def seed_table(rows: Sequence[dict[str, Any]]) -> list[str]:
             if not group:
                 out.append("–")
                 continue
-            v = 100 * np.asarray([g["pos_rmse_m"] for g in group])
-            sd = f" ± {np.std(v, ddof=1):.2f}" if len(v) > 1 else ""
+            v = 100 * np.asarray([g["pos_rmse_m"] for g in group], dtype=float)
+            v = v[np.isfinite(v)]  # a run that crashed before the metric start has no RMSE
             crashes = sum(bool(g["crashed"]) for g in group)
-            out.append(f"{v.mean():.2f}{sd}" + (f" ({crashes} crashed)" if crashes else ""))
+            text = "–" if not v.size else f"{v.mean():.2f}"
+            text += f" ± {np.std(v, ddof=1):.2f}" if v.size > 1 else ""
+            out.append(text + (f" ({crashes} of {len(group)} crashed)" if crashes else ""))
         lines.append(f"| {c} | " + " | ".join(out) + " |")
     return lines
 
 
-def report(rows: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
+def report(
+    rows: Sequence[dict[str, Any]], scenarios: Sequence[str], seeds: Sequence[int] | None = None
+) -> str:
     """The Markdown report: the table, how to read it, and the figures."""
     parts = [
         "# Controller comparison",
@@ -174,8 +178,7 @@ def report(rows: Sequence[dict[str, Any]], scenarios: Sequence[str]) -> str:
         *table(rows),
         "",
     ]
-    seeds = sorted({r["seed"] for r in rows})
-    if len(seeds) > 1:
+    if seeds is not None and len(seeds) > 1:
         parts += [
             f"Position RMSE, cm, mean ± sd over seeds {', '.join(map(str, seeds))}:",
             "",

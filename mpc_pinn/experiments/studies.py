@@ -215,7 +215,7 @@ TUNING_SCENARIOS = ("square_real", "lemniscate_real", "square_wind", "lemniscate
 #: Observer gains per step tried for ``dob`` (the hybrids share its gain).
 TUNING_GAINS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 #: Random-walk intensities (m/s² per √s) tried for ``offset-free``'s disturbance states.
-TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 
 
 def observer_variants(
