@@ -210,3 +210,22 @@ def test_best_variant_is_the_lowest_mean_and_a_crash_disqualifies() -> None:
     best = best_variants(rows, {"real": ["r"], "ideal": ["i"]})  # fmt: skip
     assert best["dob"]["real"] == ("g2", pytest.approx(0.025))
     assert best["dob"]["ideal"] == ("g1", pytest.approx(0.5))
+
+
+def test_oracle_is_told_everything_its_model_misses_from_the_true_states() -> None:
+    # A plant 20% heavier hovering in still air: the model over-predicts the climb of the
+    # thrust that holds the plant by 0.2 g, which the oracle reads from the true states.
+    sc = scenario_from_dict(
+        {"duration_s": 3.0, "metric_start_s": 1.0, "trajectory": {"kind": "hover"},
+         "plant": {"mass_factor": 1.2}}
+    )  # fmt: skip
+    built: list[Any] = []
+
+    def factory(*args: Any) -> Any:
+        built.append(controller_factory("oracle", resolve_settings("oracle", sc))(*args))
+        return built[-1]
+
+    oracle = summarize(run(sc, factory))
+    np.testing.assert_allclose(built[0].disturbance(), [0.0, 0.0, -0.2 * 9.8], atol=0.05)
+    nominal = summarize(run(sc, controller_factory("nominal")))
+    assert oracle["pos_rmse_m"] < 0.1 * nominal["pos_rmse_m"]

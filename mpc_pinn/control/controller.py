@@ -41,6 +41,9 @@ class Transition:
         x_next: Estimated state one control period later.
         external_force: The simulator's true mean disturbance force over the step, world, N.
             Only oracle baselines may read it: a real vehicle has no such measurement.
+        x_true: The plant's true state at ``t`` (None where the runner does not give it).
+            Only oracle baselines may read it.
+        x_true_next: The plant's true state one control period later (oracles only).
     """
 
     t: float
@@ -48,6 +51,8 @@ class Transition:
     u: np.ndarray
     x_next: np.ndarray
     external_force: np.ndarray
+    x_true: np.ndarray | None = None
+    x_true_next: np.ndarray | None = None
 
 
 class ReferenceWindow:

@@ -382,24 +382,39 @@ class DOBController(MPCController):
 
 
 class OracleController(MPCController):
-    """The nominal MPC told the simulator's true external force (registry name ``oracle``).
+    """The nominal MPC told the true disturbance (registry name ``oracle``).
 
-    The force of the last step (drag from the true airspeed plus any direct force), divided by
-    the mass, is held over the whole horizon: the upper bound of what knowing the wind is worth
-    to this MPC.
+    After each step it reads the plant's true states (only an oracle may) and computes the
+    acceleration its own model failed to predict over the step, from the true start state, the
+    command and its motor estimate::
+
+        d = (v_true_next − v_model(x_true, u)) / dt
+
+    and holds d over the whole horizon. In the ideal world that is the true external force
+    over the mass (drag and any direct force: the model is the plant); where the plant is not
+    the model it is everything the model misses (mass and motor errors, ground effect, drag),
+    free of sensor noise and lag: the upper bound of what knowing the disturbance is worth to
+    this MPC. Without the true states (a caller other than the runner) it falls back to the
+    simulator's true external force over the mass.
     """
 
     name: ClassVar[str] = "oracle"
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
-        """Also forget the last force."""
+        """Also forget the last disturbance."""
         super().reset(t0, x0)
         self._accel = np.zeros(3)
 
     def disturbance(self) -> np.ndarray:
-        """True external force of the last step / mass, m/s²."""
+        """The last step's true unmodelled acceleration, m/s²."""
         return self._accel
 
     def observe(self, transition: Transition) -> None:
-        """Read the simulator's true force (only an oracle may)."""
-        self._accel = np.asarray(transition.external_force) / self.params.mass
+        """Read the plant's true states (only an oracle may)."""
+        if transition.x_true is None or transition.x_true_next is None:
+            self._accel = np.asarray(transition.external_force) / self.params.mass
+            return
+        truth = dataclasses.replace(transition, x=transition.x_true, x_next=transition.x_true_next)
+        missed = transition.x_true_next[VEL] - self.predict_transition(truth)[VEL]
+        # E's velocity rows map a held acceleration to the velocity change (dt · I here).
+        self._accel = np.linalg.solve(self._e[VEL], missed)

@@ -120,8 +120,11 @@ def run(
             x_hat_next = _estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
             try:
                 controller.observe(
-                    Transition(t, x_hat, np.asarray(u, float), x_hat_next, info.external_force)
-                )
+                    Transition(
+                        t, x_hat, np.asarray(u, float), x_hat_next, info.external_force,
+                        x_true=x, x_true_next=x_next,
+                    )
+                )  # fmt: skip
             except Exception as err:  # as for step: the run ends, the log is kept
                 crash_reason = (
                     f"controller {controller.name!r} failed to observe: {type(err).__name__}: {err}"
@@ -136,7 +139,7 @@ def run(
                 rec.info[key][k] = value
             rec.x[k + 1] = x_next
             rec.k = k + 1
-            x_hat = x_hat_next
+            x, x_hat = x_next, x_hat_next
             if progress is not None:
                 progress(k + 1, n, (k + 1) * dt)
             if info.crashed:
