@@ -24,9 +24,9 @@ from mpc_pinn.control.estimator import Estimator, EstimatorConfig
 from mpc_pinn.control.mpc import MPCController, MPCSettings
 from mpc_pinn.errors import ConfigError, MpcPinnError
 
-#: Random-walk intensity of the disturbance states, m/s² per √s: the best of ``mpc-pinn
-#: tune-observers`` on tuning seeds of the ideal wind scenarios (the top of its grid; the
-#: realistic scenarios set their own, README).
+#: Random-walk intensity of the disturbance states, m/s² per √s, for the ideal wind scenarios
+#: (``mpc-pinn tune-observers`` on tuning seeds: within 0.01 cm of the best, 16, at the top of
+#: its grid; the realistic scenarios set their own, 2; README).
 DEFAULT_DISTURBANCE_WALK = 8.0
 
 
