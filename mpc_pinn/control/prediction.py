@@ -2,7 +2,7 @@
 
 A model predicts the next state over one control period and linearises that prediction along a
 horizon: ``x_{k+1} ≈ A_k x_k + B_k u_k + c_k``. External accelerations (a disturbance estimate,
-or the oracle's true force / mass) enter affinely through :attr:`disturbance_matrix`
+or the oracle's true unmodelled acceleration) enter affinely through :attr:`disturbance_matrix`
 ``E`` (nx × 3): ``x_{k+1} += E d``; the MPC adds it to ``c_k``.
 
 A model's state has ``nx`` entries: the 13 of the rigid body, or 17 for a model with motor
