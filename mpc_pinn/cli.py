@@ -224,46 +224,23 @@ def _cadence(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ablation(args: argparse.Namespace) -> int:
+def _variant_study(
+    args: argparse.Namespace, variants: Sequence[Any], scenarios: Sequence[str], name: str
+) -> tuple[list[dict[str, Any]], list[str]]:
+    """Fly ``variants`` deterministically over the tuning seeds; write ``NAME.json``, print
+    the mean ± sd table; return the rows and the scenario names.
+    """  # noqa: D205
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
-    scenarios = args.scenarios or DEFAULT_SCENARIOS
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
-    rows = studies.study(studies.ablation_variants(), scenarios, seeds, args.duration,
-                         _say(args), deterministic=True, note=_note)  # fmt: skip
-    out = output_dir(args.out, "ablation")
+    rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
+                         deterministic=True, note=_note)  # fmt: skip
+    out = output_dir(args.out, name)
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
                         deterministic=studies.DETERMINISTIC)  # fmt: skip
-    write_json(out / "ablation.json", {"provenance": record, "runs": rows})
-    means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
-    names = list(dict.fromkeys(r["scenario"] for r in rows))
-    print(f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, seeds))}")
-    print("| variant | " + " | ".join(names) + " |")
-    print("|" + "---|" * (len(names) + 1))
-    for variant in dict.fromkeys(r["variant"] for r in rows):
-        print(f"| {variant} | " + " | ".join(_mean_sd(means[(variant, s)]) for s in names) + " |")
-    print(f"wrote {out / 'ablation.json'}")
-    return 0
-
-
-def _tune_observers(args: argparse.Namespace) -> int:
-    import math
-
-    from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.world.scenario import load_scenario
-
-    scenarios = args.scenarios or list(studies.TUNING_SCENARIOS)
-    seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
-    rows = studies.study(studies.observer_variants(), scenarios, seeds, args.duration,
-                         _say(args), deterministic=True, note=_note)  # fmt: skip
-    out = output_dir(args.out, "tune-observers")
-    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
-                        deterministic=studies.DETERMINISTIC)  # fmt: skip
-    write_json(out / "tune-observers.json", {"provenance": record, "runs": rows})
+    write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
     means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
     names = list(dict.fromkeys(r["scenario"] for r in rows))
     print(f"position RMSE, cm: mean ± sd over seeds {_seed_text(seeds)}")
@@ -271,6 +248,26 @@ def _tune_observers(args: argparse.Namespace) -> int:
     print("|" + "---|" * (len(names) + 1))
     for variant in dict.fromkeys(r["variant"] for r in rows):
         print(f"| {variant} | " + " | ".join(_mean_sd(means[(variant, s)]) for s in names) + " |")
+    print(f"wrote {out / f'{name}.json'}")
+    return rows, names
+
+
+def _ablation(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments import studies
+
+    scenarios = args.scenarios or DEFAULT_SCENARIOS
+    _variant_study(args, studies.ablation_variants(), scenarios, "ablation")
+    return 0
+
+
+def _tune_observers(args: argparse.Namespace) -> int:
+    import math
+
+    from mpc_pinn.experiments import studies
+    from mpc_pinn.world.scenario import load_scenario
+
+    scenarios = args.scenarios or list(studies.TUNING_SCENARIOS)
+    rows, names = _variant_study(args, studies.observer_variants(), scenarios, "tune-observers")
     crashed = sum(bool(r["crashed"]) for r in rows)
     if crashed:
         print(f"{crashed} run(s) crashed (their variants cannot be best): see the JSON")
@@ -284,7 +281,6 @@ def _tune_observers(args: argparse.Namespace) -> int:
                       f"({100 * rmse:.3f} cm mean)")  # fmt: skip
             else:
                 print(f"best {controller} on the {group} scenarios: none (every variant crashed)")
-    print(f"wrote {out / 'tune-observers.json'}")
     return 0
 
 

@@ -146,3 +146,23 @@ def test_rk4_and_plant_steps_converge_to_each_other() -> None:
         b = np.asarray(casadi_function(CRAZYFLIE, "plant", dt=dt, substeps=5)(x, u)).ravel()
         gaps.append(np.max(np.abs(a - b)))
     assert gaps[1] < gaps[0] / 3.0
+
+
+def test_numpy_quaternion_helpers_equal_the_casadi_forms() -> None:
+    from mpc_pinn.vehicle.dynamics_casadi import ca_quat_exp, ca_quat_mul
+    from mpc_pinn.vehicle.state import quat_conj, quat_exp, quat_log, quat_mul
+
+    rng = np.random.default_rng(5)
+    a_s, b_s, phi_s = ca.SX.sym("a", 4), ca.SX.sym("b", 4), ca.SX.sym("phi", 3)
+    mul = ca.Function("mul", [a_s, b_s], [ca_quat_mul(a_s, b_s)])
+    exp = ca.Function("exp", [phi_s], [ca_quat_exp(phi_s)])
+    for scale in (1e-6, 0.3, 2.5):  # the series branch near zero, and beyond
+        a, b = rng.normal(size=4), rng.normal(size=4)
+        phi = scale * rng.normal(size=3)
+        np.testing.assert_allclose(quat_mul(a, b), np.asarray(mul(a, b)).ravel(), atol=1e-14)
+        np.testing.assert_allclose(quat_exp(phi), np.asarray(exp(phi)).ravel(), atol=1e-14)
+        # The log takes the shorter way round: back to phi while |phi| < π.
+        short = phi if np.linalg.norm(phi) < np.pi else phi * (1 - 2 * np.pi / np.linalg.norm(phi))
+        np.testing.assert_allclose(quat_log(quat_exp(phi)), short, rtol=1e-9, atol=1e-15)
+        q = a / np.linalg.norm(a)
+        np.testing.assert_allclose(quat_mul(q, quat_conj(q)), [1, 0, 0, 0], atol=1e-15)

@@ -42,7 +42,19 @@ import numpy as np
 from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.vehicle.motors import physics_step_gain
 from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_input, check_state
+from mpc_pinn.vehicle.state import (
+    NX,
+    OMEGA,
+    POS,
+    QUAT,
+    VEL,
+    check_input,
+    check_state,
+    quat_conj,
+    quat_exp,
+    quat_log,
+    quat_mul,
+)
 from mpc_pinn.world.sensors import Measurement, SensorConfig, sample_interval_steps
 
 #: Estimator kinds (``EstimatorConfig.kind``).
@@ -233,42 +245,6 @@ class PerfectEstimator(Estimator):
 # Quaternion helpers on (w, x, y, z) tuples of floats: called every physics step, where numpy's
 # per-call overhead on 4-vectors would dominate.
 # ---------------------------------------------------------------------------------------------
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a.tolist()
-    bw, bx, by, bz = b.tolist()
-    return np.array(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        )
-    )
-
-
-def _quat_exp(phi: np.ndarray) -> np.ndarray:
-    """Unit quaternion of the rotation vector ``phi`` (rad)."""
-    x, y, z = phi.tolist()
-    theta = math.sqrt(x * x + y * y + z * z)
-    # sin(θ/2)/θ by its series near zero, where the quotient loses precision.
-    s = 0.5 - theta * theta / 48.0 if theta < 1e-4 else math.sin(theta / 2.0) / theta
-    return np.array((math.cos(theta / 2.0), s * x, s * y, s * z))
-
-
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad) of unit quaternion ``q``, the shorter way round."""
-    w, x, y, z = q.tolist()
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    n = math.sqrt(x * x + y * y + z * z)
-    scale = 2.0 * math.atan2(n, w) / n if n > 1e-12 else 2.0 / max(w, 1e-12)
-    return np.array((scale * x, scale * y, scale * z))
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array((1.0, -1.0, -1.0, -1.0))
 
 
 def _rotmat_col_z(q: np.ndarray) -> np.ndarray:
@@ -485,7 +461,7 @@ class KalmanEstimator(Estimator):
                     wz + h * (tz - (jy - jx) * wx * wy) / jz,
                 )
             )
-            q = _quat_mul(f.q, _quat_exp(h * f.w))
+            q = quat_mul(f.q, quat_exp(h * f.w))
             f.q = q / math.sqrt(float(q @ q))
             f.k += 1
 
@@ -521,11 +497,11 @@ class KalmanEstimator(Estimator):
             f.cov = ikh @ f.cov @ ikh.T + gain @ r @ gain.T
         if m.quat is not None:
             # Body-frame rotation from the estimate to the measurement (Mahony's error).
-            e = _quat_log(_quat_mul(_quat_conj(f.q), np.asarray(m.quat, dtype=float)))
+            e = quat_log(quat_mul(quat_conj(f.q), np.asarray(m.quat, dtype=float)))
             stats["max_att_innovation_rad"] = max(
                 stats["max_att_innovation_rad"], float(np.linalg.norm(e))
             )
-            q = _quat_mul(f.q, _quat_exp(cfg.attitude_gain * self._sample_s * e))
+            q = quat_mul(f.q, quat_exp(cfg.attitude_gain * self._sample_s * e))
             f.q = q / math.sqrt(float(q @ q))
             # A bias b > b̂ makes the estimate run ahead of the truth, e opposes it.
             f.bias = f.bias - cfg.bias_gain * self._sample_s * e

@@ -11,6 +11,8 @@ test holds all three equal.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -103,6 +105,48 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     if q.shape == (4,):
         return np.array(rows)
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b of two (w, x, y, z) quaternions, shape (4,).
+
+    Written out, like the rest of these one-quaternion helpers: the sensor and the estimator
+    call them every physics step, where ``Rotation`` costs some 0.2 ms a call.
+    """
+    aw, ax, ay, az = a.tolist()
+    bw, bx, by, bz = b.tolist()
+    return np.array(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        )
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (the inverse of a unit quaternion), shape (4,)."""
+    return q * np.array((1.0, -1.0, -1.0, -1.0))
+
+
+def quat_exp(phi: np.ndarray) -> np.ndarray:
+    """Unit quaternion of the rotation vector ``phi`` (rad), shape (4,)."""
+    x, y, z = phi.tolist()
+    theta = math.sqrt(x * x + y * y + z * z)
+    # sin(θ/2)/θ by its series near zero, where the quotient loses precision.
+    s = 0.5 - theta * theta / 48.0 if theta < 1e-4 else math.sin(theta / 2.0) / theta
+    return np.array((math.cos(theta / 2.0), s * x, s * y, s * z))
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad) of the unit quaternion ``q``, the shorter way round, shape (3,)."""
+    w, x, y, z = q.tolist()
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 * math.atan2(n, w) / n if n > 1e-12 else 2.0 / max(w, 1e-12)
+    return np.array((scale * x, scale * y, scale * z))
 
 
 def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError
-from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_state
+from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_state, quat_exp, quat_mul
 
 #: Sensor kinds (``SensorConfig.kind``).
 SENSOR_KINDS = ("perfect", "full", "mocap_imu")
@@ -177,25 +177,8 @@ class Measurement:
 
 
 def _rotate_body(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Unit quaternion q ⊗ exp(δ): ``q`` turned by the body-frame rotation vector δ (rad).
-
-    Written out: scipy's ``Rotation`` costs some 0.2 ms per call here, and the sensor samples
-    every physics step.
-    """
-    dx, dy, dz = delta.tolist()
-    theta = math.sqrt(dx * dx + dy * dy + dz * dz)
-    # sin(θ/2)/θ by its series near zero, where the quotient loses precision.
-    s = 0.5 - theta * theta / 48.0 if theta < 1e-4 else math.sin(theta / 2.0) / theta
-    bw, bx, by, bz = math.cos(theta / 2.0), s * dx, s * dy, s * dz
-    aw, ax, ay, az = q.tolist()
-    out = np.array(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        )
-    )
+    """Unit quaternion q ⊗ exp(δ): ``q`` turned by the body-frame rotation vector δ (rad)."""
+    out = quat_mul(q, quat_exp(delta))
     return out / math.sqrt(float(out @ out))
 
 
