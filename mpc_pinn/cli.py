@@ -160,26 +160,22 @@ def _compare(args: argparse.Namespace) -> int:
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     seeds = _seeds(args.seeds, ()) or None
     controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
-    bars: list[Any] = []
+    n_runs = len(scenarios) * len(controllers) * (len(seeds) if seeds else 1)
+    bar = _progress_bar(n_runs, "compare", args.quiet, unit="run")
 
-    def on_run(i: int, n: int, scenario: str, controller: str, steps: int) -> Any:
-        for b in bars:
-            b.close()
-        bars.clear()
-        bar = _progress_bar(steps, f"[{i + 1}/{n}] {scenario} / {controller}", args.quiet,
-                            unit="step", leave=False)  # fmt: skip
-        if bar is None:
-            return None
-        bars.append(bar)
-        return lambda k, total, t: bar.update(k - bar.n)
+    def progress(done: int, total: int, row: dict[str, Any]) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+            bar.set_postfix_str(f"{row['scenario']} / {row['variant']}")
 
     try:
         rows, out = compare(
-            scenarios, controllers, args.out, args.duration, on_run, _overrides(args), _note, seeds
-        )
+            scenarios, controllers, args.out, args.duration, progress, _overrides(args), _note,
+            seeds, args.workers, args.scheduler,
+        )  # fmt: skip
     finally:
-        for b in bars:
-            b.close()
+        if bar is not None:
+            bar.close()
     if seeds is None:
         print("\n".join(table(rows)))
     else:
@@ -281,6 +277,60 @@ def _tune_observers(args: argparse.Namespace) -> int:
                       f"({100 * rmse:.3f} cm mean)")  # fmt: skip
             else:
                 print(f"best {controller} on the {group} scenarios: none (every variant crashed)")
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments.compare import DEFAULT_CONTROLLERS
+    from mpc_pinn.experiments.output import output_dir
+    from mpc_pinn.experiments.runner import check_scenario
+    from mpc_pinn.experiments.sweep import expand_grid, parse_sweep_sets, sweep
+    from mpc_pinn.experiments.sweep_report import report
+    from mpc_pinn.world.scenario import load_scenario
+
+    if args.resume and not args.out:
+        raise ConfigError("--resume needs the --out folder of the sweep to finish")
+    scenarios = args.scenarios or list(COMPARE_SCENARIOS)
+    for name in scenarios:
+        check_scenario(load_scenario(name))
+    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    seeds = _seeds(args.seeds, tuple(range(10)))
+    fixed, swept = parse_sweep_sets(args.set or [])
+    out = output_dir(args.out, "sweep")
+    logs = out / "logs" if args.save_logs else None
+    tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, args.duration, logs)
+    grid = {"scenarios": scenarios, "controllers": controllers, "seeds": list(seeds),
+            "fixed": fixed, "swept": swept, "duration_s": args.duration}  # fmt: skip
+    bar = _progress_bar(len(tasks), f"sweep of {len(tasks)} runs", args.quiet, unit="run")
+
+    def progress(done: int, total: int, row: dict[str, Any]) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+            bar.set_postfix_str(f"{row['scenario']} / {row['variant']} seed {row['seed']}")
+
+    try:
+        table = sweep(tasks, out, args.scheduler, args.workers, args.resume, progress,
+                      grid=grid)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    lines, _ = report(out, args.baseline, tuple(args.also.split(",")) if args.also else ())
+    print("\n".join(lines))
+    errors = int((table["status"] != "ok").sum())
+    print(
+        f"wrote {out / 'results'}, {out / 'report.md'} and plots in {out}"
+        + (f"; {errors} run(s) failed (their errors are in the table)" if errors else "")
+    )
+    return 1 if errors else 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments.sweep_report import report
+
+    lines, path = report(args.folder, args.baseline, tuple(args.also.split(",")) if args.also
+                         else ())  # fmt: skip
+    print("\n".join(lines))
+    print(f"wrote {path}")
     return 0
 
 
@@ -554,6 +604,10 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
     cmp_.add_argument("--out", help="output folder (default: a fresh runs/compare-TIMESTAMP)")
     cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
+    cmp_.add_argument("--workers", type=int, help="worker processes flying the runs in "
+                      "parallel (default: one per core; 0: one after another here)")  # fmt: skip
+    cmp_.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
+                      "local cluster)")  # fmt: skip
     _add_set(cmp_)
     cmp_.set_defaults(func=_compare)
 
@@ -568,6 +622,39 @@ def build_parser() -> argparse.ArgumentParser:
         study.add_argument("--duration", type=float, help="override each scenario's duration, s")
         study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
         study.set_defaults(func=func)
+
+    sw = sub.add_parser("sweep", parents=[common],
+                        help="scenarios x controllers x seeds x setting values on Dask, with "
+                        "confidence intervals and paired differences")  # fmt: skip
+    sw.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
+                    f"{', '.join(COMPARE_SCENARIOS)})")  # fmt: skip
+    sw.add_argument("--seeds", help="seeds: a-b, a,b,c or both (default: 0-9)")
+    sw.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
+    sw.add_argument("--set", action="append", metavar="KEY=V1,V2",
+                    help="controller setting, repeatable: one value is fixed, several are "
+                    "swept (e.g. observer.gain=0.1,0.5,0.9); applied to every controller "
+                    "that has the key")  # fmt: skip
+    sw.add_argument("--duration", type=float, help="override each scenario's duration, s")
+    sw.add_argument("--out", help="sweep folder (default: a fresh runs/sweep-TIMESTAMP)")
+    sw.add_argument("--resume", action="store_true",
+                    help="finish the sweep in --out: run only the tasks without a row")  # fmt: skip
+    sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
+                    "local cluster, one single-threaded worker per core)")  # fmt: skip
+    sw.add_argument("--workers", type=int, help="worker processes of the local cluster "
+                    "(default: one per core; 0: run in this process, without Dask)")  # fmt: skip
+    sw.add_argument("--save-logs", action="store_true", help="keep every run's log in logs/")
+    sw.add_argument("--baseline", default="nominal", help="paired differences against this "
+                    "controller (default: nominal)")  # fmt: skip
+    sw.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
+    sw.set_defaults(func=_sweep)
+
+    rep = sub.add_parser("report", parents=[common],
+                         help="the table, report.md and plots of a sweep folder, from its "
+                         "results alone")  # fmt: skip
+    rep.add_argument("folder", help="a sweep's --out folder")
+    rep.add_argument("--baseline", default="nominal", help="paired against (default: nominal)")
+    rep.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
+    rep.set_defaults(func=_report)
 
     tune = sub.add_parser("tune-observers", parents=[common],
                           help="dob's observer gain and offset-free's disturbance walk, "

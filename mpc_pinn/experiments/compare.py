@@ -9,6 +9,7 @@ same wind.
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -19,16 +20,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error, summarize
 from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
 from mpc_pinn.experiments.provenance import provenance
-from mpc_pinn.experiments.registry import (
-    check_overrides,
-    controller_factory,
-    resolve_settings,
-)
-from mpc_pinn.experiments.runner import ProgressFn, check_scenario, run
+from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
+from mpc_pinn.experiments.runner import check_scenario
+from mpc_pinn.experiments.sweep import SweepProgress, Task, sweep
+from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import load_scenario
 
 DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
@@ -37,34 +37,40 @@ DEFAULT_CONTROLLERS = (
     "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-dob", "pinn-offline-dob",
 )  # fmt: skip
 
-#: Called before each run with (index, number of runs, scenario, controller, steps).
-RunStartFn = Callable[[int, int, str, str, int], ProgressFn | None]
-
 
 def compare(
     scenarios: Sequence[str] = DEFAULT_SCENARIOS,
     controllers: Sequence[str] = DEFAULT_CONTROLLERS,
     out_dir: str | Path | None = None,
     duration_s: float | None = None,
-    on_run: RunStartFn | None = None,
+    progress: SweepProgress | None = None,
     overrides: Mapping[str, Any] | None = None,
     say: Callable[[str], None] | None = None,
     seeds: Sequence[int] | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> tuple[list[dict[str, Any]], Path]:
     """Fly every (scenario, seed, controller); write logs, summary.json, report.md and plots.
+
+    The flights are tasks of the sweep engine (:func:`~mpc_pinn.experiments.sweep.sweep`): on
+    a local Dask cluster of one worker per core by default, so that they run in parallel; its
+    results table and grid are in ``OUT/sweep``.
 
     Args:
         scenarios: Scenario names or files.
         controllers: Registry names.
         out_dir: Output folder; None: a fresh ``runs/compare-TIMESTAMP``.
         duration_s: Override every scenario's duration, s.
-        on_run: Called before each run; may return a per-step progress callback.
+        progress: Called after each finished run with (runs done, runs in all, its row).
         overrides: Controller settings by dotted key (``--set``), applied to every controller
             that has the key; a key none of them has is refused.
         say: Receives notes on what the overrides changed.
         seeds: Fly each scenario with each of these seeds (wind, noise, motor spread); None:
             the scenario's own. The report then gives mean ± sd over the seeds, and plots the
             first seed's flights.
+        workers: Worker processes of the local cluster (default one per core; 0: one run
+            after another in this process).
+        scheduler: Address of a running Dask scheduler instead of a local cluster.
 
     Returns:
         One summary row per run (with its ``controller_config``) and the output folder.
@@ -89,20 +95,39 @@ def compare(
     }
     out = output_dir(out_dir, "compare")
     (out / "logs").mkdir(exist_ok=True)
+    engine = out / "sweep"
+    shutil.rmtree(engine, ignore_errors=True)  # a comparison into an old folder starts afresh
+    tasks: dict[tuple[str, int, str], Task] = {}
+    for sc, source in zip(loaded, [s for s in scenarios for _ in (seeds or (None,))], strict=True):
+        for name in controllers:
+            cls = entry(name).settings_class()
+            own = sorted((k, v) for k, v in overrides.items() if has_key(cls, k))
+            tasks[(sc.name, sc.seed, name)] = Task(
+                str(source), name, sc.seed, tuple(own), (), duration_s, str(engine / "logs")
+            )
+    table = sweep(list(tasks.values()), engine, scheduler, workers, progress=progress,
+                  grid={"compare": list(scenarios), "controllers": list(controllers),
+                        "seeds": None if seeds is None else list(seeds)})  # fmt: skip
+    failed = table[table["status"] != "ok"]
+    if len(failed):
+        first = failed.iloc[0]
+        raise MpcPinnError(
+            f"{len(failed)} run(s) of the comparison failed; first: {first['scenario']} / "
+            f"{first['controller']} seed {first['seed']}: {first['error']}"
+        )
     rows: list[dict[str, Any]] = []
     logs: dict[str, list[Log]] = {}
-    n_runs, i = len(loaded) * len(controllers), 0
     for sc in loaded:
         for name in controllers:
-            progress = on_run(i, n_runs, sc.name, name, sc.n_steps) if on_run else None
-            config = settings[(sc.name, sc.seed, name)]
-            log = run(sc, controller_factory(name, config), progress=progress)
-            i += 1
+            task = tasks[(sc.name, sc.seed, name)]
+            log = Log.load(engine / "logs" / f"{task.task_id}.npz")
             stem = f"{sc.name}__{name}" if seeds is None else f"{sc.name}__s{sc.seed}__{name}"
             path = log.save(out / "logs" / f"{stem}.npz")
+            config = settings[(sc.name, sc.seed, name)]
             rows.append(summarize(log) | {"log_file": str(path), "controller_config": config})
             if seeds is None or sc.seed == seeds[0]:
                 logs.setdefault(sc.name, []).append(log)
+    shutil.rmtree(engine / "logs")  # each log is kept once, under its readable name
     record = provenance(scenarios=loaded, overrides=overrides, seeds=seeds)
     write_json(out / "summary.json", {"provenance": record, "runs": rows})
     for name, group in logs.items():

@@ -1,0 +1,421 @@
+"""Monte-Carlo sweeps: scenarios × controllers × seeds × setting values, on Dask.
+
+One task is one closed-loop run (:func:`run_task`), returning its summary as one flat row (and
+writing its log when asked). :func:`sweep` runs the tasks on Dask distributed: a
+``LocalCluster`` of single-threaded worker processes on this machine by default, or the
+cluster at a scheduler address. At most a few tasks per worker are in flight at once, so the
+scheduler holds a short queue however large the grid. A worker process keeps what it builds
+once (the compiled CasADi models are cached per process) for every task it runs.
+
+Results reach the disk as they finish: each batch of finished rows is one Parquet part file
+under ``DIR/results/`` (read the whole table with ``pandas.read_parquet(DIR / "results")``). A
+sweep that is interrupted keeps every finished row, and ``resume=True`` runs only the tasks
+whose ``task_id`` is not in the table yet. A task that raises is a row with ``status =
+"error"`` and the error; it never stops the sweep. The folder also holds the resolved grid
+(``grid.json``) and the sweep's provenance (``provenance.json``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.output import write_json
+from mpc_pinn.experiments.provenance import jsonable, provenance
+from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
+from mpc_pinn.tables import has_key
+
+log = logging.getLogger(__name__)
+
+#: Threads each worker process may use for torch and the BLAS libraries: one, so that one
+#: worker per core does not oversubscribe the machine.
+WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "MPC_PINN_TORCH_THREADS": "1",
+}
+#: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
+IN_FLIGHT_PER_WORKER = 2
+
+#: Called after each finished task with (tasks done, tasks in all, the task's row).
+SweepProgress = Callable[[int, int, dict[str, Any]], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One closed-loop run of a sweep.
+
+    Attributes:
+        scenario: Scenario name or file.
+        controller: Registry name.
+        seed: The run's seed (wind, noise, motor spread).
+        overrides: Controller settings by dotted key: the fixed ones and this task's values
+            of the swept ones, as sorted (key, value) pairs.
+        swept: The swept keys among ``overrides`` (they name the variant).
+        duration_s: Flight duration, s; None: the scenario's.
+        log_dir: Folder to save the run's log into, or None.
+    """
+
+    scenario: str
+    controller: str
+    seed: int
+    overrides: tuple[tuple[str, Any], ...] = ()
+    swept: tuple[str, ...] = ()
+    duration_s: float | None = None
+    log_dir: str | None = None
+
+    @property
+    def variant(self) -> str:
+        """The controller and its swept settings, e.g. ``"dob observer.gain=0.5"``."""
+        values = dict(self.overrides)
+        return " ".join([self.controller, *(f"{k}={values[k]}" for k in self.swept)])
+
+    @property
+    def settings_json(self) -> str:
+        """The swept settings as JSON (a table column)."""
+        values = dict(self.overrides)
+        return json.dumps({k: values[k] for k in self.swept}, sort_keys=True)
+
+    @property
+    def task_id(self) -> str:
+        """A hash of everything that decides the run (not where its log goes)."""
+        key = json.dumps(
+            [self.scenario, self.controller, self.seed, jsonable(self.overrides),
+             self.duration_s],
+            sort_keys=True,
+        )  # fmt: skip
+        return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def expand_grid(
+    scenarios: Sequence[str],
+    controllers: Sequence[str],
+    seeds: Sequence[int],
+    sweep_values: Mapping[str, Sequence[Any]] | None = None,
+    fixed: Mapping[str, Any] | None = None,
+    duration_s: float | None = None,
+    log_dir: str | Path | None = None,
+) -> list[Task]:
+    """Every task of the grid, in order scenario, seed, controller, setting values.
+
+    A swept or fixed key applies to each controller that has it (as ``--set`` does): a
+    controller without a swept key flies once per seed, not once per value.
+
+    Raises:
+        ConfigError: An unknown controller, a key no controller has, an empty value list, a
+            negative seed or a seed named twice.
+    """
+    sweep_values = {k: list(v) for k, v in (sweep_values or {}).items()}
+    fixed = dict(fixed or {})
+    for name in controllers:
+        entry(name)  # refuses an unknown controller, naming the valid ones
+    check_overrides({**fixed, **{k: v[0] for k, v in sweep_values.items() if v}}, controllers,
+                    "--set")  # fmt: skip
+    for key, values in sweep_values.items():
+        if not values:
+            raise ConfigError(f"--set {key}: no values to sweep")
+    if not seeds or min(seeds) < 0 or len(set(seeds)) < len(seeds):
+        raise ConfigError(f"seeds must be distinct integers >= 0, got {list(seeds)}")
+    tasks = []
+    for scenario, seed, controller in itertools.product(scenarios, seeds, controllers):
+        cls = CONTROLLERS[controller].settings_class()
+        own_fixed = {k: v for k, v in fixed.items() if has_key(cls, k)}
+        own_swept = sorted(k for k in sweep_values if has_key(cls, k))
+        for values in itertools.product(*(sweep_values[k] for k in own_swept)):
+            overrides = {**own_fixed, **dict(zip(own_swept, values, strict=True))}
+            tasks.append(
+                Task(
+                    str(scenario), controller, int(seed), tuple(sorted(overrides.items())),
+                    tuple(own_swept), duration_s, None if log_dir is None else str(log_dir),
+                )
+            )  # fmt: skip
+    return tasks
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """Fly one task; its summary as a flat row. Never raises: a failure is a row with its error.
+
+    Imports inside, so that a Dask worker loads the simulator and the controllers it needs only
+    when it first runs a task (and keeps them for the next).
+    """
+    from mpc_pinn.experiments.metrics import summarize
+    from mpc_pinn.experiments.output import override_scenario
+    from mpc_pinn.experiments.registry import controller_factory, resolve_settings
+    from mpc_pinn.experiments.runner import run
+    from mpc_pinn.world.scenario import load_scenario
+
+    row: dict[str, Any] = {
+        "task_id": task.task_id,
+        "scenario": Path(task.scenario).stem,
+        "controller": task.controller,
+        "variant": task.variant,
+        "seed": task.seed,
+        "settings": task.settings_json,
+        "status": "ok",
+        "error": "",
+    }
+    tic = time.perf_counter()
+    try:
+        sc, _ = override_scenario(load_scenario(task.scenario), task.duration_s, task.seed)
+        settings = resolve_settings(task.controller, sc, dict(task.overrides), "sweep")
+        result = run(sc, controller_factory(task.controller, settings))
+        summary = summarize(result)
+        record = provenance(scenario=sc, controller_config=settings)
+        record.pop("created", None)
+        row["provenance_hash"] = hashlib.sha256(
+            json.dumps(record, sort_keys=True, default=str).encode()
+        ).hexdigest()[:16]
+        if task.log_dir is not None:
+            folder = Path(task.log_dir)
+            folder.mkdir(parents=True, exist_ok=True)
+            result.save(folder / f"{task.task_id}.npz")
+        row.update(_flat(summary))
+    except Exception as err:  # the sweep records it and goes on
+        row["status"] = "error"
+        row["error"] = f"{type(err).__name__}: {err}"
+        row["traceback"] = traceback.format_exc(limit=8)
+    row["task_wall_s"] = time.perf_counter() - tic
+    return row
+
+
+def _flat(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """The scalar entries of a run summary (nested tables and lists become JSON text)."""
+    out: dict[str, Any] = {}
+    for key, value in summary.items():
+        if key in ("scenario", "controller", "seed"):
+            continue
+        if isinstance(value, bool | int | float | str) or value is None:
+            out[key] = value
+        else:
+            out[key] = json.dumps(jsonable(value), sort_keys=True)
+    return out
+
+
+class ResultTable:
+    """The sweep's rows on disk: Parquet part files under ``DIR/results``, appended to.
+
+    Args:
+        folder: The sweep folder.
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder) / "results"
+
+    def parts(self) -> list[Path]:
+        """The part files written so far, in order."""
+        return sorted(self.folder.glob("part-*.parquet"))
+
+    def read(self) -> Any:
+        """Every row so far as a pandas DataFrame (empty if none)."""
+        import pandas as pd
+
+        parts = self.parts()
+        if not parts:
+            return pd.DataFrame()
+        return pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+
+    def finished(self) -> set[str]:
+        """The task ids that have a row."""
+        table = self.read()
+        return set(table["task_id"]) if len(table) else set()
+
+    def append(self, rows: Sequence[dict[str, Any]]) -> Path | None:
+        """Write ``rows`` as the next part file (atomically: a partial file never appears)."""
+        if not rows:
+            return None
+        import pandas as pd
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        index = len(self.parts())
+        path = self.folder / f"part-{index:05d}.parquet"
+        tmp = path.with_suffix(".tmp")
+        pd.DataFrame(list(rows)).to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+        return path
+
+
+def sweep(
+    tasks: Sequence[Task],
+    out_dir: str | Path,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    resume: bool = False,
+    progress: SweepProgress | None = None,
+    flush_every: int | None = None,
+    grid: Mapping[str, Any] | None = None,
+) -> Any:
+    """Run ``tasks``, writing rows as they finish; the whole table as a DataFrame.
+
+    Args:
+        tasks: The grid (:func:`expand_grid`).
+        out_dir: The sweep folder.
+        scheduler: Address of a running Dask scheduler; None: a ``LocalCluster`` here.
+        workers: Worker processes of the local cluster (default: one per core); 0 runs the
+            tasks one after another in this process, without Dask (for tests and debugging).
+        resume: Run only the tasks without a row; without it a folder that already has rows
+            is refused (so that two grids never mix).
+        progress: Called after every finished task.
+        flush_every: Rows per part file (default: the number of workers, at least 4).
+        grid: The grid's description for ``grid.json`` (scenarios, controllers, seeds, …).
+
+    Raises:
+        ConfigError: The folder has rows and ``resume`` is off; ``workers`` < 0.
+    """
+    out = Path(out_dir)
+    table = ResultTable(out)
+    done = table.finished()
+    if done and not resume:
+        raise ConfigError(
+            f"{out} already holds {len(done)} finished run(s): pass --resume to finish that "
+            "sweep, or choose a fresh --out"
+        )
+    if workers is not None and workers < 0:
+        raise ConfigError(f"--workers must be >= 0, got {workers}")
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [t for t in tasks if t.task_id not in done]
+    write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
+        {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
+    ]})  # fmt: skip
+    write_json(out / "provenance.json", provenance(scheduler=scheduler, workers=workers))
+    if resume and done:
+        log.info("resuming %s: %d of %d task(s) already finished", out, len(done), len(tasks))
+    collector = _Collector(table, len(tasks), len(tasks) - len(todo), progress, flush_every)
+    try:
+        if workers == 0:
+            collector.flush = flush_every or 1
+            for task in todo:
+                collector.add(run_task(task))
+        elif todo:
+            _run_on_dask(todo, scheduler, workers, collector)
+    finally:
+        collector.write()  # whatever finished before an interruption is kept
+    return table.read()
+
+
+class _Collector:
+    """Rows as they finish: counted, reported, written a part file at a time."""
+
+    def __init__(
+        self,
+        table: ResultTable,
+        total: int,
+        done: int,
+        progress: SweepProgress | None,
+        flush: int | None,
+    ) -> None:
+        self.table, self.total, self.done, self.progress = table, total, done, progress
+        self.flush = flush or 4
+        self.explicit_flush = flush is not None
+        self.rows: list[dict[str, Any]] = []
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.done += 1
+        self.rows.append(row)
+        if row["status"] != "ok":
+            log.warning("%s / %s seed %s failed: %s", row["scenario"], row["variant"],
+                        row["seed"], row["error"])  # fmt: skip
+        if len(self.rows) >= self.flush:
+            self.write()
+        if self.progress is not None:
+            self.progress(self.done, self.total, row)
+
+    def write(self) -> None:
+        self.table.append(self.rows)
+        self.rows = []
+
+
+def _run_on_dask(
+    todo: Sequence[Task], scheduler: str | None, workers: int | None, collector: _Collector
+) -> None:
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler is None:
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            env=WORKER_ENV,
+        )  # fmt: skip
+    try:
+        with Client(cluster if cluster is not None else scheduler) as client:
+            n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
+            if not collector.explicit_flush:
+                collector.flush = max(n_workers, 4)
+            pending = iter(todo)
+            window = IN_FLIGHT_PER_WORKER * n_workers
+            owner: dict[Any, Task] = {}
+
+            def submit(task: Task) -> Any:
+                future = client.submit(run_task, task, pure=False)
+                owner[future.key] = task
+                return future
+
+            futures = as_completed([submit(t) for t in itertools.islice(pending, window)])
+            for future in futures:
+                collector.add(_row_of(future, owner.pop(future.key)))
+                nxt = next(pending, None)
+                if nxt is not None:
+                    futures.add(submit(nxt))
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def _row_of(future: Any, task: Task) -> dict[str, Any]:
+    """A finished future's row; a task lost with its worker becomes an error row too."""
+    try:
+        return future.result()
+    except Exception as err:  # run_task never raises: this is the cluster failing the task
+        return {
+            "task_id": task.task_id, "scenario": Path(task.scenario).stem,
+            "controller": task.controller, "variant": task.variant, "seed": task.seed,
+            "settings": task.settings_json, "status": "error",
+            "error": f"{type(err).__name__}: {err}",
+        }  # fmt: skip
+
+
+def values_of(text: str) -> list[Any]:
+    """``"0.1,0.5,[1, 2]"`` -> ``[0.1, 0.5, [1, 2]]``: split at top-level commas, read as TOML."""
+    from mpc_pinn.tables import parse_assignment
+
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return [parse_assignment(f"v={p.strip()}")[1] for p in parts if p.strip()]
+
+
+def parse_sweep_sets(texts: Iterable[str]) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """``--set KEY=V`` (fixed) and ``--set KEY=V1,V2`` (swept) -> (fixed, swept)."""
+    fixed: dict[str, Any] = {}
+    swept: dict[str, list[Any]] = {}
+    for text in texts:
+        key, sep, raw = text.partition("=")
+        key = key.strip()
+        if not sep or not key or not raw.strip():
+            raise ConfigError(f"--set takes KEY=VALUE or KEY=V1,V2,… , got {text!r}")
+        values = values_of(raw)
+        if key in fixed or key in swept:
+            raise ConfigError(f"--set names {key!r} twice")
+        if len(values) == 1:
+            fixed[key] = values[0]
+        else:
+            swept[key] = values
+    return fixed, swept

@@ -1,0 +1,258 @@
+"""The report of a sweep: RMSE per variant with bootstrap CIs, seed-paired differences, figures.
+
+Reads the results table a sweep wrote (``SWEEP_DIR/results/part-*.parquet``, one row per run)
+and writes ``report.md``, ``rmse_<scenario>.png`` and ``paired_<baseline>_<scenario>.png``
+into the sweep folder. The statistics are :mod:`mpc_pinn.experiments.stats`'s.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.stats import (
+    BOOTSTRAP_METHOD,
+    CONFIDENCE,
+    FALLBACK_METHOD,
+    N_RESAMPLES,
+    group_stats,
+    ok_mask,
+    paired,
+)
+
+METRIC = "pos_rmse_m"
+CM = 100.0  # m -> cm
+
+
+def read_results(sweep_dir: str | Path) -> pd.DataFrame:
+    """The results table of a sweep folder (``results/*.parquet``), one row per run.
+
+    Raises:
+        ConfigError: The folder has no results table, or it has no rows.
+    """
+    results = Path(sweep_dir) / "results"
+    if not results.is_dir() or not any(results.glob("*.parquet")):
+        raise ConfigError(
+            f"{str(sweep_dir)!r} has no results table: expected Parquet part files in {results}"
+        )
+    # A fresh index: each part file may bring its own 0..n-1, and rows are looked up by it.
+    df = pd.read_parquet(results).reset_index(drop=True)
+    if df.empty:
+        raise ConfigError(f"the results table in {results} has no rows")
+    return df
+
+
+def report(
+    sweep_dir: str | Path, baseline: str = "nominal", others: Sequence[str] = ()
+) -> tuple[list[str], Path]:
+    """Summarize a sweep folder: the lines to print, and ``report.md`` plus figures on disk.
+
+    Args:
+        sweep_dir: The sweep's output folder (holds ``results/``).
+        baseline: The variant every other is paired with.
+        others: More baselines, each given its own paired table (e.g. ``("dob",)``).
+
+    Returns:
+        The Markdown lines (group table, then a paired table and a verdict per baseline; the
+        figure links are in ``report.md`` only) and the path of ``report.md``.
+
+    Raises:
+        ConfigError: No results table in ``sweep_dir``, or a baseline that is not a variant
+            of it. Nothing is written then.
+    """
+    out = Path(sweep_dir)
+    df = read_results(out)
+    baselines = list(dict.fromkeys([baseline, *others]))
+    groups = group_stats(df, METRIC)
+    pairs = {b: paired(df, b, METRIC) for b in baselines}  # every error before any file
+
+    lines = [
+        f"# Sweep report: {out.name}",
+        "",
+        f"{len(df)} runs. Position RMSE in cm over the ok runs (status ok, not crashed): "
+        f"mean ± sd, median and a {CONFIDENCE:.0%} bootstrap CI of the mean "
+        f"({N_RESAMPLES} resamples, {BOOTSTRAP_METHOD}; {FALLBACK_METHOD} where {BOOTSTRAP_METHOD}"
+        " is undefined). Crashed and failed runs are counted, never averaged in.",
+        "",
+        *group_table(groups),
+    ]
+    for b in baselines:
+        lines += ["", *paired_section(pairs[b], b)]
+
+    figures: list[str] = []
+    ok = ok_mask(df, METRIC)
+    for scenario, g in groups.groupby("scenario", sort=True):
+        rows = df.loc[df["scenario"] == scenario]
+        path = plot_rmse(rows, ok.loc[rows.index], g, out / f"rmse_{_slug(scenario)}.png")
+        figures += [f"## {scenario}", "", f"![RMSE per variant]({path.name})", ""]
+        for b in baselines:
+            p = pairs[b].loc[pairs[b]["scenario"] == scenario]
+            if (p["pairs"] > 0).any():
+                name = f"paired_{_slug(b)}_{_slug(scenario)}.png"
+                path = plot_paired(p, b, scenario, out / name)
+                figures += [f"![paired against {b}]({path.name})", ""]
+    md = out / "report.md"
+    md.write_text("\n".join([*lines, "", *figures]))
+    return lines, md
+
+
+def group_table(groups: pd.DataFrame) -> list[str]:
+    """Markdown lines: one row per (scenario, variant) of :func:`stats.group_stats` (m -> cm)."""
+    lines = [
+        "| scenario | variant | runs | ok | crashed | errors | RMSE cm mean ± sd | median | "
+        f"{CONFIDENCE:.0%} CI |",
+        "|" + "---|" * 9,
+    ]
+    for r in groups.itertuples(index=False):
+        ms = _num(CM * r.mean) + (f" ± {CM * r.sd:.2f}" if np.isfinite(r.sd) else "")
+        lines.append(
+            f"| {r.scenario} | {r.variant} | {r.runs} | {r.ok} | {r.crashed} | {r.errors} | "
+            f"{ms} | {_num(CM * r.median)} | {_ci(CM * r.ci_low, CM * r.ci_high)} |"
+        )
+    return lines
+
+
+def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
+    """Markdown lines: the paired table against ``baseline`` and which differences are real."""
+    lines = [
+        f"## Paired against {baseline}",
+        "",
+        f"Per seed on which both ran ok: difference variant − {baseline} in cm (negative: "
+        f"lower RMSE than {baseline}) with its {CONFIDENCE:.0%} t-interval and p-value "
+        f"(paired t-test); ratio variant / {baseline} (mean over the seeds) with a bootstrap CI; "
+        f"win rate: the fraction of seeds where the variant is lower. `*`: the difference CI "
+        "excludes 0.",
+        "",
+        "| scenario | variant | pairs | diff cm [CI] | p | ratio [CI] | win rate | sig |",
+        "|" + "---|" * 8,
+    ]
+    for r in pairs.itertuples(index=False):
+        diff = f"{CM * r.mean_diff:+.2f}" if np.isfinite(r.mean_diff) else "–"
+        ratio = f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "–"
+        lines.append(
+            f"| {r.scenario} | {r.variant} | {r.pairs} | "
+            f"{diff} {_ci(CM * r.diff_ci_low, CM * r.diff_ci_high, sign=True)} | "
+            f"{_p(r.p_value)} | {ratio} {_ci(r.ratio_ci_low, r.ratio_ci_high)} | "
+            f"{_win(r.win_rate, r.pairs)} | {'*' if r.significant else ''} |"
+        )
+    sig = pairs.loc[pairs["significant"]]
+    noise = pairs.loc[~pairs["significant"] & (pairs["pairs"] >= 2)]
+    few = pairs.loc[pairs["pairs"] < 2]
+    lines += [
+        "",
+        f"- Significantly lower than {baseline}: {_names(sig.loc[sig['mean_diff'] < 0])}.",
+        f"- Significantly higher than {baseline}: {_names(sig.loc[sig['mean_diff'] > 0])}.",
+        f"- Within noise (the difference CI holds 0): {_names(noise)}.",
+    ]
+    if len(few):
+        lines.append(f"- Too few pairs for a CI (< 2): {_names(few)}.")
+    if len(pairs) > 1:
+        # Say it: with many comparisons some marks are chance.
+        lines.append(
+            f"- Each CI is for one comparison ({len(pairs)} here), not corrected for their "
+            f"number: about {1 - CONFIDENCE:.0%} of true nulls are marked by chance."
+        )
+    return lines
+
+
+def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Path) -> Path:
+    """Box plot of the ok runs' RMSE (cm) per variant of one scenario, each seed a point.
+
+    Args:
+        runs: The scenario's rows of the results table.
+        ok: Which of ``runs`` count (:func:`stats.ok_mask`).
+        groups: The scenario's rows of :func:`stats.group_stats` (variant order, counts).
+        path: The PNG to write.
+    """
+    variants = list(groups["variant"])
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(variants) + 2), 4.2))
+    for i, variant in enumerate(variants, start=1):
+        sel = runs.loc[ok & (runs["variant"] == variant)].sort_values("seed")
+        v = CM * sel[METRIC].to_numpy(dtype=float)
+        if v.size:
+            ax.boxplot([v], positions=[i], widths=0.55, showfliers=False)
+            # Deterministic spread so the seeds do not hide each other.
+            ax.plot(i + np.linspace(-0.15, 0.15, v.size), v, "o", color="C0", ms=3, alpha=0.7)
+    # Crashes and errors have no RMSE to draw: the tick label says how many there were.
+    labels = [
+        g.variant + (f"\n{g.crashed} crashed" if g.crashed else "")
+        + (f"\n{g.errors} errors" if g.errors else "")
+        for g in groups.itertuples()
+    ]  # fmt: skip
+    ax.set_xticks(range(1, len(variants) + 1), labels, rotation=30, ha="right", fontsize=8)
+    ax.set_xlim(0.4, len(variants) + 0.6)
+    scenario = runs["scenario"].iloc[0]
+    ax.set(ylabel="position RMSE [cm]", title=f"{scenario}: RMSE per variant (ok runs, seeds)")
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def plot_paired(pairs: pd.DataFrame, baseline: str, scenario: str, path: Path) -> Path:
+    """Mean paired difference (cm) of each variant against ``baseline`` with its CI.
+
+    Significant differences (the CI excludes 0) in red, the others in grey.
+    """
+    y = np.arange(len(pairs))[::-1]
+    mean = CM * pairs["mean_diff"].to_numpy(dtype=float)
+    low = np.nan_to_num(mean - CM * pairs["diff_ci_low"].to_numpy(dtype=float))
+    high = np.nan_to_num(CM * pairs["diff_ci_high"].to_numpy(dtype=float) - mean)
+    fig, ax = plt.subplots(figsize=(7, max(2.5, 0.45 * len(pairs) + 1.5)))
+    for yi, m, lo, hi, sig in zip(y, mean, low, high, pairs["significant"], strict=True):
+        ax.errorbar(m, yi, xerr=[[lo], [hi]], fmt="o", capsize=3, color="C3" if sig else "0.45")
+    ax.axvline(0, color="k", lw=0.8)
+    labels = [f"{v} (n={n})" for v, n in zip(pairs["variant"], pairs["pairs"], strict=True)]
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.set(
+        xlabel=f"RMSE difference variant − {baseline} [cm] ({CONFIDENCE:.0%} CI)",
+        title=f"{scenario}: paired against {baseline} (red: CI excludes 0)",
+    )
+    ax.grid(alpha=0.3, axis="x")
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _slug(name: str) -> str:
+    """``name`` safe in a file name (a scenario may be given as a path)."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(name))
+
+
+def _num(x: float) -> str:
+    return f"{x:.2f}" if np.isfinite(x) else "–"
+
+
+def _ci(low: float, high: float, sign: bool = False) -> str:
+    if not (np.isfinite(low) and np.isfinite(high)):
+        return "[–]"
+    f = "+.2f" if sign else ".2f"
+    return f"[{low:{f}}, {high:{f}}]"
+
+
+def _p(p: float) -> str:
+    if not np.isfinite(p):
+        return "–"
+    return "<0.001" if p < 1e-3 else f"{p:.3f}"
+
+
+def _win(rate: float, n: int) -> str:
+    return f"{rate:.0%} ({round(rate * n)}/{n})" if n else "–"
+
+
+def _names(rows: pd.DataFrame) -> str:
+    if rows.empty:
+        return "none"
+    return ", ".join(f"{r.variant} on {r.scenario}" for r in rows.itertuples(index=False))

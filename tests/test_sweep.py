@@ -1,0 +1,109 @@
+"""Sweeps: the grid, Dask against in-process, results on disk as they finish, resume, failures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pytest
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.sweep import (
+    ResultTable,
+    Task,
+    expand_grid,
+    parse_sweep_sets,
+    sweep,
+    values_of,
+)
+
+DET = {"mpc.osqp.time_limit_s": 0.0}  # deterministic MPCs: no wall-clock limit on the QP
+
+
+def _grid() -> list[Task]:
+    return expand_grid(["square_wind"], ["pid", "nominal"], [0, 1], fixed=DET, duration_s=1.0)
+
+
+def test_grid_sweeps_a_key_only_for_the_controllers_that_have_it() -> None:
+    tasks = expand_grid(
+        ["square_wind", "lemniscate_wind"], ["pid", "dob"], [3, 4],
+        {"observer.gain": [0.5, 0.9]}, DET,
+    )  # fmt: skip
+    assert len(tasks) == 2 * 2 * (1 + 2)  # pid once per seed, dob once per gain
+    assert [t.variant for t in tasks[:3]] == [
+        "pid", "dob observer.gain=0.5", "dob observer.gain=0.9",
+    ]  # fmt: skip
+    assert dict(tasks[1].overrides) == {"mpc.osqp.time_limit_s": 0.0, "observer.gain": 0.5}
+    assert dict(tasks[0].overrides) == {}  # the PID has neither key
+    assert len({t.task_id for t in tasks}) == len(tasks)
+    assert json.loads(tasks[2].settings_json) == {"observer.gain": 0.9}
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: expand_grid(["square_wind"], ["pdi"], [0]), "pdi"),
+        (lambda: expand_grid(["square_wind"], ["pid"], [0], {"observer.gain": [1]}), "gain"),
+        (lambda: expand_grid(["square_wind"], ["dob"], [0, 0]), "distinct"),
+        (lambda: expand_grid(["square_wind"], ["dob"], [0], {"observer.gain": []}), "no values"),
+    ],
+)
+def test_bad_grids_are_refused_before_any_flight(call: Any, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        call()
+
+
+def test_set_values_split_at_top_level_commas() -> None:
+    assert values_of("0.1,0.5") == [0.1, 0.5]
+    assert values_of("[1, 2, 3],[4, 5, 6]") == [[1, 2, 3], [4, 5, 6]]
+    assert values_of("process") == ["process"]
+    fixed, swept = parse_sweep_sets(["mpc.horizon=25", "observer.gain=0.3,0.9"])
+    assert fixed == {"mpc.horizon": 25} and swept == {"observer.gain": [0.3, 0.9]}
+    with pytest.raises(ConfigError, match="twice"):
+        parse_sweep_sets(["mpc.horizon=25", "mpc.horizon=30"])
+
+
+def test_dask_cluster_gives_the_rows_of_the_same_tasks_run_in_process(tmp_path: Path) -> None:
+    tasks = _grid()
+    local = sweep(tasks, tmp_path / "local", workers=0)
+    dask = sweep(tasks, tmp_path / "dask", workers=2)
+    cols = ["task_id", "variant", "seed", "status", "pos_rmse_m", "pos_max_m", "steps"]
+    a = local[cols].sort_values("task_id").reset_index(drop=True)
+    b = dask[cols].sort_values("task_id").reset_index(drop=True)
+    pd.testing.assert_frame_equal(a, b)
+    assert set(a["status"]) == {"ok"} and len(a) == 4
+    assert (tmp_path / "dask" / "grid.json").is_file()
+    assert (tmp_path / "dask" / "provenance.json").is_file()
+
+
+def test_an_interrupted_sweep_keeps_its_rows_and_resumes_without_redoing_them(
+    tmp_path: Path,
+) -> None:
+    tasks = _grid()
+    out = tmp_path / "sw"
+
+    def stop_after_two(done: int, total: int, row: dict[str, Any]) -> None:
+        if done == 2:
+            raise KeyboardInterrupt  # as Ctrl-C between two runs
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep(tasks, out, workers=0, progress=stop_after_two)
+    kept = ResultTable(out).read()
+    assert len(kept) == 2  # written at once, not at the end
+    with pytest.raises(ConfigError, match="--resume"):
+        sweep(tasks, out, workers=0)
+    ran: list[str] = []
+    table = sweep(tasks, out, workers=0, resume=True,
+                  progress=lambda d, n, row: ran.append(row["task_id"]))  # fmt: skip
+    assert set(ran) == {t.task_id for t in tasks} - set(kept["task_id"])
+    assert sorted(table["task_id"]) == sorted(t.task_id for t in tasks)
+
+
+def test_a_failing_task_is_a_row_and_the_rest_complete(tmp_path: Path) -> None:
+    tasks = [Task("no_such_scenario", "pid", 0, duration_s=1.0), *_grid()[:2]]
+    table = sweep(tasks, tmp_path / "sw", workers=0)
+    bad = table[table["status"] == "error"]
+    assert len(bad) == 1 and "no_such_scenario" in bad["error"].iloc[0]
+    assert (table["status"] == "ok").sum() == 2
