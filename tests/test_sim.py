@@ -283,3 +283,21 @@ def test_rotor_drag_in_the_plant_matches_linear_drag_at_hover() -> None:
             forces[name] = info.external_force
     np.testing.assert_allclose(forces["rotor"], forces["linear"], rtol=1e-2)
     assert forces["rotor"][0] > 0.01  # along the wind
+
+
+def test_a_closed_simulators_client_is_reused_and_flies_the_same() -> None:
+    def fly(sim: QuadSim) -> np.ndarray:
+        sim.reset(3, make_state(pos=[0, 0, 1], vel=[0.2, 0.0, 0.0]))
+        u = CRAZYFLIE.hover_input() * np.array([1.02, 0.99, 1.0, 0.98])
+        return np.stack([sim.step(u)[0] for _ in range(20)])
+
+    first = QuadSim()
+    client = first._client
+    xs = fly(first)
+    first.close()
+    second = QuadSim()
+    try:
+        assert second._client == client  # no new connection
+        np.testing.assert_array_equal(fly(second), xs)
+    finally:
+        second.close()

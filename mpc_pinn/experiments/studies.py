@@ -7,18 +7,22 @@
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.experiments.compare import DEFAULT_SCENARIOS
-from mpc_pinn.experiments.metrics import summarize
 from mpc_pinn.experiments.output import override_scenario
-from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
-from mpc_pinn.experiments.runner import check_scenario, run
+from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
+from mpc_pinn.experiments.runner import check_scenario
+from mpc_pinn.experiments.sweep import Task, sweep
 from mpc_pinn.learning.config import Jacobian
+from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
 #: Settings that make two runs of one configuration alike on a busy machine: no wall-clock limit
@@ -58,10 +62,16 @@ def study(
     progress: Callable[[str], None] | None = None,
     deterministic: bool = False,
     note: Callable[[str], None] | None = None,
+    workers: int | None = None,
+    out_dir: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Fly every variant on every scenario and seed (None: the scenario's own).
 
-    ``progress`` gets a line per run; ``note`` what ``duration_s`` changed in a scenario.
+    The runs are tasks of the sweep engine (:func:`~mpc_pinn.experiments.sweep.sweep`), in
+    parallel on a local Dask cluster by default (``workers``: its size; 0: one after another
+    in this process). ``progress`` gets a line per finished run; ``note`` what ``duration_s``
+    changed in a scenario. ``out_dir`` keeps the engine's results table (default: a temporary
+    folder).
 
     Returns:
         One row per run: scenario, seed, variant, controller, the variant's ``info``, RMSE and
@@ -76,28 +86,56 @@ def study(
         check_scenario(load_scenario(name))
     runs = [(name, seed) for name in scenarios for seed in seeds]
     noted: set[str] = set()
-    for k, (name, seed) in enumerate(runs):
+    tasks: list[Task] = []
+    meta: dict[str, tuple[Scenario, Variant, Any]] = {}
+    for name, seed in runs:
         sc, notes = override_scenario(load_scenario(name), duration_s, seed)
         for text in notes if note and sc.name not in noted else ():
             note(text)
         noted.add(sc.name)
-        for j, v in enumerate(variants):
-            if progress:
-                done = k * len(variants) + j + 1
-                progress(f"[{done}/{len(runs) * len(variants)}] {sc.name} seed {sc.seed}: "
-                         f"{v.label}")  # fmt: skip
+        for v in variants:
             settings = v.settings(sc, deterministic)
-            s = summarize(run(sc, controller_factory(v.controller, settings)))
-            rows.append({
-                "scenario": sc.name, "seed": sc.seed, "variant": v.label,
-                "controller": v.controller, **v.info,
-                "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
-                "crashed": s["crashed"],
-                "updates": s.get("learner_updates", 0), "accepted": s.get("learner_accepted", 0),
-                "update_s_p50": s.get("learner_update_s_p50", float("nan")),
-                "realtime_factor": s["realtime_factor"], "controller_config": settings,
-            })  # fmt: skip
+            wanted = {**(DETERMINISTIC if deterministic else {}), **v.overrides}
+            cls = entry(v.controller).settings_class()
+            own = tuple(sorted((k, val) for k, val in wanted.items() if has_key(cls, k)))
+            task = Task(name, v.controller, sc.seed, own, (), duration_s, None, v.label)
+            tasks.append(task)
+            meta[task.task_id] = (sc, v, settings)
+
+    def report(done: int, total: int, row: dict[str, Any]) -> None:
+        if progress:
+            progress(f"[{done}/{total}] {row['scenario']} seed {row['seed']}: {row['variant']}")
+
+    with tempfile.TemporaryDirectory(prefix="mpc_pinn_study_") as tmp:
+        table = sweep(tasks, out_dir or tmp, workers=workers, progress=report)
+    by_id = {r["task_id"]: r for r in table.to_dict("records")}
+    rows = []
+    for task in tasks:
+        sc, v, settings = meta[task.task_id]
+        s = by_id[task.task_id]
+        if s["status"] != "ok":
+            raise MpcPinnError(f"{sc.name} seed {sc.seed} / {v.label} failed: {s['error']}")
+        rows.append({
+            "scenario": sc.name, "seed": sc.seed, "variant": v.label,
+            "controller": v.controller, **v.info,
+            "pos_rmse_m": s["pos_rmse_m"], "pos_max_m": s["pos_max_m"],
+            "crashed": bool(s["crashed"]),
+            "updates": _count(s, "learner_updates"), "accepted": _count(s, "learner_accepted"),
+            "update_s_p50": _number(s, "learner_update_s_p50"),
+            "realtime_factor": s["realtime_factor"], "controller_config": settings,
+        })  # fmt: skip
     return rows
+
+
+def _count(row: dict[str, Any], key: str) -> int:
+    """An integer column of a sweep row; 0 where the run has none (a NaN in the table)."""
+    value = row.get(key)
+    return 0 if value is None or value != value else int(value)
+
+
+def _number(row: dict[str, Any], key: str) -> float:
+    value = row.get(key)
+    return float("nan") if value is None else float(value)
 
 
 def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -65,6 +65,7 @@ class Task:
         swept: The swept keys among ``overrides`` (they name the variant).
         duration_s: Flight duration, s; None: the scenario's.
         log_dir: Folder to save the run's log into, or None.
+        label: The variant's name where a study names it (default: from ``swept``).
     """
 
     scenario: str
@@ -74,10 +75,13 @@ class Task:
     swept: tuple[str, ...] = ()
     duration_s: float | None = None
     log_dir: str | None = None
+    label: str = ""
 
     @property
     def variant(self) -> str:
-        """The controller and its swept settings, e.g. ``"dob observer.gain=0.5"``."""
+        """The label, or the controller and its swept settings (``"dob observer.gain=0.5"``)."""
+        if self.label:
+            return self.label
         values = dict(self.overrides)
         return " ".join([self.controller, *(f"{k}={values[k]}" for k in self.swept)])
 
@@ -92,7 +96,7 @@ class Task:
         """A hash of everything that decides the run (not where its log goes)."""
         key = json.dumps(
             [self.scenario, self.controller, self.seed, jsonable(self.overrides),
-             self.duration_s],
+             self.duration_s, self.label],
             sort_keys=True,
         )  # fmt: skip
         return hashlib.sha256(key.encode()).hexdigest()[:16]

@@ -302,9 +302,8 @@ class QuadSim:
         rate = cfg.thrust_rate_limit
         self._rate_step = None if rate is None else rate * cfg.physics_dt  # N per physics step
         _import_pybullet()
-        self._client = pb.connect(pb.GUI if cfg.gui else pb.DIRECT)
-        if self._client < 0:
-            raise RuntimeError("could not connect to PyBullet")
+        self._gui = cfg.gui
+        self._client = _connect(cfg.gui)
         self._tmpdir = tempfile.TemporaryDirectory(prefix="mpc_pinn_urdf_")
         self._urdf = _write_urdf(self.params, Path(self._tmpdir.name))
         self._body = -1
@@ -476,9 +475,9 @@ class QuadSim:
         return x.copy(), info
 
     def close(self) -> None:
-        """Disconnect from PyBullet and delete the generated URDF."""
+        """Hand the PyBullet client back (or disconnect a GUI) and delete the generated URDF."""
         if self._client >= 0:
-            pb.disconnect(physicsClientId=self._client)
+            _release(self._client, self._gui)
             self._client = -1
         self._tmpdir.cleanup()
 
@@ -562,6 +561,33 @@ class QuadSim:
         ):
             return "speed at PyBullet's 100 m/s / 100 rad/s cap"
         return ""
+
+
+#: Headless PyBullet clients of closed simulators, for the next simulator of this process to
+#: reuse: a sweep worker flies many runs, and each would otherwise connect afresh.
+_free_clients: list[int] = []
+
+
+def _connect(gui: bool) -> int:
+    """A PyBullet client: a free headless one of this process if any, else a new connection."""
+    if not gui:
+        while _free_clients:
+            client = _free_clients.pop()
+            if pb.isConnected(physicsClientId=client):
+                return client
+    client = pb.connect(pb.GUI if gui else pb.DIRECT)
+    if client < 0:
+        raise RuntimeError("could not connect to PyBullet")
+    return client
+
+
+def _release(client: int, gui: bool) -> None:
+    """Empty a client's world and keep it for reuse (headless), or disconnect (GUI)."""
+    if gui:
+        pb.disconnect(physicsClientId=client)
+        return
+    pb.resetSimulation(physicsClientId=client)
+    _free_clients.append(client)
 
 
 def _write_urdf(params: CrazyflieParams, folder: Path) -> Path:
