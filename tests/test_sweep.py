@@ -107,3 +107,32 @@ def test_a_failing_task_is_a_row_and_the_rest_complete(tmp_path: Path) -> None:
     bad = table[table["status"] == "error"]
     assert len(bad) == 1 and "no_such_scenario" in bad["error"].iloc[0]
     assert (table["status"] == "ok").sum() == 2
+
+
+def test_cli_sweep_killed_mid_way_resumes_and_redoes_nothing(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sw"
+    argv = [sys.executable, "-m", "mpc_pinn.cli", "sweep", "square_wind", "--controllers",
+            "pid,nominal", "--seeds", "0-3", "--duration", "1", "--workers", "0",
+            "--set", "mpc.osqp.time_limit_s=0", "--out", str(out), "--quiet"]  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(ResultTable(out).parts()) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = ResultTable(out).read()
+    assert 2 <= len(kept) < 8  # killed with some runs done and some not
+    done = subprocess.run([*argv, "--resume"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    table = ResultTable(out).read()
+    assert len(table) == 8 and table["task_id"].is_unique  # nothing ran twice
+    # The rows from before the kill are untouched (same part files, same numbers).
+    merged = table.set_index("task_id").loc[kept["task_id"], "pos_rmse_m"].to_numpy()
+    assert (merged == kept["pos_rmse_m"].to_numpy()).all()
+    assert "Paired against nominal" in done.stdout and (out / "report.md").is_file()
