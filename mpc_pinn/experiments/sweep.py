@@ -344,6 +344,10 @@ def _run_on_dask(
 ) -> None:
     from distributed import Client, LocalCluster, as_completed
 
+    # Dask's own INFO lines (connections, worker starts) are not the sweep's progress.
+    dask_log = logging.getLogger("distributed")
+    if dask_log.getEffectiveLevel() < logging.WARNING and not log.isEnabledFor(logging.DEBUG):
+        dask_log.setLevel(logging.WARNING)
     cluster = None
     if scheduler is None:
         n = workers or os.cpu_count() or 1
