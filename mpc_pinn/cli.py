@@ -299,6 +299,11 @@ def _sweep(args: argparse.Namespace) -> int:
     out = output_dir(args.out, "sweep")
     logs = out / "logs" if args.save_logs else None
     tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, args.duration, logs)
+    planned = {t.variant for t in tasks}
+    for base in [args.baseline, *(args.also.split(",") if args.also else [])]:
+        if base not in planned:  # found now, not after every run has flown
+            raise ConfigError(f"--baseline/--also {base!r} is not a variant of this sweep: "
+                              f"{sorted(planned)}")  # fmt: skip
     grid = {"scenarios": scenarios, "controllers": controllers, "seeds": list(seeds),
             "fixed": fixed, "swept": swept, "duration_s": args.duration}  # fmt: skip
     bar = _progress_bar(len(tasks), f"sweep of {len(tasks)} runs", args.quiet, unit="run")

@@ -286,18 +286,26 @@ def test_rotor_drag_in_the_plant_matches_linear_drag_at_hover() -> None:
 
 
 def test_a_closed_simulators_client_is_reused_and_flies_the_same() -> None:
+    from mpc_pinn.world import simulator
+
     def fly(sim: QuadSim) -> np.ndarray:
         sim.reset(3, make_state(pos=[0, 0, 1], vel=[0.2, 0.0, 0.0]))
         u = CRAZYFLIE.hover_input() * np.array([1.02, 0.99, 1.0, 0.98])
         return np.stack([sim.step(u)[0] for _ in range(20)])
 
-    first = QuadSim()
-    client = first._client
-    xs = fly(first)
-    first.close()
-    second = QuadSim()
+    simulator._free_clients.clear()  # the next simulator connects afresh
+    new = QuadSim()
+    client = new._client
+    xs = fly(new)
+    new.close()
+    # Reused by a simulator at another physics rate, whose setup must not leak into the next.
+    other = QuadSim(SimConfig(physics_hz=480.0))
+    assert other._client == client  # no new connection
+    fly(other)
+    other.close()
+    again = QuadSim()
     try:
-        assert second._client == client  # no new connection
-        np.testing.assert_array_equal(fly(second), xs)
+        assert again._client == client
+        np.testing.assert_array_equal(fly(again), xs)
     finally:
-        second.close()
+        again.close()

@@ -48,6 +48,14 @@ def test_grid_sweeps_a_key_only_for_the_controllers_that_have_it() -> None:
         (lambda: expand_grid(["square_wind"], ["pid"], [0], {"observer.gain": [1]}), "gain"),
         (lambda: expand_grid(["square_wind"], ["dob"], [0, 0]), "distinct"),
         (lambda: expand_grid(["square_wind"], ["dob"], [0], {"observer.gain": []}), "no values"),
+        (
+            lambda: expand_grid(["square_wind"], ["dob"], [0], {"observer.gain": [0.5, 0.5]}),
+            "twice",
+        ),
+        (
+            lambda: expand_grid(["square_wind"], ["dob"], [0], {"observer.gain": ["abc"]}),
+            "observer.gain",
+        ),
     ],
 )
 def test_bad_grids_are_refused_before_any_flight(call: Any, match: str) -> None:
@@ -136,3 +144,18 @@ def test_cli_sweep_killed_mid_way_resumes_and_redoes_nothing(tmp_path: Path) -> 
     merged = table.set_index("task_id").loc[kept["task_id"], "pos_rmse_m"].to_numpy()
     assert (merged == kept["pos_rmse_m"].to_numpy()).all()
     assert "Paired against nominal" in done.stdout and (out / "report.md").is_file()
+
+
+def test_resume_refuses_a_different_grid_and_reports_read_every_part(tmp_path: Path) -> None:
+    from mpc_pinn.experiments.sweep_report import report
+
+    out = tmp_path / "sw"
+    # The first part holds only a failed run: its columns are not those of the later parts.
+    tasks = [Task("no_such_scenario", "nominal", 0, duration_s=1.0), *_grid()]
+    sweep(tasks, out, workers=0)
+    assert len(ResultTable(out).parts()) == len(tasks)
+    with pytest.raises(ConfigError, match="grid differs"):
+        sweep(_grid()[:2], out, workers=0, resume=True)
+    lines, path = report(out, "nominal")
+    text = "\n".join(lines)
+    assert path.is_file() and "| square_wind | pid |" in text and "errors" in text

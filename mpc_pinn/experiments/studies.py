@@ -93,12 +93,12 @@ def study(
         for text in notes if note and sc.name not in noted else ():
             note(text)
         noted.add(sc.name)
-        for v in variants:
+        for j, v in enumerate(variants):
             settings = v.settings(sc, deterministic)
             wanted = {**(DETERMINISTIC if deterministic else {}), **v.overrides}
             cls = entry(v.controller).settings_class()
             own = tuple(sorted((k, val) for k, val in wanted.items() if has_key(cls, k)))
-            task = Task(name, v.controller, sc.seed, own, (), duration_s, None, v.label)
+            task = Task(name, v.controller, sc.seed, own, (), duration_s, None, v.label, j)
             tasks.append(task)
             meta[task.task_id] = (sc, v, settings)
 

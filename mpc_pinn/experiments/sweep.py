@@ -8,7 +8,7 @@ scheduler holds a short queue however large the grid. A worker process keeps wha
 once (the compiled CasADi models are cached per process) for every task it runs.
 
 Results reach the disk as they finish: each batch of finished rows is one Parquet part file
-under ``DIR/results/`` (read the whole table with ``pandas.read_parquet(DIR / "results")``). A
+under ``DIR/results/`` (read the whole table with :meth:`ResultTable.read`). A
 sweep that is interrupted keeps every finished row, and ``resume=True`` runs only the tasks
 whose ``task_id`` is not in the table yet. A task that raises is a row with ``status =
 "error"`` and the error; it never stops the sweep. The folder also holds the resolved grid
@@ -43,7 +43,6 @@ WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
-    "MPC_PINN_TORCH_THREADS": "1",
 }
 #: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
 IN_FLIGHT_PER_WORKER = 2
@@ -66,6 +65,8 @@ class Task:
         duration_s: Flight duration, s; None: the scenario's.
         log_dir: Folder to save the run's log into, or None.
         label: The variant's name where a study names it (default: from ``swept``).
+        replicate: Tells apart tasks that are otherwise the same (a study flying one variant
+            twice, to see that it flies the same).
     """
 
     scenario: str
@@ -76,6 +77,7 @@ class Task:
     duration_s: float | None = None
     log_dir: str | None = None
     label: str = ""
+    replicate: int = 0
 
     @property
     def variant(self) -> str:
@@ -96,7 +98,7 @@ class Task:
         """A hash of everything that decides the run (not where its log goes)."""
         key = json.dumps(
             [self.scenario, self.controller, self.seed, jsonable(self.overrides),
-             self.duration_s, self.label],
+             self.duration_s, self.label, self.replicate],
             sort_keys=True,
         )  # fmt: skip
         return hashlib.sha256(key.encode()).hexdigest()[:16]
@@ -131,19 +133,33 @@ def expand_grid(
             raise ConfigError(f"--set {key}: no values to sweep")
     if not seeds or min(seeds) < 0 or len(set(seeds)) < len(seeds):
         raise ConfigError(f"seeds must be distinct integers >= 0, got {list(seeds)}")
+    from mpc_pinn.experiments.registry import resolve_settings
+
     tasks = []
+    checked: set[tuple[str, str]] = set()
     for scenario, seed, controller in itertools.product(scenarios, seeds, controllers):
         cls = CONTROLLERS[controller].settings_class()
         own_fixed = {k: v for k, v in fixed.items() if has_key(cls, k)}
         own_swept = sorted(k for k in sweep_values if has_key(cls, k))
         for values in itertools.product(*(sweep_values[k] for k in own_swept)):
             overrides = {**own_fixed, **dict(zip(own_swept, values, strict=True))}
+            key = (controller, json.dumps(jsonable(overrides), sort_keys=True))
+            if key not in checked:  # a bad value is refused now, not in every run
+                resolve_settings(controller, None, overrides, "--set")
+                checked.add(key)
             tasks.append(
                 Task(
                     str(scenario), controller, int(seed), tuple(sorted(overrides.items())),
                     tuple(own_swept), duration_s, None if log_dir is None else str(log_dir),
                 )
             )  # fmt: skip
+    ids = [t.task_id for t in tasks]
+    if len(set(ids)) < len(ids):
+        twice = next(t for t in tasks if ids.count(t.task_id) > 1)
+        raise ConfigError(
+            f"the grid names one run twice ({twice.variant} on {twice.scenario}, seed "
+            f"{twice.seed}): a value is repeated in --set or --seeds"
+        )
     return tasks
 
 
@@ -243,7 +259,7 @@ class ResultTable:
         self.folder.mkdir(parents=True, exist_ok=True)
         index = len(self.parts())
         path = self.folder / f"part-{index:05d}.parquet"
-        tmp = path.with_suffix(".tmp")
+        tmp = self.folder / f".{path.name}.tmp"  # outside the part-*.parquet glob
         pd.DataFrame(list(rows)).to_parquet(tmp, index=False)
         os.replace(tmp, path)
         return path
@@ -287,6 +303,13 @@ def sweep(
     if workers is not None and workers < 0:
         raise ConfigError(f"--workers must be >= 0, got {workers}")
     out.mkdir(parents=True, exist_ok=True)
+    if resume and (out / "grid.json").is_file():
+        before = {t["task_id"] for t in json.loads((out / "grid.json").read_text())["tasks"]}
+        if before != {t.task_id for t in tasks}:
+            raise ConfigError(
+                f"--resume: the grid differs from the one {out} was started with (scenarios, "
+                "controllers, seeds, --set and --duration must be the same)"
+            )
     todo = [t for t in tasks if t.task_id not in done]
     write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
         {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
@@ -348,13 +371,17 @@ def _run_on_dask(
     dask_log = logging.getLogger("distributed")
     if dask_log.getEffectiveLevel() < logging.WARNING and not log.isEnabledFor(logging.DEBUG):
         dask_log.setLevel(logging.WARNING)
+    import dask
+
     cluster = None
     if scheduler is None:
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-            env=WORKER_ENV,
-        )  # fmt: skip
+        # Non-daemonic workers: a run with learner.mode = "process" starts a child process.
+        with dask.config.set({"distributed.worker.daemon": False}):
+            cluster = LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                env=WORKER_ENV,
+            )  # fmt: skip
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
             n_workers = max(len(client.scheduler_info().get("workers", {})), 1)

@@ -39,13 +39,17 @@ def read_results(sweep_dir: str | Path) -> pd.DataFrame:
     Raises:
         ConfigError: The folder has no results table, or it has no rows.
     """
-    results = Path(sweep_dir) / "results"
-    if not results.is_dir() or not any(results.glob("*.parquet")):
+    from mpc_pinn.experiments.sweep import ResultTable
+
+    table = ResultTable(sweep_dir)
+    results = table.folder
+    if not table.parts():
         raise ConfigError(
             f"{str(sweep_dir)!r} has no results table: expected Parquet part files in {results}"
         )
-    # A fresh index: each part file may bring its own 0..n-1, and rows are looked up by it.
-    df = pd.read_parquet(results).reset_index(drop=True)
+    # Part by part (columns aligned by name: a part of failed runs lacks the summary columns),
+    # the finished part files only; a fresh index, as rows are looked up by it.
+    df = table.read().reset_index(drop=True)
     if df.empty:
         raise ConfigError(f"the results table in {results} has no rows")
     return df
