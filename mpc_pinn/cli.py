@@ -315,7 +315,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
     try:
         table = sweep(tasks, out, args.scheduler, args.workers, args.resume, progress,
-                      grid=grid)  # fmt: skip
+                      grid=grid, retry_errors=args.retry_errors)  # fmt: skip
     finally:
         if bar is not None:
             bar.close()
@@ -643,6 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", help="sweep folder (default: a fresh runs/sweep-TIMESTAMP)")
     sw.add_argument("--resume", action="store_true",
                     help="finish the sweep in --out: run only the tasks without a row")  # fmt: skip
+    sw.add_argument("--retry-errors", action="store_true",
+                    help="with --resume, also rerun the runs that failed")  # fmt: skip
     sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
                     "local cluster, one single-threaded worker per core)")  # fmt: skip
     sw.add_argument("--workers", type=int, help="worker processes of the local cluster "

@@ -159,3 +159,28 @@ def test_resume_refuses_a_different_grid_and_reports_read_every_part(tmp_path: P
     lines, path = report(out, "nominal")
     text = "\n".join(lines)
     assert path.is_file() and "| square_wind | pid |" in text and "errors" in text
+
+
+def test_retry_errors_reruns_only_the_failed_runs_and_the_new_row_wins(tmp_path: Path) -> None:
+    import shutil
+
+    from mpc_pinn.world.catalog import shipped_scenarios
+
+    late = tmp_path / "late.toml"  # missing at first: its run fails, then it is put in place
+    tasks = [Task(str(late), "pid", 0, duration_s=1.0), *_grid()[:2]]
+    out = tmp_path / "sw"
+    first = sweep(tasks, out, workers=0)
+    assert sorted(first["status"]) == ["error", "ok", "ok"]
+    with pytest.raises(ConfigError, match="needs --resume"):
+        sweep(tasks, out, workers=0, retry_errors=True)
+    shutil.copyfile(str(shipped_scenarios()["square_wind"]), late)
+    ran: list[str] = []
+    again = sweep(tasks, out, workers=0, resume=True,
+                  progress=lambda d, n, row: ran.append(row["task_id"]))  # fmt: skip
+    assert ran == []  # a plain resume counts a failed run as finished
+    again = sweep(tasks, out, workers=0, resume=True, retry_errors=True,
+                  progress=lambda d, n, row: ran.append(row["task_id"]))  # fmt: skip
+    assert ran == [tasks[0].task_id]
+    assert len(again) == 3 and set(again["status"]) == {"ok"} and again["task_id"].is_unique
+    ok = first[first["status"] == "ok"].set_index("task_id")["pos_rmse_m"]
+    assert (again.set_index("task_id").loc[ok.index, "pos_rmse_m"] == ok).all()

@@ -237,18 +237,27 @@ class ResultTable:
         return sorted(self.folder.glob("part-*.parquet"))
 
     def read(self) -> Any:
-        """Every row so far as a pandas DataFrame (empty if none)."""
+        """Every task's newest row so far as a pandas DataFrame (empty if none).
+
+        A task rerun with ``retry_errors`` has its failed row in an earlier part and its new
+        row in a later one: the later row is the task's result.
+        """
         import pandas as pd
 
         parts = self.parts()
         if not parts:
             return pd.DataFrame()
-        return pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+        table = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+        return table.drop_duplicates("task_id", keep="last").reset_index(drop=True)
 
-    def finished(self) -> set[str]:
-        """The task ids that have a row."""
+    def finished(self, ok_only: bool = False) -> set[str]:
+        """The task ids that have a row (``ok_only``: a row that did not fail)."""
         table = self.read()
-        return set(table["task_id"]) if len(table) else set()
+        if not len(table):
+            return set()
+        if ok_only:
+            table = table[table["status"] == "ok"]
+        return set(table["task_id"])
 
     def append(self, rows: Sequence[dict[str, Any]]) -> Path | None:
         """Write ``rows`` as the next part file (atomically: a partial file never appears)."""
@@ -274,6 +283,7 @@ def sweep(
     progress: SweepProgress | None = None,
     flush_every: int | None = None,
     grid: Mapping[str, Any] | None = None,
+    retry_errors: bool = False,
 ) -> Any:
     """Run ``tasks``, writing rows as they finish; the whole table as a DataFrame.
 
@@ -288,12 +298,16 @@ def sweep(
         progress: Called after every finished task.
         flush_every: Rows per part file (default: the number of workers, at least 4).
         grid: The grid's description for ``grid.json`` (scenarios, controllers, seeds, …).
+        retry_errors: With ``resume``, also rerun the tasks whose row is an error (their new
+            row supersedes the old one; see :meth:`ResultTable.read`).
 
     Raises:
         ConfigError: The folder has rows and ``resume`` is off; ``workers`` < 0.
     """
     out = Path(out_dir)
     table = ResultTable(out)
+    if retry_errors and not resume:
+        raise ConfigError("--retry-errors reruns the failed runs of a sweep: it needs --resume")
     done = table.finished()
     if done and not resume:
         raise ConfigError(
@@ -310,13 +324,16 @@ def sweep(
                 f"--resume: the grid differs from the one {out} was started with (scenarios, "
                 "controllers, seeds, --set and --duration must be the same)"
             )
-    todo = [t for t in tasks if t.task_id not in done]
+    skip = table.finished(ok_only=True) if retry_errors else done
+    todo = [t for t in tasks if t.task_id not in skip]
     write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
         {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
     ]})  # fmt: skip
     write_json(out / "provenance.json", provenance(scheduler=scheduler, workers=workers))
     if resume and done:
         log.info("resuming %s: %d of %d task(s) already finished", out, len(done), len(tasks))
+    if retry_errors and len(skip) < len(done):
+        log.info("retrying %d failed run(s)", len(done) - len(skip))
     collector = _Collector(table, len(tasks), len(tasks) - len(todo), progress, flush_every)
     try:
         if workers == 0:
