@@ -217,7 +217,7 @@ def test_report_writes_markdown_and_figures(tmp_path: Path) -> None:
     diff = f"{100 * np.mean(DOB - BASE):+.2f} [{100 * t.low:+.2f}, {100 * t.high:+.2f}]"
     dob_row = next(ln for ln in lines if ln.startswith("| A | dob | 8 |"))
     assert diff in dob_row and f"{np.mean(DOB / BASE):.2f} [" in dob_row
-    assert "88% (7/8)" in dob_row and dob_row.endswith("| * |")
+    assert "88% (7/8)" in dob_row and dob_row.endswith("| ** |")  # survives BH
     same_row = next(ln for ln in lines if ln.startswith("| A | same | 8 |"))
     assert same_row.endswith("|  |")
     assert "## Paired against nominal" in text and "## Paired against dob" in text
@@ -253,3 +253,14 @@ def test_variant_identical_to_baseline_is_within_noise() -> None:
     p = _one(paired(df), variant="nominal k=1")
     assert p["pairs"] == 8 and p["mean_diff"] == 0.0 and p["ratio"] == 1.0
     assert not p["significant"] and p["win_rate"] == 0.0
+
+
+def test_q_values_are_benjamini_hochberg_over_the_table() -> None:
+    p = paired(table())
+    tested = p["p_value"].notna()
+    assert tested.sum() == 3  # C/dob has no pairs and no p-value
+    q = stats.false_discovery_control(p.loc[tested, "p_value"].to_numpy())
+    assert p.loc[tested, "q_value"].to_numpy() == pytest.approx(q, rel=1e-12)
+    assert (p.loc[tested, "q_value"] >= p.loc[tested, "p_value"]).all()
+    assert np.isnan(_one(p, scenario="C", variant="dob")["q_value"])
+    assert list(p["significant_fdr"]) == list(p["q_value"] < 0.05)

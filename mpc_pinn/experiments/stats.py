@@ -14,7 +14,8 @@ Confidence intervals:
   interval (same resamples, same seed) is used instead. The method used is in the
   ``ci_method`` / ``ratio_ci_method`` column. NaN with fewer than 2 values.
 * of a mean paired difference (``paired``): the t-interval of
-  :func:`scipy.stats.ttest_rel`.
+  :func:`scipy.stats.ttest_rel`. Its p-values are also adjusted for the number of comparisons
+  in the table (Benjamini-Hochberg, :func:`scipy.stats.false_discovery_control`).
 
 Everything is deterministic given the table's contents, whatever its row order: groups are
 sorted by key and the values of each group by seed (then task id) before resampling.
@@ -46,6 +47,7 @@ GROUP_COLUMNS = (
 PAIRED_COLUMNS = (
     "variant", "baseline", "pairs", "mean_diff", "diff_ci_low", "diff_ci_high", "p_value",
     "ratio", "ratio_ci_low", "ratio_ci_high", "ratio_ci_method", "win_rate", "significant",
+    "q_value", "significant_fdr",
 )  # fmt: skip
 
 
@@ -158,8 +160,11 @@ def paired(
         of :func:`scipy.stats.ttest_rel`; ``ratio`` (mean of the per-seed variant / baseline,
         NaN if a baseline value is 0) with its 95 % bootstrap CI ``ratio_ci_low`` /
         ``ratio_ci_high`` and ``ratio_ci_method``; ``win_rate`` (fraction of pairs where the
-        variant is strictly lower); ``significant`` (the difference CI excludes 0). A group
-        without the baseline gives its variants 0 pairs and NaN statistics.
+        variant is strictly lower); ``significant`` (the difference CI excludes 0);
+        ``q_value``, the Benjamini-Hochberg adjusted p-value over every comparison of the
+        returned table with a p-value, and ``significant_fdr`` (``q_value`` < 1 − confidence:
+        the false-discovery rate among the marked ones is held at 5 %). A group without the
+        baseline gives its variants 0 pairs and NaN statistics.
 
     Raises:
         ConfigError: ``baseline`` is not a variant of the table, a missing column, an unknown
@@ -196,7 +201,13 @@ def paired(
                 | {"variant": variant, "baseline": baseline}
                 | _compare(v, b)
             )
-    return pd.DataFrame(rows, columns=[*by, *PAIRED_COLUMNS])
+    out = pd.DataFrame(rows, columns=[*by, *PAIRED_COLUMNS])
+    tested = out["p_value"].notna()
+    out["q_value"] = np.nan
+    if tested.any():
+        out.loc[tested, "q_value"] = stats.false_discovery_control(out.loc[tested, "p_value"])
+    out["significant_fdr"] = (out["q_value"] < 1 - CONFIDENCE).to_numpy(dtype=bool)
+    return out
 
 
 def _compare(v: np.ndarray, b: np.ndarray) -> dict[str, object]:

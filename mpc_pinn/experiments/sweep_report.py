@@ -134,10 +134,11 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
         f"lower RMSE than {baseline}) with its {CONFIDENCE:.0%} t-interval and p-value "
         f"(paired t-test); ratio variant / {baseline} (mean over the seeds) with a bootstrap CI; "
         f"win rate: the fraction of seeds where the variant is lower. `*`: the difference CI "
-        "excludes 0.",
+        f"excludes 0; `**`: and it survives the Benjamini-Hochberg correction for the "
+        f"{len(pairs)} comparisons of this table (q < {1 - CONFIDENCE:.2f}, q the adjusted p).",
         "",
-        "| scenario | variant | pairs | diff cm [CI] | p | ratio [CI] | win rate | sig |",
-        "|" + "---|" * 8,
+        "| scenario | variant | pairs | diff cm [CI] | p | q | ratio [CI] | win rate | sig |",
+        "|" + "---|" * 9,
     ]
     for r in pairs.itertuples(index=False):
         diff = f"{CM * r.mean_diff:+.2f}" if np.isfinite(r.mean_diff) else "–"
@@ -145,8 +146,9 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
         lines.append(
             f"| {r.scenario} | {r.variant} | {r.pairs} | "
             f"{diff} {_ci(CM * r.diff_ci_low, CM * r.diff_ci_high, sign=True)} | "
-            f"{_p(r.p_value)} | {ratio} {_ci(r.ratio_ci_low, r.ratio_ci_high)} | "
-            f"{_win(r.win_rate, r.pairs)} | {'*' if r.significant else ''} |"
+            f"{_p(r.p_value)} | {_p(r.q_value)} | {ratio} "
+            f"{_ci(r.ratio_ci_low, r.ratio_ci_high)} | {_win(r.win_rate, r.pairs)} | "
+            f"{'**' if r.significant and r.significant_fdr else '*' if r.significant else ''} |"
         )
     sig = pairs.loc[pairs["significant"]]
     noise = pairs.loc[~pairs["significant"] & (pairs["pairs"] >= 2)]
@@ -161,9 +163,11 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
         lines.append(f"- Too few pairs for a CI (< 2): {_names(few)}.")
     if len(pairs) > 1:
         # Say it: with many comparisons some marks are chance.
+        fragile = sig.loc[~sig["significant_fdr"]]
         lines.append(
-            f"- Each CI is for one comparison ({len(pairs)} here), not corrected for their "
-            f"number: about {1 - CONFIDENCE:.0%} of true nulls are marked by chance."
+            f"- Each CI is for one comparison ({len(pairs)} here): about {1 - CONFIDENCE:.0%} of "
+            "true nulls are marked `*` by chance. Marked but not surviving the correction "
+            f"(read as weak evidence): {_names(fragile)}."
         )
     return lines
 
