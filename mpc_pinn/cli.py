@@ -611,8 +611,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
     cmp_.add_argument("--workers", type=int, help="worker processes flying the runs in "
                       "parallel (default: one per core; 0: one after another here)")  # fmt: skip
-    cmp_.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
-                      "local cluster)")  # fmt: skip
+    cmp_.add_argument("--scheduler", help="address of a running Dask scheduler whose "
+                      "workers share the output folder's filesystem (they write the logs); "
+                      "default: a local cluster")  # fmt: skip
     _add_set(cmp_)
     cmp_.set_defaults(func=_compare)
 
@@ -649,7 +650,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "local cluster, one single-threaded worker per core)")  # fmt: skip
     sw.add_argument("--workers", type=int, help="worker processes of the local cluster "
                     "(default: one per core; 0: run in this process, without Dask)")  # fmt: skip
-    sw.add_argument("--save-logs", action="store_true", help="keep every run's log in logs/")
+    sw.add_argument(
+        "--save-logs",
+        action="store_true",
+        help="keep every run's log in "
+        "OUT/logs (the workers write them: with --scheduler, on their disk)",
+    )
     sw.add_argument("--baseline", default="nominal", help="paired differences against this "
                     "controller (default: nominal)")  # fmt: skip
     sw.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")

@@ -120,7 +120,14 @@ def compare(
     for sc in loaded:
         for name in controllers:
             task = tasks[(sc.name, sc.seed, name)]
-            log = Log.load(engine / "logs" / f"{task.task_id}.npz")
+            saved = engine / "logs" / f"{task.task_id}.npz"
+            if not saved.is_file():  # written by a worker that does not share this disk
+                raise MpcPinnError(
+                    f"{saved}: the worker that flew {sc.name} / {name} wrote its log where "
+                    "this machine cannot read it; with --scheduler the workers must share "
+                    "the output folder's filesystem"
+                )
+            log = Log.load(saved)
             stem = f"{sc.name}__{name}" if seeds is None else f"{sc.name}__s{sc.seed}__{name}"
             path = log.save(out / "logs" / f"{stem}.npz")
             config = settings[(sc.name, sc.seed, name)]
