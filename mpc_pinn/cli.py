@@ -194,10 +194,12 @@ def _cadence(args: argparse.Namespace) -> int:
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
     scenarios = args.scenarios or DEFAULT_SCENARIOS
+    workers = 0 if args.workers is None else args.workers
     rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
-                                 seeds=seeds, note=_note)  # fmt: skip
+                                 seeds=seeds, note=_note, workers=workers)  # fmt: skip
     out = output_dir(args.out, "cadence")
-    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds))
+    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
+                        workers=workers)  # fmt: skip
     write_json(out / "cadence.json", {"provenance": record, "runs": rows})
     means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
     print(f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, seeds))}")
@@ -232,10 +234,10 @@ def _variant_study(
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
     rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
-                         deterministic=True, note=_note)  # fmt: skip
+                         deterministic=True, note=_note, workers=args.workers)  # fmt: skip
     out = output_dir(args.out, name)
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
-                        deterministic=studies.DETERMINISTIC)  # fmt: skip
+                        deterministic=studies.DETERMINISTIC, workers=args.workers)  # fmt: skip
     write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
     means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
     names = list(dict.fromkeys(r["scenario"] for r in rows))
@@ -627,6 +629,17 @@ def build_parser() -> argparse.ArgumentParser:
         study.add_argument("--out", help=f"output folder (default: a fresh runs/{name}-TIMESTAMP)")
         study.add_argument("--duration", type=float, help="override each scenario's duration, s")
         study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+        study.add_argument(
+            "--workers",
+            type=int,
+            help="worker processes flying the runs ("
+            + (
+                "default: 0, one after another here, as the runs' update times are measured"
+                if name == "cadence"
+                else "default: one per core; 0: one after another here"
+            )
+            + ")",
+        )
         study.set_defaults(func=func)
 
     sw = sub.add_parser("sweep", parents=[common],
@@ -657,7 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
         "OUT/logs (the workers write them: with --scheduler, on their disk)",
     )
     sw.add_argument("--baseline", default="nominal", help="paired differences against this "
-                    "controller (default: nominal)")  # fmt: skip
+                    "variant: a controller, or with swept keys e.g. 'dob observer.gain=0.5' "
+                    "(default: nominal)")  # fmt: skip
     sw.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
     sw.set_defaults(func=_sweep)
 
@@ -678,6 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--out", help="output folder (default: a fresh runs/tune-observers-…)")
     tune.add_argument("--duration", type=float, help="override each scenario's duration, s")
     tune.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+    tune.add_argument("--workers", type=int, help="worker processes flying the runs (default: "
+                      "one per core; 0: one after another here)")  # fmt: skip
     tune.set_defaults(func=_tune_observers)
 
     fly = sub.add_parser("fly", parents=[common], help="fly one scenario with one controller")

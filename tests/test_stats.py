@@ -147,8 +147,11 @@ def test_paired_matches_ttest_rel_on_common_ok_seeds() -> None:
     assert (dob["diff_ci_low"], dob["diff_ci_high"]) == pytest.approx((ci.low, ci.high))
     assert dob["p_value"] == pytest.approx(t.pvalue, rel=1e-9)
     r = DOB / BASE
-    assert dob["ratio"] == pytest.approx(r.mean(), rel=1e-12)
-    assert (dob["ratio_ci_low"], dob["ratio_ci_high"]) == pytest.approx(_boot(r), rel=1e-12)
+    assert dob["ratio"] == pytest.approx(stats.gmean(r), rel=1e-12)
+    ci = np.exp(_boot(np.log(r)))  # the CI of the mean log-ratio, back to a ratio
+    assert (dob["ratio_ci_low"], dob["ratio_ci_high"]) == pytest.approx(tuple(ci), rel=1e-12)
+    back = _one(paired(table(), baseline="dob"), scenario="A", variant="nominal")
+    assert back["ratio"] == pytest.approx(1 / dob["ratio"], rel=1e-12)  # symmetric
     assert dob["win_rate"] == pytest.approx(7 / 8)
     assert dob["significant"] and dob["diff_ci_high"] < 0
 
@@ -216,7 +219,7 @@ def test_report_writes_markdown_and_figures(tmp_path: Path) -> None:
     t = stats.ttest_rel(DOB, BASE).confidence_interval(CONFIDENCE)
     diff = f"{100 * np.mean(DOB - BASE):+.2f} [{100 * t.low:+.2f}, {100 * t.high:+.2f}]"
     dob_row = next(ln for ln in lines if ln.startswith("| A | dob | 8 |"))
-    assert diff in dob_row and f"{np.mean(DOB / BASE):.2f} [" in dob_row
+    assert diff in dob_row and f"{stats.gmean(DOB / BASE):.2f} [" in dob_row
     assert "88% (7/8)" in dob_row and dob_row.endswith("| ** |")  # survives BH
     same_row = next(ln for ln in lines if ln.startswith("| A | same | 8 |"))
     assert same_row.endswith("|  |")
@@ -228,6 +231,9 @@ def test_report_writes_markdown_and_figures(tmp_path: Path) -> None:
     written = md.read_text()
     assert text in written and "![RMSE per variant](rmse_A.png)" in written
     assert "![paired against dob](paired_dob_A.png)" in written
+    pd.testing.assert_frame_equal(pd.read_csv(out / "stats_paired_dob.csv"),
+                                  paired(table(), "dob"), check_dtype=False)  # fmt: skip
+    assert len(pd.read_csv(out / "stats_groups.csv")) == len(group_stats(table()))
 
 
 def test_report_without_results_table(tmp_path: Path) -> None:

@@ -77,11 +77,14 @@ def test_dask_cluster_gives_the_rows_of_the_same_tasks_run_in_process(tmp_path: 
     tasks = _grid()
     local = sweep(tasks, tmp_path / "local", workers=0)
     dask = sweep(tasks, tmp_path / "dask", workers=2)
-    cols = ["task_id", "variant", "seed", "status", "pos_rmse_m", "pos_max_m", "steps"]
-    a = local[cols].sort_values("task_id").reset_index(drop=True)
-    b = dask[cols].sort_values("task_id").reset_index(drop=True)
+    # Every column but those that time the run on the wall clock.
+    timed = [c for c in local.columns if c.endswith("_wall_s") or "time" in c or "realtime" in c]
+    assert "pos_rmse_m" not in timed and "step_time_s_p99" in timed
+    a = local.drop(columns=timed).sort_values("task_id").reset_index(drop=True)
+    b = dask.drop(columns=timed)[a.columns].sort_values("task_id").reset_index(drop=True)
     pd.testing.assert_frame_equal(a, b)
     assert set(a["status"]) == {"ok"} and len(a) == 4
+    assert a["provenance_hash"].nunique() == 2  # per controller, not per process or command
     assert (tmp_path / "dask" / "grid.json").is_file()
     assert (tmp_path / "dask" / "provenance.json").is_file()
 
@@ -109,12 +112,56 @@ def test_an_interrupted_sweep_keeps_its_rows_and_resumes_without_redoing_them(
     assert sorted(table["task_id"]) == sorted(t.task_id for t in tasks)
 
 
-def test_a_failing_task_is_a_row_and_the_rest_complete(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_failing_task_is_a_row_and_the_rest_complete(tmp_path: Path, workers: int) -> None:
     tasks = [Task("no_such_scenario", "pid", 0, duration_s=1.0), *_grid()[:2]]
-    table = sweep(tasks, tmp_path / "sw", workers=0)
+    table = sweep(tasks, tmp_path / "sw", workers=workers)
     bad = table[table["status"] == "error"]
     assert len(bad) == 1 and "no_such_scenario" in bad["error"].iloc[0]
     assert (table["status"] == "ok").sum() == 2
+
+
+def test_a_sweep_of_failed_runs_only_is_reported(tmp_path: Path) -> None:
+    from mpc_pinn.experiments.sweep_report import report
+
+    tasks = [Task("no_such_scenario", c, 0, duration_s=1.0) for c in ("pid", "nominal")]
+    sweep(tasks, tmp_path / "sw", workers=0)
+    lines, _ = report(tmp_path / "sw", "nominal")
+    assert "| no_such_scenario | pid | 1 | 0 | 0 | 1 |" in "\n".join(lines)
+
+
+def test_part_files_are_never_replaced(tmp_path: Path) -> None:
+    table = ResultTable(tmp_path)
+    first = table.append([{"task_id": "a", "status": "ok"}])
+    second = table.append([{"task_id": "b", "status": "ok"}])
+    first.unlink()  # a part gone: the next must not take the name of the one still there
+    third = table.append([{"task_id": "c", "status": "ok"}])
+    assert third not in (first, second) and second.is_file()
+    assert sorted(table.read()["task_id"]) == ["b", "c"]
+    (table.folder / "part-00009.parquet").write_text("not parquet")
+    with pytest.raises(ConfigError, match=r"part-00009\.parquet"):
+        table.read()
+
+
+def test_edited_scenario_file_or_shared_name_is_refused(tmp_path: Path) -> None:
+    import shutil
+
+    from mpc_pinn.world.catalog import shipped_scenarios
+
+    mine = tmp_path / "mine.toml"
+    shutil.copyfile(str(shipped_scenarios()["square_wind"]), mine)
+    before = expand_grid([str(mine)], ["pid"], [0], duration_s=1.0)
+    assert Path(before[0].scenario).is_absolute()
+    mine.write_text(mine.read_text() + "\n# edited\n")
+    after = expand_grid([str(mine)], ["pid"], [0], duration_s=1.0)
+    assert before[0].task_id != after[0].task_id  # --resume would refuse the changed grid
+    other = tmp_path / "sub" / "square_wind.toml"
+    other.parent.mkdir()
+    shutil.copyfile(mine, other)
+    with pytest.raises(ConfigError, match="share the name 'square_wind'"):
+        expand_grid(["square_wind", str(other)], ["pid"], [0])
+    with pytest.raises(ConfigError, match="cannot go with --scheduler"):
+        sweep(before, tmp_path / "sw", scheduler="tcp://127.0.0.1:1", workers=1)
 
 
 def test_cli_sweep_killed_mid_way_resumes_and_redoes_nothing(tmp_path: Path) -> None:
@@ -139,7 +186,8 @@ def test_cli_sweep_killed_mid_way_resumes_and_redoes_nothing(tmp_path: Path) -> 
     done = subprocess.run([*argv, "--resume"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     table = ResultTable(out).read()
-    assert len(table) == 8 and table["task_id"].is_unique  # nothing ran twice
+    raw = ResultTable(out).raw()  # every row written, superseded ones included
+    assert len(raw) == 8 and raw["task_id"].is_unique  # nothing ran twice
     # The rows from before the kill are untouched (same part files, same numbers).
     merged = table.set_index("task_id").loc[kept["task_id"], "pos_rmse_m"].to_numpy()
     assert (merged == kept["pos_rmse_m"].to_numpy()).all()
@@ -181,6 +229,7 @@ def test_retry_errors_reruns_only_the_failed_runs_and_the_new_row_wins(tmp_path:
     again = sweep(tasks, out, workers=0, resume=True, retry_errors=True,
                   progress=lambda d, n, row: ran.append(row["task_id"]))  # fmt: skip
     assert ran == [tasks[0].task_id]
+    assert len(ResultTable(out).raw()) == 4  # the failed row stays on disk, superseded
     assert len(again) == 3 and set(again["status"]) == {"ok"} and again["task_id"].is_unique
     ok = first[first["status"] == "ok"].set_index("task_id")["pos_rmse_m"]
     assert (again.set_index("task_id").loc[ok.index, "pos_rmse_m"] == ok).all()

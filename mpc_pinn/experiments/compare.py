@@ -135,7 +135,8 @@ def compare(
             if seeds is None or sc.seed == seeds[0]:
                 logs.setdefault(sc.name, []).append(log)
     shutil.rmtree(engine / "logs")  # each log is kept once, under its readable name
-    record = provenance(scenarios=loaded, overrides=overrides, seeds=seeds)
+    record = provenance(scenarios=loaded, overrides=overrides, seeds=seeds, workers=workers,
+                        scheduler=scheduler)  # fmt: skip
     write_json(out / "summary.json", {"provenance": record, "runs": rows})
     for name, group in logs.items():
         plot_paths(group, out / f"paths_{name}.png")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +44,15 @@ def output_dir(out: str | Path | None, stem: str) -> Path:
 
 
 def write_json(path: str | Path, payload: Any) -> Path:
-    """Write ``payload`` as indented JSON (NaN as null, numpy scalars and dataclasses as JSON)."""
+    """Write ``payload`` as indented JSON (NaN as null, numpy scalars and dataclasses as JSON).
+
+    Atomically: the text goes to a temporary file beside ``path`` that then replaces it, so an
+    interrupted write never leaves half a file.
+    """
     path = Path(path)
-    path.write_text(json.dumps(jsonable(payload), indent=1) + "\n")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(jsonable(payload), indent=1) + "\n")
+    os.replace(tmp, path)
     return path
 
 

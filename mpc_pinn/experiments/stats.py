@@ -7,7 +7,8 @@ the metric (by default ``pos_rmse_m``, m). All statistics are over the *ok* runs
 
 Confidence intervals:
 
-* of a mean (``group_stats``) and of a mean ratio (``paired``): 95 % bootstrap with
+* of a mean (``group_stats``) and of a geometric-mean ratio (``paired``, the bootstrap of
+  the mean log-ratio, exponentiated): 95 % bootstrap with
   :func:`scipy.stats.bootstrap`, ``N_RESAMPLES`` resamples from a fresh
   ``numpy.random.default_rng(BOOTSTRAP_SEED)`` per group, method BCa; where BCa is undefined
   (a degenerate sample, e.g. all values equal, whose jackknife has no spread) the percentile
@@ -157,10 +158,11 @@ def paired(
         One row per (group, variant ≠ baseline), sorted by key, columns ``by`` then:
         ``variant``, ``baseline``, ``pairs``; ``mean_diff`` (variant − baseline, the metric's
         unit) with ``diff_ci_low`` / ``diff_ci_high`` (95 % t-interval) and ``p_value`` (two-sided)
-        of :func:`scipy.stats.ttest_rel`; ``ratio`` (mean of the per-seed variant / baseline,
-        NaN if a baseline value is 0) with its 95 % bootstrap CI ``ratio_ci_low`` /
-        ``ratio_ci_high`` and ``ratio_ci_method``; ``win_rate`` (fraction of pairs where the
-        variant is strictly lower); ``significant`` (the difference CI excludes 0);
+        of :func:`scipy.stats.ttest_rel`; ``ratio``, the geometric mean of the per-seed
+        variant / baseline (so that A against B is the inverse of B against A; NaN if a value
+        is not positive) with its 95 % bootstrap CI ``ratio_ci_low`` / ``ratio_ci_high`` (of
+        the mean log-ratio, exponentiated) and ``ratio_ci_method``; ``win_rate`` (fraction of
+        pairs where the variant is strictly lower); ``significant`` (the difference CI excludes 0);
         ``q_value``, the Benjamini-Hochberg adjusted p-value over every comparison of the
         returned table with a p-value, and ``significant_fdr`` (``q_value`` < 1 − confidence:
         the false-discovery rate among the marked ones is held at 5 %). A group without the
@@ -221,10 +223,11 @@ def _compare(v: np.ndarray, b: np.ndarray) -> dict[str, object]:
             ci = t.confidence_interval(CONFIDENCE)
         diff_low, diff_high, p = float(ci.low), float(ci.high), float(t.pvalue)
     ratio, r_low, r_high, r_method = np.nan, np.nan, np.nan, ""
-    if n and np.all(b != 0):
-        r = v / b
-        ratio = float(r.mean())
-        r_low, r_high, r_method = bootstrap_mean_ci(r)
+    if n and np.all(b > 0) and np.all(v > 0):
+        log_r = np.log(v / b)
+        ratio = float(np.exp(log_r.mean()))
+        low, high, r_method = bootstrap_mean_ci(log_r)
+        r_low, r_high = float(np.exp(low)), float(np.exp(high))
     return {
         "pairs": n,
         "mean_diff": float((v - b).mean()) if n else np.nan,

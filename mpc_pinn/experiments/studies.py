@@ -163,12 +163,14 @@ def cadence_study(
     progress: Callable[[str], None] | None = None,
     seeds: Sequence[int | None] = (None,),
     note: Callable[[str], None] | None = None,
+    workers: int | None = 0,
 ) -> list[dict[str, Any]]:
     """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run.
 
     Every other learner setting is the controller's default. The learner's latency is the
     measured update time (a long update spans several control steps), so these runs are not
-    deterministic.
+    deterministic, and they fly one after another by default (``workers=0``): beside another
+    run, every update would take longer and the study would measure the neighbour.
     """
     base = resolve_settings(controller).learner
     hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
@@ -186,7 +188,7 @@ def cadence_study(
         )
         for samples, iterations in cadences
     ]
-    return study(variants, scenarios, seeds, duration_s, progress, note=note)
+    return study(variants, scenarios, seeds, duration_s, progress, note=note, workers=workers)
 
 
 #: Learning rates of the study, for ``pinn-online`` and the hybrid; the first is the paper's.

@@ -7,8 +7,9 @@ cluster at a scheduler address. At most a few tasks per worker are in flight at 
 scheduler holds a short queue however large the grid. A worker process keeps what it builds
 once (the compiled CasADi models are cached per process) for every task it runs.
 
-Results reach the disk as they finish: each batch of finished rows is one Parquet part file
-under ``DIR/results/`` (read the whole table with :meth:`ResultTable.read`). A
+Results reach the disk as they finish: each batch of finished rows (at most a few rows, or
+:data:`FLUSH_S` seconds of them) is one Parquet part file under ``DIR/results/`` (read the
+whole table with :meth:`ResultTable.read`). A
 sweep that is interrupted keeps every finished row, and ``resume=True`` runs only the tasks
 whose ``task_id`` is not in the table yet. A task that raises is a row with ``status =
 "error"`` and the error; it never stops the sweep. The folder also holds the resolved grid
@@ -46,6 +47,9 @@ WORKER_ENV = {
 }
 #: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
 IN_FLIGHT_PER_WORKER = 2
+#: Finished rows wait at most this long (s) before they are written: a sweep killed without
+#: warning (SIGKILL, out of memory) loses at most this much of its finished work.
+FLUSH_S = 5.0
 
 #: Called after each finished task with (tasks done, tasks in all, the task's row).
 SweepProgress = Callable[[int, int, dict[str, Any]], None]
@@ -67,6 +71,8 @@ class Task:
         label: The variant's name where a study names it (default: from ``swept``).
         replicate: Tells apart tasks that are otherwise the same (a study flying one variant
             twice, to see that it flies the same).
+        scenario_sha: A hash of the scenario file's text (:func:`scenario_digest`), so that a
+            sweep resumed after the file changed is refused rather than mixed.
     """
 
     scenario: str
@@ -78,6 +84,7 @@ class Task:
     log_dir: str | None = None
     label: str = ""
     replicate: int = 0
+    scenario_sha: str = ""
 
     @property
     def variant(self) -> str:
@@ -91,17 +98,44 @@ class Task:
     def settings_json(self) -> str:
         """The swept settings as JSON (a table column)."""
         values = dict(self.overrides)
-        return json.dumps({k: values[k] for k in self.swept}, sort_keys=True)
+        return json.dumps(jsonable({k: values[k] for k in self.swept}), sort_keys=True)
+
+    @property
+    def overrides_json(self) -> str:
+        """Every setting the task changes, fixed and swept, as JSON (a table column)."""
+        return json.dumps(jsonable(dict(self.overrides)), sort_keys=True)
+
+    @property
+    def scenario_name(self) -> str:
+        """The scenario's name in the table: its file's stem."""
+        return Path(self.scenario).name.removesuffix(".toml")
 
     @property
     def task_id(self) -> str:
         """A hash of everything that decides the run (not where its log goes)."""
         key = json.dumps(
             [self.scenario, self.controller, self.seed, jsonable(self.overrides),
-             self.duration_s, self.label, self.replicate],
+             self.duration_s, self.label, self.replicate, self.scenario_sha],
             sort_keys=True,
         )  # fmt: skip
         return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def scenario_digest(name_or_path: str) -> tuple[str, str]:
+    """(how a task names the scenario, a hash of its file's text).
+
+    A shipped scenario keeps its bare name (every worker finds it in its own install); a file
+    is named by its absolute path, so that a sweep resumed from another folder is the same grid.
+
+    Raises:
+        ConfigError: No such file or shipped scenario.
+    """
+    from mpc_pinn.world.scenario import resolve_scenario_path
+
+    found = resolve_scenario_path(name_or_path)
+    given = Path(name_or_path)
+    name = str(given.resolve()) if given.is_file() else str(name_or_path)
+    return name, hashlib.sha256(found.read_text().encode()).hexdigest()[:16]
 
 
 def expand_grid(
@@ -120,7 +154,8 @@ def expand_grid(
 
     Raises:
         ConfigError: An unknown controller, a key no controller has, an empty value list, a
-            negative seed or a seed named twice.
+            negative seed or a seed named twice, a missing scenario, or two scenario files
+            of one name (the table tells scenarios apart by name).
     """
     sweep_values = {k: list(v) for k, v in (sweep_values or {}).items()}
     fixed = dict(fixed or {})
@@ -135,6 +170,15 @@ def expand_grid(
         raise ConfigError(f"seeds must be distinct integers >= 0, got {list(seeds)}")
     from mpc_pinn.experiments.registry import resolve_settings
 
+    digests = {str(sc): scenario_digest(str(sc)) for sc in scenarios}
+    stems: dict[str, str] = {}
+    for given, (name, _) in digests.items():
+        stem = Path(name).name.removesuffix(".toml")
+        if stems.setdefault(stem, name) != name:
+            raise ConfigError(
+                f"scenarios {stems[stem]!r} and {given!r} share the name {stem!r}: the table "
+                "could not tell their runs apart (rename one)"
+            )
     tasks = []
     checked: set[tuple[str, str]] = set()
     for scenario, seed, controller in itertools.product(scenarios, seeds, controllers):
@@ -149,8 +193,10 @@ def expand_grid(
                 checked.add(key)
             tasks.append(
                 Task(
-                    str(scenario), controller, int(seed), tuple(sorted(overrides.items())),
-                    tuple(own_swept), duration_s, None if log_dir is None else str(log_dir),
+                    digests[str(scenario)][0], controller, int(seed),
+                    tuple(sorted(overrides.items())), tuple(own_swept), duration_s,
+                    None if log_dir is None else str(log_dir),
+                    scenario_sha=digests[str(scenario)][1],
                 )
             )  # fmt: skip
     ids = [t.task_id for t in tasks]
@@ -175,26 +221,24 @@ def run_task(task: Task) -> dict[str, Any]:
     from mpc_pinn.experiments.runner import run
     from mpc_pinn.world.scenario import load_scenario
 
-    row: dict[str, Any] = {
-        "task_id": task.task_id,
-        "scenario": Path(task.scenario).stem,
-        "controller": task.controller,
-        "variant": task.variant,
-        "seed": task.seed,
-        "settings": task.settings_json,
-        "status": "ok",
-        "error": "",
-    }
+    row = _base_row(task)
     tic = time.perf_counter()
     try:
+        if _in_dask_worker():  # a --scheduler worker may not have the local cluster's env
+            import torch
+
+            torch.set_num_threads(1)
         sc, _ = override_scenario(load_scenario(task.scenario), task.duration_s, task.seed)
         settings = resolve_settings(task.controller, sc, dict(task.overrides), "sweep")
         result = run(sc, controller_factory(task.controller, settings))
         summary = summarize(result)
         record = provenance(scenario=sc, controller_config=settings)
-        record.pop("created", None)
+        row["git_commit"], row["git_dirty"] = record["git_commit"], record["git_dirty"]
+        # What decides the numbers: code, libraries, scenario, settings (not when, where or
+        # by which command line the run was made).
+        decisive = {k: v for k, v in record.items() if k not in ("created", "command", "host")}
         row["provenance_hash"] = hashlib.sha256(
-            json.dumps(record, sort_keys=True, default=str).encode()
+            json.dumps(decisive, sort_keys=True, default=str).encode()
         ).hexdigest()[:16]
         if task.log_dir is not None:
             folder = Path(task.log_dir)
@@ -207,6 +251,31 @@ def run_task(task: Task) -> dict[str, Any]:
         row["traceback"] = traceback.format_exc(limit=8)
     row["task_wall_s"] = time.perf_counter() - tic
     return row
+
+
+def _base_row(task: Task) -> dict[str, Any]:
+    """The columns every row has, whatever became of the run."""
+    return {
+        "task_id": task.task_id,
+        "scenario": task.scenario_name,
+        "controller": task.controller,
+        "variant": task.variant,
+        "seed": task.seed,
+        "settings": task.settings_json,
+        "overrides": task.overrides_json,
+        "status": "ok",
+        "error": "",
+    }
+
+
+def _in_dask_worker() -> bool:
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
 
 
 def _flat(summary: Mapping[str, Any]) -> dict[str, Any]:
@@ -234,7 +303,8 @@ class ResultTable:
 
     def parts(self) -> list[Path]:
         """The part files written so far, in order."""
-        return sorted(self.folder.glob("part-*.parquet"))
+        found = self.folder.glob("part-*.parquet")
+        return sorted(found, key=lambda p: int(p.stem.removeprefix("part-")))
 
     def read(self) -> Any:
         """Every task's newest row so far as a pandas DataFrame (empty if none).
@@ -247,8 +317,15 @@ class ResultTable:
         parts = self.parts()
         if not parts:
             return pd.DataFrame()
-        table = pd.concat([pd.read_parquet(p) for p in parts], ignore_index=True)
+        table = pd.concat([_read_part(p) for p in parts], ignore_index=True)
         return table.drop_duplicates("task_id", keep="last").reset_index(drop=True)
+
+    def raw(self) -> Any:
+        """Every row of every part, superseded ones included (to audit what ran)."""
+        import pandas as pd
+
+        parts = self.parts()
+        return pd.concat([_read_part(p) for p in parts], ignore_index=True) if parts else None
 
     def finished(self, ok_only: bool = False) -> set[str]:
         """The task ids that have a row (``ok_only``: a row that did not fail)."""
@@ -266,12 +343,33 @@ class ResultTable:
         import pandas as pd
 
         self.folder.mkdir(parents=True, exist_ok=True)
-        index = len(self.parts())
-        path = self.folder / f"part-{index:05d}.parquet"
-        tmp = self.folder / f".{path.name}.tmp"  # outside the part-*.parquet glob
+        tmp = self.folder / f".part-{os.getpid()}-{time.monotonic_ns()}.tmp"  # not globbed
         pd.DataFrame(list(rows)).to_parquet(tmp, index=False)
-        os.replace(tmp, path)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        parts = self.parts()
+        index = 1 + max((int(p.stem.removeprefix("part-")) for p in parts), default=-1)
+        while True:  # claim the next free name: never replace a part, even beside a rival
+            path = self.folder / f"part-{index:05d}.parquet"
+            try:
+                os.link(tmp, path)
+                break
+            except FileExistsError:
+                index += 1
+        tmp.unlink()
         return path
+
+
+def _read_part(path: Path) -> Any:
+    import pandas as pd
+
+    try:
+        return pd.read_parquet(path)
+    except Exception as err:  # a foreign or damaged file: say which, lose nothing else
+        raise ConfigError(
+            f"{path}: not a readable part of a results table ({type(err).__name__}: {err}); "
+            "move it away and --resume runs its tasks again"
+        ) from err
 
 
 def sweep(
@@ -316,9 +414,11 @@ def sweep(
         )
     if workers is not None and workers < 0:
         raise ConfigError(f"--workers must be >= 0, got {workers}")
+    if workers is not None and scheduler is not None:
+        raise ConfigError("--workers sizes a local cluster: it cannot go with --scheduler")
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "grid.json").is_file():
-        before = {t["task_id"] for t in json.loads((out / "grid.json").read_text())["tasks"]}
+        before = {t["task_id"] for t in _read_json(out / "grid.json").get("tasks", [])}
         if before != {t.task_id for t in tasks}:
             raise ConfigError(
                 f"--resume: the grid differs from the one {out} was started with (scenarios, "
@@ -326,10 +426,25 @@ def sweep(
             )
     skip = table.finished(ok_only=True) if retry_errors else done
     todo = [t for t in tasks if t.task_id not in skip]
-    write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
-        {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
-    ]})  # fmt: skip
-    write_json(out / "provenance.json", provenance(scheduler=scheduler, workers=workers))
+    if not (out / "grid.json").is_file():
+        write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
+            {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
+        ]})  # fmt: skip
+    started = provenance(scheduler=scheduler, workers=workers)
+    if (out / "provenance.json").is_file():  # the first start's record stays; each resume's too
+        first = _read_json(out / "provenance.json")
+        if (first.get("git_commit"), first.get("git_dirty")) != (
+            started["git_commit"],
+            started["git_dirty"],
+        ):
+            log.warning("resuming %s with other code (git %s, dirty %s) than it began with "
+                        "(git %s, dirty %s): each row's git_commit says which made it", out,
+                        started["git_commit"], started["git_dirty"], first.get("git_commit"),
+                        first.get("git_dirty"))  # fmt: skip
+        n = len(list(out.glob("provenance-resume-*.json")))
+        write_json(out / f"provenance-resume-{n + 1}.json", started)
+    else:
+        write_json(out / "provenance.json", started)
     if resume and done:
         log.info("resuming %s: %d of %d task(s) already finished", out, len(done), len(tasks))
     if retry_errors and len(skip) < len(done):
@@ -347,6 +462,16 @@ def sweep(
     return table.read()
 
 
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{path}: not readable JSON ({err})") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a JSON object")
+    return data
+
+
 class _Collector:
     """Rows as they finish: counted, reported, written a part file at a time."""
 
@@ -362,6 +487,7 @@ class _Collector:
         self.flush = flush or 4
         self.explicit_flush = flush is not None
         self.rows: list[dict[str, Any]] = []
+        self.last_write = time.monotonic()
 
     def add(self, row: dict[str, Any]) -> None:
         self.done += 1
@@ -369,7 +495,7 @@ class _Collector:
         if row["status"] != "ok":
             log.warning("%s / %s seed %s failed: %s", row["scenario"], row["variant"],
                         row["seed"], row["error"])  # fmt: skip
-        if len(self.rows) >= self.flush:
+        if len(self.rows) >= self.flush or time.monotonic() - self.last_write >= FLUSH_S:
             self.write()
         if self.progress is not None:
             self.progress(self.done, self.total, row)
@@ -377,64 +503,73 @@ class _Collector:
     def write(self) -> None:
         self.table.append(self.rows)
         self.rows = []
+        self.last_write = time.monotonic()
 
 
 def _run_on_dask(
     todo: Sequence[Task], scheduler: str | None, workers: int | None, collector: _Collector
 ) -> None:
+    import dask
     from distributed import Client, LocalCluster, as_completed
+    from distributed.system import CPU_COUNT  # the cores this process may use (cgroups too)
 
     # Dask's own INFO lines (connections, worker starts) are not the sweep's progress.
     dask_log = logging.getLogger("distributed")
+    level = dask_log.level
     if dask_log.getEffectiveLevel() < logging.WARNING and not log.isEnabledFor(logging.DEBUG):
         dask_log.setLevel(logging.WARNING)
-    import dask
-
+    # For the cluster's whole life, as a nanny reads them each time it (re)starts a worker:
+    # non-daemonic workers (a run with learner.mode = "process" starts a child process), and
+    # one thread each for the BLAS libraries before they load.
+    config = {
+        "distributed.worker.daemon": False,
+        "distributed.nanny.pre-spawn-environ": {
+            **dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_ENV
+        },
+    }  # fmt: skip
     cluster = None
-    if scheduler is None:
-        n = workers or os.cpu_count() or 1
-        # Non-daemonic workers: a run with learner.mode = "process" starts a child process.
-        with dask.config.set({"distributed.worker.daemon": False}):
-            cluster = LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                env=WORKER_ENV,
-            )  # fmt: skip
     try:
-        with Client(cluster if cluster is not None else scheduler) as client:
-            n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
-            if not collector.explicit_flush:
-                collector.flush = max(n_workers, 4)
-            pending = iter(todo)
-            window = IN_FLIGHT_PER_WORKER * n_workers
-            owner: dict[Any, Task] = {}
+        with dask.config.set(config):
+            if scheduler is None:
+                cluster = LocalCluster(
+                    n_workers=workers or CPU_COUNT or 1, threads_per_worker=1, processes=True,
+                    dashboard_address=None,
+                )  # fmt: skip
+            with Client(cluster if cluster is not None else scheduler) as client:
+                info = client.scheduler_info().get("workers", {})
+                slots = max(sum(int(w.get("nthreads", 1)) for w in info.values()), 1)
+                if not collector.explicit_flush:
+                    collector.flush = max(slots, 4)
+                pending = iter(todo)
+                owner: dict[Any, Task] = {}
 
-            def submit(task: Task) -> Any:
-                future = client.submit(run_task, task, pure=False)
-                owner[future.key] = task
-                return future
+                def submit(task: Task) -> Any:
+                    future = client.submit(run_task, task, pure=False)
+                    owner[future.key] = task
+                    return future
 
-            futures = as_completed([submit(t) for t in itertools.islice(pending, window)])
-            for future in futures:
-                collector.add(_row_of(future, owner.pop(future.key)))
-                nxt = next(pending, None)
-                if nxt is not None:
-                    futures.add(submit(nxt))
+                window = IN_FLIGHT_PER_WORKER * slots
+                futures = as_completed([submit(t) for t in itertools.islice(pending, window)])
+                for future in futures:
+                    collector.add(_row_of(future, owner.pop(future.key)))
+                    nxt = next(pending, None)
+                    if nxt is not None:
+                        futures.add(submit(nxt))
     finally:
         if cluster is not None:
             cluster.close()
+        dask_log.setLevel(level)
 
 
 def _row_of(future: Any, task: Task) -> dict[str, Any]:
-    """A finished future's row; a task lost with its worker becomes an error row too."""
+    """A finished future's row; a task lost with its worker (or cancelled) is an error row."""
     try:
         return future.result()
-    except Exception as err:  # run_task never raises: this is the cluster failing the task
-        return {
-            "task_id": task.task_id, "scenario": Path(task.scenario).stem,
-            "controller": task.controller, "variant": task.variant, "seed": task.seed,
-            "settings": task.settings_json, "status": "error",
-            "error": f"{type(err).__name__}: {err}",
-        }  # fmt: skip
+    except Exception as err:  # run_task never raises: the cluster failed it (a lost worker,
+        # KilledWorker, or FutureCancelledError, which is an Exception too)
+        row = _base_row(task)
+        row.update(status="error", error=f"{type(err).__name__}: {err}")
+        return row
 
 
 def values_of(text: str) -> list[Any]:

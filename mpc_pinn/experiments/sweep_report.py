@@ -52,6 +52,11 @@ def read_results(sweep_dir: str | Path) -> pd.DataFrame:
     df = table.read().reset_index(drop=True)
     if df.empty:
         raise ConfigError(f"the results table in {results} has no rows")
+    # A table of failed runs only has no summary columns: the statistics count them as errors.
+    if "crashed" not in df.columns:
+        df["crashed"] = False
+    if METRIC not in df.columns:
+        df[METRIC] = float("nan")
     return df
 
 
@@ -67,7 +72,9 @@ def report(
 
     Returns:
         The Markdown lines (group table, then a paired table and a verdict per baseline; the
-        figure links are in ``report.md`` only) and the path of ``report.md``.
+        figure links are in ``report.md`` only) and the path of ``report.md``. Beside it:
+        ``stats_groups.csv`` and ``stats_paired_BASELINE.csv`` (metric in m, as in the table)
+        and the figures.
 
     Raises:
         ConfigError: No results table in ``sweep_dir``, or a baseline that is not a variant
@@ -104,6 +111,9 @@ def report(
                 name = f"paired_{_slug(b)}_{_slug(scenario)}.png"
                 path = plot_paired(p, b, scenario, out / name)
                 figures += [f"![paired against {b}]({path.name})", ""]
+    groups.to_csv(out / "stats_groups.csv", index=False)  # the numbers, for other tools
+    for b in baselines:
+        pairs[b].to_csv(out / f"stats_paired_{_slug(b)}.csv", index=False)
     md = out / "report.md"
     md.write_text("\n".join([*lines, "", *figures]))
     return lines, md
@@ -132,7 +142,8 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
         "",
         f"Per seed on which both ran ok: difference variant − {baseline} in cm (negative: "
         f"lower RMSE than {baseline}) with its {CONFIDENCE:.0%} t-interval and p-value "
-        f"(paired t-test); ratio variant / {baseline} (mean over the seeds) with a bootstrap CI; "
+        f"(paired t-test); ratio variant / {baseline} (geometric mean over the seeds) with a "
+        "bootstrap CI; "
         f"win rate: the fraction of seeds where the variant is lower. `*`: the difference CI "
         f"excludes 0; `**`: and it survives the Benjamini-Hochberg correction for the "
         f"{len(pairs)} comparisons of this table (q < {1 - CONFIDENCE:.2f}, q the adjusted p).",
