@@ -221,6 +221,8 @@ def test_report_writes_markdown_and_figures(tmp_path: Path) -> None:
     dob_row = next(ln for ln in lines if ln.startswith("| A | dob | 8 |"))
     assert diff in dob_row and f"{stats.gmean(DOB / BASE):.2f} [" in dob_row
     assert "88% (7/8)" in dob_row and dob_row.endswith("| ** |")  # survives BH
+    wide = next(ln for ln in lines if ln.startswith("| dob | "))  # the overview's row
+    assert wide.split(" | ")[1] == f"{x.mean():.2f} [{ci[0]:.2f}, {ci[1]:.2f}]<br>Δnominal {diff}**"
     same_row = next(ln for ln in lines if ln.startswith("| A | same | 8 |"))
     assert same_row.endswith("|  |")
     assert "## Paired against nominal" in text and "## Paired against dob" in text

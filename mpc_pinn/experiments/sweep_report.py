@@ -94,6 +94,10 @@ def report(
         f"({N_RESAMPLES} resamples, {BOOTSTRAP_METHOD}; {FALLBACK_METHOD} where {BOOTSTRAP_METHOD}"
         " is undefined). Crashed and failed runs are counted, never averaged in.",
         "",
+        *overview(groups, pairs, list(dict.fromkeys(df["variant"]))),
+        "",
+        "## Per scenario and variant",
+        "",
         *group_table(groups),
     ]
     for b in baselines:
@@ -117,6 +121,51 @@ def report(
     md = out / "report.md"
     md.write_text("\n".join([*lines, "", *figures]))
     return lines, md
+
+
+def overview(
+    groups: pd.DataFrame, pairs: dict[str, pd.DataFrame], variants: Sequence[str]
+) -> list[str]:
+    """Markdown lines: variants × scenarios, the mean RMSE [CI] and each paired difference.
+
+    One cell per (variant, scenario): ``mean [CI]`` in cm, then per baseline the paired
+    difference in cm with its CI and the marks of :func:`paired_section` (`*`, `**`).
+    """
+    scenarios = sorted(set(groups["scenario"]))
+    cell = {(r.variant, r.scenario): r for r in groups.itertuples(index=False)}
+    lines = [
+        "## Overview",
+        "",
+        f"Position RMSE, cm: mean [{CONFIDENCE:.0%} CI] over the ok runs"
+        + "".join(f"; Δ{b}: the paired difference against {b}, cm [CI]" for b in pairs)
+        + " (`*` the CI excludes 0, `**` and it survives the Benjamini-Hochberg correction).",
+        "",
+        "| variant | " + " | ".join(scenarios) + " |",
+        "|" + "---|" * (len(scenarios) + 1),
+    ]
+    diffs = {
+        b: {(r.variant, r.scenario): r for r in p.itertuples(index=False)} for b, p in pairs.items()
+    }
+    for v in variants:
+        texts = []
+        for sc in scenarios:
+            g = cell.get((v, sc))
+            if g is None:
+                texts.append("–")
+                continue
+            parts = [f"{_num(CM * g.mean)} {_ci(CM * g.ci_low, CM * g.ci_high)}"]
+            for b, d in diffs.items():
+                r = d.get((v, sc))
+                if r is None or not np.isfinite(r.mean_diff):
+                    continue
+                mark = "**" if r.significant and r.significant_fdr else "*" if r.significant else ""
+                parts.append(
+                    f"Δ{b} {CM * r.mean_diff:+.2f} "
+                    f"{_ci(CM * r.diff_ci_low, CM * r.diff_ci_high, sign=True)}{mark}"
+                )
+            texts.append("<br>".join(parts))
+        lines.append(f"| {v} | " + " | ".join(texts) + " |")
+    return lines
 
 
 def group_table(groups: pd.DataFrame) -> list[str]:
