@@ -28,13 +28,16 @@ import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
 from mpc_pinn.tables import has_key
+
+if TYPE_CHECKING:  # pandas loads with the first table, not with the module
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -306,7 +309,7 @@ class ResultTable:
         found = self.folder.glob("part-*.parquet")
         return sorted(found, key=lambda p: int(p.stem.removeprefix("part-")))
 
-    def read(self) -> Any:
+    def read(self) -> pd.DataFrame:
         """Every task's newest row so far as a pandas DataFrame (empty if none).
 
         A task rerun with ``retry_errors`` has its failed row in an earlier part and its new
@@ -320,7 +323,7 @@ class ResultTable:
         table = pd.concat([_read_part(p) for p in parts], ignore_index=True)
         return table.drop_duplicates("task_id", keep="last").reset_index(drop=True)
 
-    def raw(self) -> Any:
+    def raw(self) -> pd.DataFrame | None:
         """Every row of every part, superseded ones included (to audit what ran)."""
         import pandas as pd
 
@@ -360,7 +363,7 @@ class ResultTable:
         return path
 
 
-def _read_part(path: Path) -> Any:
+def _read_part(path: Path) -> pd.DataFrame:
     import pandas as pd
 
     try:
@@ -382,7 +385,7 @@ def sweep(
     flush_every: int | None = None,
     grid: Mapping[str, Any] | None = None,
     retry_errors: bool = False,
-) -> Any:
+) -> pd.DataFrame:
     """Run ``tasks``, writing rows as they finish; the whole table as a DataFrame.
 
     Args:
