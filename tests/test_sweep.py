@@ -17,6 +17,7 @@ from mpc_pinn.experiments.sweep import (
     parse_sweep_sets,
     sweep,
     values_of,
+    wall_clock_columns,
 )
 
 DET = {"mpc.osqp.time_limit_s": 0.0}  # deterministic MPCs: no wall-clock limit on the QP
@@ -78,13 +79,16 @@ def test_dask_cluster_gives_the_rows_of_the_same_tasks_run_in_process(tmp_path: 
     local = sweep(tasks, tmp_path / "local", workers=0)
     dask = sweep(tasks, tmp_path / "dask", workers=2)
     # Every column but those that time the run on the wall clock.
-    timed = [c for c in local.columns if c.endswith("_wall_s") or "time" in c or "realtime" in c]
-    assert "pos_rmse_m" not in timed and "step_time_s_p99" in timed
+    timed = wall_clock_columns(local.columns)
+    assert {"step_ms_p99", "qp_ms_p50", "task_wall_s"} <= set(timed)
+    assert not {"pos_rmse_m", "sim_time_s", "qp_iter_max"} & set(timed)
     a = local.drop(columns=timed).sort_values("task_id").reset_index(drop=True)
     b = dask.drop(columns=timed)[a.columns].sort_values("task_id").reset_index(drop=True)
     pd.testing.assert_frame_equal(a, b)
     assert set(a["status"]) == {"ok"} and len(a) == 4
-    assert a["provenance_hash"].nunique() == 2  # per controller, not per process or command
+    # The hash is of the run's inputs (code, scenario with its seed, settings), equal in-process
+    # and on Dask (the frames above), not of the process or the command line.
+    assert a["provenance_hash"].nunique() == len(a)
     assert (tmp_path / "dask" / "grid.json").is_file()
     assert (tmp_path / "dask" / "provenance.json").is_file()
 

@@ -256,6 +256,20 @@ def run_task(task: Task) -> dict[str, Any]:
     return row
 
 
+def wall_clock_columns(columns: Iterable[str]) -> list[str]:
+    """The columns of a results table that time the run on the wall clock.
+
+    Two runs of one task differ in these alone when the run is deterministic (QP time limit
+    off, fixed learner latency): compare tables without them.
+    """
+    exact = {"wall_time_s", "realtime_factor", "task_wall_s", "deadline_misses"}
+    return [
+        c for c in columns
+        if c in exact or c.endswith(("_ms_p50", "_ms_p99", "_ms_max"))
+        or c.startswith("learner_update_s")
+    ]  # fmt: skip
+
+
 def _base_row(task: Task) -> dict[str, Any]:
     """The columns every row has, whatever became of the run."""
     return {
@@ -513,8 +527,8 @@ def _run_on_dask(
     todo: Sequence[Task], scheduler: str | None, workers: int | None, collector: _Collector
 ) -> None:
     import dask
+    from dask.system import CPU_COUNT  # the cores this process may use (affinity, cgroups)
     from distributed import Client, LocalCluster, as_completed
-    from distributed.system import CPU_COUNT  # the cores this process may use (cgroups too)
 
     # Dask's own INFO lines (connections, worker starts) are not the sweep's progress.
     dask_log = logging.getLogger("distributed")
@@ -537,6 +551,9 @@ def _run_on_dask(
                 cluster = LocalCluster(
                     n_workers=workers or CPU_COUNT or 1, threads_per_worker=1, processes=True,
                     dashboard_address=None,
+                    # No dashboard, and its HTTP routes on a free port: two sweeps at once
+                    # would otherwise both ask for 8787, and the second warn.
+                    scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
                 )  # fmt: skip
             with Client(cluster if cluster is not None else scheduler) as client:
                 info = client.scheduler_info().get("workers", {})
