@@ -272,3 +272,11 @@ def test_q_values_are_benjamini_hochberg_over_the_table() -> None:
     assert (p.loc[tested, "q_value"] >= p.loc[tested, "p_value"]).all()
     assert np.isnan(_one(p, scenario="C", variant="dob")["q_value"])
     assert list(p["significant_fdr"]) == list(p["q_value"] < 0.05)
+
+
+def test_small_differences_keep_three_decimals() -> None:
+    from mpc_pinn.experiments.sweep_report import _diff
+
+    assert _diff(0.004, 0.001, 0.007) == "+0.004 [+0.001, +0.007]"  # not "+0.00 [+0.00, +0.00]"
+    assert _diff(-0.43, -0.77, -0.08) == "-0.43 [-0.77, -0.08]"
+    assert _diff(float("nan"), float("nan"), float("nan")) == "–"

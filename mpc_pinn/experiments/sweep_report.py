@@ -159,10 +159,8 @@ def overview(
                 if r is None or not np.isfinite(r.mean_diff):
                     continue
                 mark = "**" if r.significant and r.significant_fdr else "*" if r.significant else ""
-                parts.append(
-                    f"Δ{b} {CM * r.mean_diff:+.2f} "
-                    f"{_ci(CM * r.diff_ci_low, CM * r.diff_ci_high, sign=True)}{mark}"
-                )
+                diff = _diff(CM * r.mean_diff, CM * r.diff_ci_low, CM * r.diff_ci_high)
+                parts.append(f"Δ{b} {diff}{mark}")
             texts.append("<br>".join(parts))
         lines.append(f"| {v} | " + " | ".join(texts) + " |")
     return lines
@@ -201,11 +199,10 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
         "|" + "---|" * 9,
     ]
     for r in pairs.itertuples(index=False):
-        diff = f"{CM * r.mean_diff:+.2f}" if np.isfinite(r.mean_diff) else "–"
         ratio = f"{r.ratio:.2f}" if np.isfinite(r.ratio) else "–"
         lines.append(
             f"| {r.scenario} | {r.variant} | {r.pairs} | "
-            f"{diff} {_ci(CM * r.diff_ci_low, CM * r.diff_ci_high, sign=True)} | "
+            f"{_diff(CM * r.mean_diff, CM * r.diff_ci_low, CM * r.diff_ci_high)} | "
             f"{_p(r.p_value)} | {_p(r.q_value)} | {ratio} "
             f"{_ci(r.ratio_ci_low, r.ratio_ci_high)} | {_win(r.win_rate, r.pairs)} | "
             f"{'**' if r.significant and r.significant_fdr else '*' if r.significant else ''} |"
@@ -303,11 +300,20 @@ def _num(x: float) -> str:
     return f"{x:.2f}" if np.isfinite(x) else "–"
 
 
-def _ci(low: float, high: float, sign: bool = False) -> str:
+def _ci(low: float, high: float) -> str:
     if not (np.isfinite(low) and np.isfinite(high)):
         return "[–]"
-    f = "+.2f" if sign else ".2f"
-    return f"[{low:{f}}, {high:{f}}]"
+    return f"[{low:.2f}, {high:.2f}]"
+
+
+def _diff(d: float, low: float, high: float) -> str:
+    """``+0.12 [+0.05, +0.20]``, with three decimals where two would round it all to 0."""
+    if not np.isfinite(d):
+        return "–"
+    finite = [abs(x) for x in (d, low, high) if np.isfinite(x)]
+    f = "+.3f" if max(finite) < 0.1 else "+.2f"
+    ci = f"[{low:{f}}, {high:{f}}]" if np.isfinite(low) and np.isfinite(high) else "[–]"
+    return f"{d:{f}} {ci}"
 
 
 def _p(p: float) -> str:
