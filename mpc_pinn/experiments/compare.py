@@ -24,6 +24,7 @@ from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error, summarize
 from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+from mpc_pinn.experiments.plots import save_figure
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario
@@ -243,7 +244,7 @@ def plot_paths(logs: Sequence[Log], path: Path) -> Path:
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     fig.suptitle(f"{logs[0].scenario}: paths (x-y, m) against the reference (dashed)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_errors(logs: Sequence[Log], path: Path) -> Path:
@@ -256,7 +257,7 @@ def plot_errors(logs: Sequence[Log], path: Path) -> Path:
     ax.set(xlabel="t [s]", ylabel="|position error| [cm]", title=f"{logs[0].scenario}")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, ncol=4)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_step_times(logs: Sequence[Log], path: Path) -> Path:
@@ -272,11 +273,4 @@ def plot_step_times(logs: Sequence[Log], path: Path) -> Path:
     )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y", which="both")
-    return _save(fig, path)
-
-
-def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

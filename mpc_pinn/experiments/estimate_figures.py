@@ -12,14 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-
-def _save(fig: plt.Figure, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+from mpc_pinn.experiments.plots import save_figure
 
 
 def plot_training(histories: Mapping[str, Sequence[Mapping[str, float]]], path: str | Path) -> Path:
@@ -43,7 +36,7 @@ def plot_training(histories: Mapping[str, Sequence[Mapping[str, float]]], path: 
     for a in (ax, axe):
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_velocity_prediction(
@@ -60,7 +53,7 @@ def plot_velocity_prediction(
     axes[0].legend(fontsize=8, ncol=4)
     axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_errors(
@@ -84,7 +77,7 @@ def plot_errors(
     axes[0].legend(fontsize=8, ncol=4)
     axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_summary_bars(runs: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
@@ -102,4 +95,4 @@ def plot_summary_bars(runs: Sequence[Mapping[str, Any]], path: str | Path) -> Pa
         ax.set_xticks(range(len(rs)), labels, fontsize=7)
         ax.set(ylabel="velocity RMSE [mm/s]", title=wind)
         ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

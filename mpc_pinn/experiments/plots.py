@@ -50,7 +50,7 @@ def plot_path(log: Log, path: str | Path) -> Path:
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
     fig.suptitle(_title(log))
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_error(log: Log, path: str | Path) -> Path:
@@ -72,7 +72,7 @@ def plot_error(log: Log, path: str | Path) -> Path:
     axu.grid(alpha=0.3)
     axu.legend(loc="upper right", ncol=5, fontsize=8)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def save_run_plots(log: Log, out_dir: str | Path) -> list[Path]:
@@ -81,9 +81,11 @@ def save_run_plots(log: Log, out_dir: str | Path) -> list[Path]:
     return [plot_path(log, out / "path.png"), plot_error(log, out / "error.png")]
 
 
-def _save(fig: plt.Figure, path: str | Path) -> Path:
+def save_figure(fig: plt.Figure, path: str | Path) -> Path:
+    """Lay ``fig`` out tightly, write it to ``path`` (PNG, 110 dpi, folders made), close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

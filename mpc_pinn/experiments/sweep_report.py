@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.plots import save_figure
 from mpc_pinn.experiments.stats import (
     BOOTSTRAP_METHOD,
     CONFIDENCE,
@@ -258,7 +259,7 @@ def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Pat
     scenario = runs["scenario"].iloc[0]
     ax.set(ylabel="position RMSE [cm]", title=f"{scenario}: RMSE per variant (ok runs, seeds)")
     ax.grid(alpha=0.3, axis="y")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_paired(pairs: pd.DataFrame, baseline: str, scenario: str, path: Path) -> Path:
@@ -281,14 +282,7 @@ def plot_paired(pairs: pd.DataFrame, baseline: str, scenario: str, path: Path) -
         title=f"{scenario}: paired against {baseline} (red: CI excludes 0)",
     )
     ax.grid(alpha=0.3, axis="x")
-    return _save(fig, path)
-
-
-def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _slug(name: str) -> str:
