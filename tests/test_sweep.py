@@ -89,6 +89,10 @@ def test_dask_cluster_gives_the_rows_of_the_same_tasks_run_in_process(tmp_path: 
     # The hash is of the run's inputs (code, scenario with its seed, settings), equal in-process
     # and on Dask (the frames above), not of the process or the command line.
     assert a["provenance_hash"].nunique() == len(a)
+    # Two controllers of one settings class (nominal, oracle) on one run differ in the hash.
+    pair = expand_grid(["square_wind"], ["nominal", "oracle"], [0], fixed=DET, duration_s=0.5)
+    rows = sweep(pair, tmp_path / "pair", workers=0)
+    assert rows["provenance_hash"].nunique() == 2
     assert (tmp_path / "dask" / "grid.json").is_file()
     assert (tmp_path / "dask" / "provenance.json").is_file()
 
@@ -204,8 +208,8 @@ def test_resume_refuses_a_different_grid_and_reports_read_every_part(tmp_path: P
     out = tmp_path / "sw"
     # The first part holds only a failed run: its columns are not those of the later parts.
     tasks = [Task("no_such_scenario", "nominal", 0, duration_s=1.0), *_grid()]
-    sweep(tasks, out, workers=0)
-    assert len(ResultTable(out).parts()) == len(tasks)
+    sweep(tasks, out, workers=0, flush_every=1)
+    assert len(ResultTable(out).parts()) == 1  # one part per row, merged when the sweep ended
     with pytest.raises(ConfigError, match="grid differs"):
         sweep(_grid()[:2], out, workers=0, resume=True)
     lines, path = report(out, "nominal")

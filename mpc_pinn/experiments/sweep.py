@@ -7,9 +7,9 @@ cluster at a scheduler address. At most a few tasks per worker are in flight at 
 scheduler holds a short queue however large the grid. A worker process keeps what it builds
 once (the compiled CasADi models are cached per process) for every task it runs.
 
-Results reach the disk as they finish: each batch of finished rows (at most a few rows, or
-:data:`FLUSH_S` seconds of them) is one Parquet part file under ``DIR/results/`` (read the
-whole table with :meth:`ResultTable.read`). A
+Results reach the disk as they finish: each finished row is at once a Parquet part file under
+``DIR/results/``, and a sweep that completes merges its parts into one (read the whole table
+with :meth:`ResultTable.read`). A
 sweep that is interrupted keeps every finished row, and ``resume=True`` runs only the tasks
 whose ``task_id`` is not in the table yet. A task that raises is a row with ``status =
 "error"`` and the error; it never stops the sweep. The folder also holds the resolved grid
@@ -50,9 +50,6 @@ WORKER_ENV = {
 }
 #: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
 IN_FLIGHT_PER_WORKER = 2
-#: Finished rows wait at most this long (s) before they are written: a sweep killed without
-#: warning (SIGKILL, out of memory) loses at most this much of its finished work.
-FLUSH_S = 5.0
 
 #: Called after each finished task with (tasks done, tasks in all, the task's row).
 SweepProgress = Callable[[int, int, dict[str, Any]], None]
@@ -235,7 +232,7 @@ def run_task(task: Task) -> dict[str, Any]:
         settings = resolve_settings(task.controller, sc, dict(task.overrides), "sweep")
         result = run(sc, controller_factory(task.controller, settings))
         summary = summarize(result)
-        record = provenance(scenario=sc, controller_config=settings)
+        record = provenance(scenario=sc, controller=task.controller, controller_config=settings)
         row["git_commit"], row["git_dirty"] = record["git_commit"], record["git_dirty"]
         # What decides the numbers: code, libraries, scenario, settings (not when, where or
         # by which command line the run was made).
@@ -338,11 +335,26 @@ class ResultTable:
         return table.drop_duplicates("task_id", keep="last").reset_index(drop=True)
 
     def raw(self) -> pd.DataFrame | None:
-        """Every row of every part, superseded ones included (to audit what ran)."""
+        """Every row of every part in order, superseded ones included (to audit what ran)."""
         import pandas as pd
 
         parts = self.parts()
         return pd.concat([_read_part(p) for p in parts], ignore_index=True) if parts else None
+
+    def compact(self) -> Path | None:
+        """Merge the part files into one, every row kept in order (superseded ones too).
+
+        The merged part is written first, under the next free index, and the old parts are
+        removed after: an interruption in between leaves each row twice, which :meth:`read`
+        resolves (the later copy is the same row).
+        """
+        parts = self.parts()
+        if len(parts) < 2:
+            return None
+        merged = self._write(self.raw())
+        for p in parts:
+            p.unlink()
+        return merged
 
     def finished(self, ok_only: bool = False) -> set[str]:
         """The task ids that have a row (``ok_only``: a row that did not fail)."""
@@ -359,9 +371,12 @@ class ResultTable:
             return None
         import pandas as pd
 
+        return self._write(pd.DataFrame(list(rows)))
+
+    def _write(self, frame: pd.DataFrame) -> Path:
         self.folder.mkdir(parents=True, exist_ok=True)
         tmp = self.folder / f".part-{os.getpid()}-{time.monotonic_ns()}.tmp"  # not globbed
-        pd.DataFrame(list(rows)).to_parquet(tmp, index=False)
+        frame.to_parquet(tmp, index=False)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         parts = self.parts()
@@ -411,7 +426,8 @@ def sweep(
         resume: Run only the tasks without a row; without it a folder that already has rows
             is refused (so that two grids never mix).
         progress: Called after every finished task.
-        flush_every: Rows per part file (default: the number of workers, at least 4).
+        flush_every: Rows per part file while the sweep runs (default 1: a sweep killed
+            without warning, by SIGKILL or out of memory, loses only the runs in flight).
         grid: The grid's description for ``grid.json`` (scenarios, controllers, seeds, …).
         retry_errors: With ``resume``, also rerun the tasks whose row is an error (their new
             row supersedes the old one; see :meth:`ResultTable.read`).
@@ -466,16 +482,16 @@ def sweep(
         log.info("resuming %s: %d of %d task(s) already finished", out, len(done), len(tasks))
     if retry_errors and len(skip) < len(done):
         log.info("retrying %d failed run(s)", len(done) - len(skip))
-    collector = _Collector(table, len(tasks), len(tasks) - len(todo), progress, flush_every)
+    collector = _Collector(table, len(tasks), len(tasks) - len(todo), progress, flush_every or 1)
     try:
         if workers == 0:
-            collector.flush = flush_every or 1
             for task in todo:
                 collector.add(run_task(task))
         elif todo:
             _run_on_dask(todo, scheduler, workers, collector)
     finally:
         collector.write()  # whatever finished before an interruption is kept
+    table.compact()
     return table.read()
 
 
@@ -498,13 +514,11 @@ class _Collector:
         total: int,
         done: int,
         progress: SweepProgress | None,
-        flush: int | None,
+        flush: int,
     ) -> None:
         self.table, self.total, self.done, self.progress = table, total, done, progress
-        self.flush = flush or 4
-        self.explicit_flush = flush is not None
+        self.flush = flush
         self.rows: list[dict[str, Any]] = []
-        self.last_write = time.monotonic()
 
     def add(self, row: dict[str, Any]) -> None:
         self.done += 1
@@ -512,7 +526,7 @@ class _Collector:
         if row["status"] != "ok":
             log.warning("%s / %s seed %s failed: %s", row["scenario"], row["variant"],
                         row["seed"], row["error"])  # fmt: skip
-        if len(self.rows) >= self.flush or time.monotonic() - self.last_write >= FLUSH_S:
+        if len(self.rows) >= self.flush:
             self.write()
         if self.progress is not None:
             self.progress(self.done, self.total, row)
@@ -520,7 +534,6 @@ class _Collector:
     def write(self) -> None:
         self.table.append(self.rows)
         self.rows = []
-        self.last_write = time.monotonic()
 
 
 def _run_on_dask(
@@ -558,8 +571,6 @@ def _run_on_dask(
             with Client(cluster if cluster is not None else scheduler) as client:
                 info = client.scheduler_info().get("workers", {})
                 slots = max(sum(int(w.get("nthreads", 1)) for w in info.values()), 1)
-                if not collector.explicit_flush:
-                    collector.flush = max(slots, 4)
                 pending = iter(todo)
                 owner: dict[Any, Task] = {}
 
