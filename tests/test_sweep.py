@@ -241,3 +241,13 @@ def test_retry_errors_reruns_only_the_failed_runs_and_the_new_row_wins(tmp_path:
     assert len(again) == 3 and set(again["status"]) == {"ok"} and again["task_id"].is_unique
     ok = first[first["status"] == "ok"].set_index("task_id")["pos_rmse_m"]
     assert (again.set_index("task_id").loc[ok.index, "pos_rmse_m"] == ok).all()
+
+
+def test_a_fresh_grid_in_a_folder_without_rows_rewrites_grid_json(tmp_path: Path) -> None:
+    out = tmp_path / "sw"
+    out.mkdir()
+    (out / "grid.json").write_text(json.dumps({"grid": {}, "tasks": [{"task_id": "stale"}]}))
+    tasks = _grid()[:1]
+    sweep(tasks, out, workers=0)
+    ids = [t["task_id"] for t in json.loads((out / "grid.json").read_text())["tasks"]]
+    assert ids == [tasks[0].task_id]

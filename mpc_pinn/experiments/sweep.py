@@ -459,12 +459,12 @@ def sweep(
             )
     skip = table.finished(ok_only=True) if retry_errors else done
     todo = [t for t in tasks if t.task_id not in skip]
-    if not (out / "grid.json").is_file():
+    if not resume or not (out / "grid.json").is_file():  # a resume keeps the first start's
         write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
             {"task_id": t.task_id, **dataclasses.asdict(t)} for t in tasks
         ]})  # fmt: skip
     started = provenance(scheduler=scheduler, workers=workers)
-    if (out / "provenance.json").is_file():  # the first start's record stays; each resume's too
+    if resume and (out / "provenance.json").is_file():  # the first start's stays; a resume's too
         first = _read_json(out / "provenance.json")
         if (first.get("git_commit"), first.get("git_dirty")) != (
             started["git_commit"],
