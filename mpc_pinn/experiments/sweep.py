@@ -356,15 +356,6 @@ class ResultTable:
             p.unlink()
         return merged
 
-    def finished(self, ok_only: bool = False) -> set[str]:
-        """The task ids that have a row (``ok_only``: a row that did not fail)."""
-        table = self.read()
-        if not len(table):
-            return set()
-        if ok_only:
-            table = table[table["status"] == "ok"]
-        return set(table["task_id"])
-
     def append(self, rows: Sequence[dict[str, Any]]) -> Path | None:
         """Write ``rows`` as the next part file (atomically: a partial file never appears)."""
         if not rows:
@@ -439,7 +430,8 @@ def sweep(
     table = ResultTable(out)
     if retry_errors and not resume:
         raise ConfigError("--retry-errors reruns the failed runs of a sweep: it needs --resume")
-    done = table.finished()
+    rows = table.read()  # once: what is finished, and what finished ok
+    done = set(rows["task_id"]) if len(rows) else set()
     if done and not resume:
         raise ConfigError(
             f"{out} already holds {len(done)} finished run(s): pass --resume to finish that "
@@ -457,7 +449,7 @@ def sweep(
                 f"--resume: the grid differs from the one {out} was started with (scenarios, "
                 "controllers, seeds, --set and --duration must be the same)"
             )
-    skip = table.finished(ok_only=True) if retry_errors else done
+    skip = set(rows.loc[rows["status"] == "ok", "task_id"]) if retry_errors and done else done
     todo = [t for t in tasks if t.task_id not in skip]
     if not resume or not (out / "grid.json").is_file():  # a resume keeps the first start's
         write_json(out / "grid.json", {"grid": dict(grid or {}), "tasks": [
