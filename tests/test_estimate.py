@@ -41,10 +41,11 @@ def test_estimate_reports_every_variant_and_the_noise_floor(tmp_path: Path) -> N
     np.testing.assert_allclose(gaussian["noise_floor_vel_rmse_mps"], 0.006 / 0.027 / 48, rtol=0.3)
     windy = [r for r in runs if r["wind"] == "square_wind" and r["variant"] != "offline"]
     assert all("plasticity" in r and "forgetting" in r for r in windy)
-    # 192 samples, every 5th held out for the gate: 154 to train on, one update per 50.
+    # 192 samples, each tested and then trained on: one update per 50.
     n = round(4.0 * 48)
-    assert all(r["refused"] == 0 and r["updates"] == (n - n // 5) // 50 == 3 for r in windy)
-    assert all(r["accepted"] + r["rejected"] == r["updates"] for r in windy)
+    assert all(r["refused"] == 0 and r["updates"] == n // 50 == 3 for r in windy)
+    assert all(r["accepted"] + r["rejected"] + r["expired"] <= r["proposed"] <= r["updates"]
+               for r in windy)  # fmt: skip
     for name in ("velocity_paper_gaussian.png", "errors_square_wind.png", "summary_bars.png"):
         assert (tmp_path / name).stat().st_size > 10_000
     assert s["offline_one_step"]["full"]["all"]["vel_max_err_mps"][0] < 0.015

@@ -79,6 +79,7 @@ def _fly(
     seed: int = 0,
     ext_acc: tuple[float, float, float] = (0.0, 0.0, 0.0),
     est_params: CrazyflieParams = PLANT,
+    told_acc: tuple[float, float, float] | None = None,
 ) -> Flight:
     """Fly the rocking commands on the nominal plant (with PLANT's motor lag) in the loop order
     of the runner: read, update, command, then the physics steps with a sample after each."""
@@ -101,6 +102,8 @@ def _fly(
         xs.append(x)
         ds.append(est.disturbance)
         u = _commands(PLANT, t)
+        if told_acc is not None:  # a controller's model that knows the push
+            est.set_model_correction(np.asarray(told_acc), np.zeros(3))
         est.command(t, u)
         for i in range(SUBSTEPS):
             thrust = thrust + gain * (u - thrust)
@@ -207,6 +210,19 @@ def test_noise_free_delayed_sparse_measurements_are_predicted_exactly_with_the_m
     # ... and without it (a controller told there is no lag) it does not.
     wrong = _fly(cfg, EstimatorConfig(kind="kalman"), duration=2.0, est_params=CrazyflieParams())
     assert np.abs(wrong.x_hat - wrong.x)[:, 10:13].max() > 1e-3
+
+
+def test_a_model_correction_the_controller_hands_over_is_predicted_with() -> None:
+    # Noise-free, sparse, late: the filter runs on its model. Told the push, it is exact;
+    # not told, it is not.
+    cfg = SensorConfig(kind="full", rate_hz=48.0, latency_steps=4)
+    a_ext = (0.6, -0.3, 0.2)
+    told = _fly(cfg, EstimatorConfig(kind="kalman"), 2.0, ext_acc=a_ext, told_acc=a_ext)
+    np.testing.assert_allclose(told.x_hat, told.x, atol=1e-9)
+    blind = _fly(cfg, EstimatorConfig(kind="kalman"), 2.0, ext_acc=a_ext)
+    assert np.abs(blind.x_hat - blind.x)[:, 7:10].max() > 1e-3
+    with pytest.raises(InputError, match="3-vectors"):
+        told.estimator.set_model_correction(np.zeros(2), np.zeros(3))
 
 
 def test_disturbance_states_converge_to_a_constant_external_acceleration() -> None:

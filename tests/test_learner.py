@@ -13,6 +13,7 @@ from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.experiments.flights import fly
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.learning.dataset import Dataset
+from mpc_pinn.learning.gate import Trial
 from mpc_pinn.learning.learner import (
     EmulatedLearner,
     OnlineLearner,
@@ -36,17 +37,39 @@ def stream(learner: OnlineLearner, data: Dataset, n: int | None = None) -> None:
         learner.push(data.x[i], data.u[i], data.y[i])
 
 
-def test_updates_come_every_batch_and_holdout_samples_are_not_trained_on(windy: Dataset) -> None:
-    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, holdout_every=5))
+def test_windows_come_from_consecutive_samples_and_are_tested_before_training(
+    windy: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tested = []
+    real_add = Trial.add
+    monkeypatch.setattr(Trial, "add", lambda self, d: (tested.append(len(d)), real_add(self, d)))
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, target_window=4))
     stream(learner, windy, 250)
-    # 250 samples: 50 held out, 200 for training -> 4 updates of 50.
-    assert learner.stats["updates"] == 4 and len(learner._holdout) == 50
+    # 250 samples make 247 windows of 4 (one per sample from the 4th on): 4 updates of 50.
+    assert learner.stats["windows"] == 247 and learner.stats["updates"] == 4
+    assert len(learner._pending) == 47
+    # The first candidate was trained on windows 0-49, i.e. samples 0-52. The next batch's
+    # windows start at samples 50-99: it is tested on the 47 that start after sample 52.
+    assert tested[0] == 47
     s = learner.summary()
-    assert s["accepted"] + s["rejected"] == 4 and s["update_s_p50"] > 0
+    assert s["proposed"] >= 1 and s["accepted"] + s["rejected"] + s["expired"] >= 1
+    assert s["update_s_p50"] > 0
+
+
+def test_a_window_target_is_the_mean_of_its_steps_and_telescopes(windy: Dataset) -> None:
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, target_window=5))
+    stream(learner, windy, 12)
+    w = learner._pending
+    assert len(w) == 8
+    dt = learner.net.dt
+    # Window i holds samples i..i+4; its target is (x_{i+5} − x_i) / (5 T) for this stream.
+    for i in (0, 7):
+        assert np.allclose(w.x[i], windy.x[i : i + 5]) and np.allclose(w.u[i], windy.u[i : i + 5])
+        assert np.allclose(w.target[i], (windy.y[i + 4] - windy.x[i]) / (5 * dt), atol=1e-9)
 
 
 def test_collocation_points_follow_the_flown_data(windy: Dataset) -> None:
-    cfg = LearnerConfig(iterations=1, batch_samples=8, holdout_every=1000, collocation_refresh=10)
+    cfg = LearnerConfig(iterations=1, batch_samples=8, collocation_refresh=10)
     learner = OnlineLearner(PINN("residual"), cfg)
     stream(learner, windy, 8 * 30)
     # Redrawn when the flown data has doubled (8, 16, 32, 64, 128 samples), then every 10.
@@ -73,11 +96,19 @@ def test_absurd_and_nan_samples_are_refused_counted_and_logged_once(
     refusals = [r for r in caplog.records if "refused" in r.getMessage()]
     assert len(refusals) == 1 and refusals[0].levelname == "WARNING"
     assert learner.summary()["refused"] == 4
+    # A refused sample breaks the stream: no window spans it.
+    windowed = OnlineLearner(PINN("full"), LearnerConfig(**FAST, target_window=2))
+    for i in range(3):
+        windowed.push(windy.x[i], windy.u[i], windy.y[i])
+    windowed.push(x, u, bad_nan)
+    for i in range(3, 5):
+        windowed.push(windy.x[i], windy.u[i], windy.y[i])
+    assert windowed.stats["windows"] == 2 + 1
 
 
 def test_learning_removes_the_steady_wind_error(windy: Dataset) -> None:
     net = PINN("residual")
-    learner = OnlineLearner(net, LearnerConfig(iterations=100, batch_samples=50))
+    learner = OnlineLearner(net, LearnerConfig(iterations=100, batch_samples=25))
     before = np.abs(learner.predict(windy.x[-1], windy.u[-1]) - windy.y[-1])[7:9].max()
     stream(learner, windy)
     assert learner.stats["accepted"] >= 1
@@ -90,19 +121,88 @@ def test_learning_removes_the_steady_wind_error(windy: Dataset) -> None:
     assert before > 0
 
 
-def test_the_gate_rejects_worse_weights_and_keeps_the_live_ones(windy: Dataset) -> None:
+def test_the_gate_rejects_worse_weights_keeps_the_live_ones_and_rolls_back(
+    windy: Dataset,
+) -> None:
     # A learning rate this large wrecks the network: every candidate must be refused.
-    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, lr=5.0))
+    cfg = LearnerConfig(iterations=20, batch_samples=25, lr=5.0)
+    learner = OnlineLearner(PINN("residual"), cfg)
     live_before = {k: v.clone() for k, v in learner.net.state_dict().items()}
-    stream(learner, windy, 200)
-    assert learner.stats["rejected"] == learner.stats["updates"] >= 2
+    cbp_before = learner._cbp.state_dict()
+    rolled_back = []
+    real = learner._restore
+
+    def watch(snap):  # check what a rejection restores: the live weights and CBP state
+        real(snap)
+        rolled_back.append(learner._cbp.state_dict())
+        assert all(torch.equal(learner._train.state_dict()[k], v) for k, v in live_before.items())
+
+    learner._restore = watch
+    stream(learner, windy)
+    s = learner.summary()
+    assert s["rejected"] >= 2 and s["accepted"] == 0 and len(rolled_back) == s["rejected"]
     for k, v in learner.net.state_dict().items():
         assert torch.equal(v, live_before[k])
+    for state in rolled_back:  # CBP's utilities and ages came back with the weights
+        for key in ("age", "utility"):
+            assert all(map(torch.equal, state[key], cbp_before[key]))
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -> None:
+    # Targets from the frozen model itself plus a time-correlated disturbance (AR(1), 10
+    # steps) no function of (x, u) can know: whatever a candidate learns is noise. A gate on
+    # interleaved samples accepts such fits; one on later data keeps the frozen model, while
+    # without a gate the learner makes the model worse on the later half of the flight.
+    frozen = PINN("residual")
+    x, u, _ = windy.tensors()
+    with torch.no_grad():
+        y = frozen(x, u).numpy()
+    rng = np.random.default_rng(seed)
+    a, d = np.exp(-1 / 10), np.zeros((len(windy), 3))
+    for i in range(1, len(windy)):
+        d[i] = a * d[i - 1] + np.sqrt(1 - a * a) * rng.normal(0.0, 0.5, 3)  # m/s²
+    y[:, 7:10] += d * frozen.dt
+    half = len(windy) // 2
+    ratio = {}
+    for gate in (True, False):
+        cfg = LearnerConfig(iterations=40, batch_samples=20, lr=5e-3, monitor=False,
+                            target_window=8, gate=gate)  # fmt: skip
+        learner = OnlineLearner(PINN("residual"), cfg)
+        for i in range(half):
+            learner.push(windy.x[i], windy.u[i], y[i])
+        with torch.no_grad():
+            errors = [((net(x[half:], u[half:]) - torch.as_tensor(y[half:]))[:, 7:10] ** 2).mean()
+                      for net in (learner.net, frozen)]  # fmt: skip
+        ratio[gate] = float(errors[0] / errors[1])
+        if gate:
+            s = learner.summary()
+            assert s["proposed"] >= 2 and s["accepted"] == 0 and s["rejected"] >= 1
+    assert ratio[True] == 1.0 < 1.03 < ratio[False]
+
+
+def test_the_monitor_falls_back_to_the_frozen_network_counted_and_logged_once(
+    windy: Dataset, caplog: pytest.LogCaptureFixture
+) -> None:
+    # No gate: every update goes live, and this learning rate makes them bad.
+    cfg = LearnerConfig(iterations=20, batch_samples=10, lr=1.0, gate=False, monitor_blocks=4)
+    start = PINN("residual")
+    learner = OnlineLearner(start, cfg)
+    handed_out = []
+    for i in range(len(windy)):
+        learner.push(windy.x[i], windy.u[i], windy.y[i])
+        if (net := learner.poll()) is not None:
+            handed_out.append(net)
+    s = learner.summary()
+    assert s["fallbacks"] >= 1
+    assert any(net is start for net in handed_out)  # the frozen network was handed out
+    warnings = [r for r in caplog.records if "falling back" in r.getMessage()]
+    assert len(warnings) == 1
 
 
 def test_sync_mode_is_deterministic_under_a_seed(windy: Dataset) -> None:
     def go(seed: int) -> dict[str, torch.Tensor]:
-        lrn = OnlineLearner(PINN("full"), LearnerConfig(**FAST, seed=seed, gate_tolerance=1.0))
+        lrn = OnlineLearner(PINN("full"), LearnerConfig(**FAST, seed=seed, gate=False))
         torch.manual_seed(123)  # the initial weights
         stream(lrn, windy, 130)
         return lrn._train.state_dict()
@@ -118,7 +218,7 @@ def test_sync_mode_is_deterministic_under_a_seed(windy: Dataset) -> None:
 
 
 def test_sync_poll_hands_out_each_accepted_network_once(windy: Dataset) -> None:
-    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, gate_tolerance=10.0))
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, gate=False))
     polled = []
     for i in range(200):
         learner.push(windy.x[i], windy.u[i], windy.y[i])
@@ -132,7 +232,7 @@ def test_sync_poll_hands_out_each_accepted_network_once(windy: Dataset) -> None:
 
 
 def test_emulated_learner_hands_networks_out_after_the_latency(windy: Dataset) -> None:
-    cfg = LearnerConfig(**FAST, gate_tolerance=10.0, mode="emulated", latency_steps=7)
+    cfg = LearnerConfig(**FAST, gate=False, mode="emulated", latency_steps=7)
     learner = make_learner(PINN("residual"), cfg)
     assert isinstance(learner, EmulatedLearner)
     accepted_at, polled_at = [], []
@@ -155,11 +255,17 @@ def test_bad_config_is_refused() -> None:
         LearnerConfig(batch_samples=0)
     with pytest.raises(ConfigError, match="latency_steps"):
         LearnerConfig(latency_steps=-1)
+    with pytest.raises(ConfigError, match="gate_min_blocks"):
+        LearnerConfig(gate_min_blocks=1)
+    with pytest.raises(ConfigError, match="gate_confidence"):
+        LearnerConfig(gate_confidence=1.0)
+    with pytest.raises(ConfigError, match="target_window"):
+        LearnerConfig(target_window=0)
 
 
 @pytest.mark.parametrize("mode", ["sync", "emulated", "thread", "process"])
 def test_every_learner_honours_the_interface(mode: str, windy: Dataset) -> None:
-    cfg = LearnerConfig(**FAST, gate_tolerance=10.0, mode=mode, latency_steps=1)
+    cfg = LearnerConfig(**FAST, gate=False, mode=mode, latency_steps=1)
     start = PINN("residual")
     before = {k: v.clone() for k, v in start.state_dict().items()}
     learner = make_learner(start, cfg)
@@ -191,7 +297,7 @@ def test_every_learner_honours_the_interface(mode: str, windy: Dataset) -> None:
 
 @pytest.mark.parametrize("kind", [ThreadLearner, ProcessLearner])
 def test_parallel_learners_never_block_push(kind: type, windy: Dataset) -> None:
-    cfg = LearnerConfig(iterations=200, batch_samples=50, gate_tolerance=10.0)
+    cfg = LearnerConfig(iterations=200, batch_samples=50, gate=False)
     learner = kind(PINN("residual"), cfg)
     push_s = []
     try:
@@ -253,7 +359,7 @@ if __name__ == "__main__":
 def test_a_failing_update_is_counted_undone_and_learning_goes_on(
     windy: Dataset, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, gate_tolerance=10.0))
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, gate=False))
     live = {k: v.clone() for k, v in learner.net.state_dict().items()}
     real = learner._update
     calls = {"n": 0}

@@ -198,7 +198,8 @@ def test_hybrid_learns_the_step_less_the_observers_share(observer_in_target: boo
     ctl._d_hat = np.array([0.2, 0.0, 0.0])  # what the MPC predicted with
     share = ctl._e @ ctl._d_hat
     ctl.observe(Transition(0.0, x, u, x_next, np.zeros(3)))
-    (got,) = ctl.learner._pending.y  # the sync learner keeps the sample until its batch is full
+    # The learner keeps the sample until its window is full: its one-step target (y − x) / T.
+    (_, _, target, _, _) = ctl.learner._recent[-1]
     want = x_next - share if observer_in_target else x_next
-    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(x + target * ctl.dt, want, rtol=0, atol=1e-15)
     assert np.abs(share).max() > 1e-3 and not np.allclose(ctl._d_hat, 0.2)  # the observer moved

@@ -258,11 +258,11 @@ def test_cli_cadence_runs_every_cadence_on_every_seed(
     assert sorted((r["seed"], r["samples_per_update"]) for r in rows) == sorted(
         (seed, n) for seed in (1, 2) for n in (100, 50, 25, 10)
     )
-    # Each run learned at its own cadence: 96 samples, every 5th held out, 77 to train on,
-    # one update per full batch (the slowest cadence, 100, has none in 2 s).
+    # Each run learned at its own cadence: 96 samples make 89 windows of 8, each tested and
+    # trained on, one update per full batch (the slowest cadence, 100, has none in 2 s).
     n = 96
-    train = n - n // resolve_settings("pinn-online").learner.holdout_every
-    assert [r["updates"] for r in rows if r["seed"] == 1] == [0, 1, 3, 7]
+    train = n - resolve_settings("pinn-online").learner.target_window + 1
+    assert [r["updates"] for r in rows if r["seed"] == 1] == [0, 1, 3, 8]
     assert all(r["accepted"] <= r["updates"] == train // r["samples_per_update"]
                for r in rows)  # fmt: skip
     assert "mean ± sd over seeds 1, 2" in capsys.readouterr().out

@@ -24,6 +24,11 @@ Two kinds (:class:`EstimatorConfig` ``kind``):
   complementary filter; between gyro samples the rates are predicted by the nominal rotational
   dynamics with the commanded torques, at a gyro sample they are reset to gyro − b̂.
 
+A controller with a better model than the nominal one (a learned PINN, an observer) may hand
+its correction to the filter (:meth:`Estimator.set_model_correction`): an acceleration and an
+angular acceleration added to the prediction over the next command's period, so the filter
+predicts with the controller's model and a better model gives a better estimate.
+
 Latency: with ``compensate_latency`` a measurement is applied at its sample time and the
 estimate predicted forward to the present with the commands sent since (a short command
 history is kept); without it a measurement is applied when it arrives, as if it were current.
@@ -130,6 +135,18 @@ class Estimator(ABC):
 
     def command(self, t: float, u: np.ndarray) -> None:
         """Motor thrusts ``u`` (N, (4,)) sent at ``t`` (s), held until the next command."""
+
+    def set_model_correction(self, accel: np.ndarray, alpha: np.ndarray) -> None:
+        """What the controller's model adds to the nominal one over the next command's period.
+
+        A learned model (or an observer) knows accelerations the nominal model misses; an
+        estimator that predicts may add them to its prediction. Call before :meth:`command`;
+        the correction goes with that command (default: ignore it).
+
+        Args:
+            accel: Acceleration, world frame, m/s², (3,).
+            alpha: Angular acceleration, body frame, rad/s², (3,).
+        """
 
     @abstractmethod
     def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
@@ -333,6 +350,10 @@ class KalmanEstimator(Estimator):
         self._present: _Filter | None = None
         self._cmd_k: list[int] = []
         self._cmd_u: list[np.ndarray] = []
+        # Per command: the controller's model correction (accel, alpha) over its period.
+        self._cmd_c: list[tuple[np.ndarray, np.ndarray]] = []
+        self._no_correction = (np.zeros(3), np.zeros(3))
+        self._next_c = self._no_correction
         self._stats = {
             "measurements": 0.0,
             "pose_dropouts": 0.0,
@@ -361,6 +382,8 @@ class KalmanEstimator(Estimator):
         # Until the first command the motors are held at hover.
         self._cmd_k = [0]
         self._cmd_u = [self.params.hover_input()]
+        self._cmd_c = [self._no_correction]
+        self._next_c = self._no_correction
         for key in self._stats:
             self._stats[key] = 0.0
 
@@ -370,11 +393,25 @@ class KalmanEstimator(Estimator):
         u = np.clip(check_input(u), 0.0, self._f_max)
         if k < self._cmd_k[-1]:
             raise InputError(f"command at t = {t!r} s is older than the previous command")
+        correction, self._next_c = self._next_c, self._no_correction
         if k == self._cmd_k[-1]:
             self._cmd_u[-1] = u
+            self._cmd_c[-1] = correction
         else:
             self._cmd_k.append(k)
             self._cmd_u.append(u)
+            self._cmd_c.append(correction)
+
+    def set_model_correction(self, accel: np.ndarray, alpha: np.ndarray) -> None:
+        """Add ``accel`` (world, m/s²) and ``alpha`` (body, rad/s²) over the next command."""
+        accel, alpha = (np.asarray(a, dtype=float) for a in (accel, alpha))
+        if accel.shape != (3,) or alpha.shape != (3,):
+            raise InputError(
+                f"model correction must be two 3-vectors, got shapes {accel.shape}, {alpha.shape}"
+            )
+        if not (np.all(np.isfinite(accel)) and np.all(np.isfinite(alpha))):
+            return  # a model that predicts NaN corrects nothing (the controller counts it)
+        self._next_c = (accel, alpha)
 
     def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
         """The estimate at ``t`` (s) after applying ``measurements`` (module docstring)."""
@@ -432,6 +469,7 @@ class KalmanEstimator(Estimator):
         if i > 0:
             del self._cmd_k[:i]
             del self._cmd_u[:i]
+            del self._cmd_c[:i]
 
     def _propagate(self, f: _Filter, k_to: int, with_cov: bool) -> None:
         """Predict ``f`` forward to physics step ``k_to`` with the commands in force."""
@@ -446,7 +484,8 @@ class KalmanEstimator(Estimator):
             # The plant moves the thrusts towards the command before applying them.
             f.thrust = f.thrust + gain * (self._cmd_u[i] - f.thrust)
             wrench = self._mix @ f.thrust
-            acc = _rotmat_col_z(f.q) * (wrench[0] / p.mass)
+            accel, alpha = self._cmd_c[i]
+            acc = _rotmat_col_z(f.q) * (wrench[0] / p.mass) + accel
             acc[2] -= p.gravity
             f.x = self._F @ f.x + np.outer(self._G, acc)
             if with_cov:
@@ -454,11 +493,12 @@ class KalmanEstimator(Estimator):
             # Rates by the nominal rotational dynamics, then attitude by the new rates.
             wx, wy, wz = f.w.tolist()
             tx, ty, tz = wrench[1:].tolist()
+            ax, ay, az = alpha.tolist()
             f.w = np.array(
                 (
-                    wx + h * (tx - (jz - jy) * wy * wz) / jx,
-                    wy + h * (ty - (jx - jz) * wz * wx) / jy,
-                    wz + h * (tz - (jy - jx) * wx * wy) / jz,
+                    wx + h * (tx - (jz - jy) * wy * wz) / jx + h * ax,
+                    wy + h * (ty - (jx - jz) * wz * wx) / jy + h * ay,
+                    wz + h * (tz - (jy - jx) * wx * wy) / jz + h * az,
                 )
             )
             q = quat_mul(f.q, quat_exp(h * f.w))

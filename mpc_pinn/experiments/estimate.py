@@ -192,7 +192,8 @@ def run_estimate(
                     s = lrn.summary()
                     final = lrn.net
                     rec.update(
-                        updates=s["updates"], accepted=s["accepted"], rejected=s["rejected"],
+                        updates=s["updates"], proposed=s["proposed"], accepted=s["accepted"],
+                        rejected=s["rejected"], expired=s["expired"],
                         refused=s["refused"], update_s_p50=s["update_s_p50"],
                         update_s_p99=s["update_s_p99"],
                         inference_ms_p50=float(1e3 * np.percentile(t_inf, 50)),

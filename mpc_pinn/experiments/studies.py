@@ -172,9 +172,7 @@ def cadence_study(
     deterministic, and they fly one after another by default (``workers=0``): beside another
     run, every update would take longer and the study would measure the neighbour.
     """
-    base = resolve_settings(controller).learner
     hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
-    train_fraction = 1.0 - 1.0 / base.holdout_every  # the rest is held out for the gate
     variants = [
         Variant(
             f"{samples} / {iterations}",
@@ -183,7 +181,7 @@ def cadence_study(
             {
                 "samples_per_update": samples,
                 "iterations_per_update": iterations,
-                "update_period_s": samples / (train_fraction * hz),
+                "update_period_s": samples / hz,
             },
         )
         for samples, iterations in cadences

@@ -78,9 +78,22 @@ class LearnerConfig:
             also redrawn whenever the flown data it is anchored on has doubled).
         physics_weight: Weight of the physics loss.
         disturbance: Disturbance model f̂ of the physics loss.
-        holdout_every: Every this-many-th sample is held out for the acceptance gate.
-        holdout_capacity: Recent held-out samples the gate evaluates on.
-        gate_tolerance: Accept if the candidate's held-out loss <= live loss · (1 + tolerance).
+        target_window: Consecutive samples per data window: the target is their mean
+            derivative, which telescopes to (x_{t+k} − x_t) / (k T) on a contiguous stream, so
+            state-estimation noise weighs k times less than in a one-step target (1: one-step).
+        gate: Test each candidate on fresh data before it goes live (False: every update goes
+            live at once).
+        gate_block: Windows per block of the paired tests (gate and monitor).
+        gate_min_blocks: Blocks of fresh windows a candidate is tested on before a verdict.
+        gate_max_blocks: Blocks after which an undecided candidate expires (dropped, without
+            undoing the training).
+        gate_confidence: One-sided confidence with which a candidate must be better than the
+            live network to go live (worse, to be rejected and its training undone).
+        monitor: Watch the live network against the frozen one the learner started from, and
+            fall back to the frozen one when the live one predicts worse.
+        monitor_blocks: Blocks of fresh windows the monitor judges over.
+        monitor_confidence: One-sided confidence with which the live network must be worse
+            than the frozen one for the monitor to fall back.
         max_speed: Samples with |v| above this (m/s) are refused as absurd.
         max_step_change: Samples whose position changes more than this in one step (m) are
             refused as absurd.
@@ -108,9 +121,15 @@ class LearnerConfig:
     collocation_refresh: int = 10
     physics_weight: float = 1.0
     disturbance: Disturbance = field(default_factory=Disturbance)
-    holdout_every: int = 5
-    holdout_capacity: int = 200
-    gate_tolerance: float = 0.0
+    target_window: int = 1
+    gate: bool = True
+    gate_block: int = 5
+    gate_min_blocks: int = 4
+    gate_max_blocks: int = 12
+    gate_confidence: float = 0.9
+    monitor: bool = True
+    monitor_blocks: int = 8
+    monitor_confidence: float = 0.95
     max_speed: float = 20.0
     max_step_change: float = 1.0
     mode: str = Mode.SYNC
@@ -120,7 +139,7 @@ class LearnerConfig:
 
     def __post_init__(self) -> None:
         for name in (
-            "batch_samples", "iterations", "holdout_every", "holdout_capacity",
+            "batch_samples", "iterations", "target_window", "gate_block",
             "collocation_refresh", "torch_threads",
         ):  # fmt: skip
             if getattr(self, name) < 1:
@@ -140,10 +159,24 @@ class LearnerConfig:
             raise ConfigError(f"LearnerConfig.latency_steps must be >= 0, got {self.latency_steps}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"LearnerConfig.lr must be > 0, got {self.lr!r}")
-        if self.gate_tolerance < 0:
+        if not 2 <= self.gate_min_blocks <= self.gate_max_blocks:
             raise ConfigError(
-                f"LearnerConfig.gate_tolerance must be >= 0, got {self.gate_tolerance}"
+                "LearnerConfig needs 2 <= gate_min_blocks <= gate_max_blocks, got "
+                f"{self.gate_min_blocks}, {self.gate_max_blocks}"
             )
+        if self.monitor_blocks < 2:
+            raise ConfigError(
+                f"LearnerConfig.monitor_blocks must be >= 2, got {self.monitor_blocks}"
+            )
+        for name in ("gate_confidence", "monitor_confidence"):
+            value = getattr(self, name)
+            if not 0.5 < value < 1.0:
+                raise ConfigError(f"LearnerConfig.{name} must be in (0.5, 1), got {value!r}")
+        for name in ("cbp", "gate", "monitor"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(
+                    f"LearnerConfig.{name} must be true or false, got {getattr(self, name)!r}"
+                )
         try:
             object.__setattr__(self, "mode", Mode(self.mode))
         except ValueError:
@@ -152,14 +185,23 @@ class LearnerConfig:
             ) from None
 
 
+#: Samples per data window of the closed loop's learning, chosen on tuning seeds of the
+#: realistic scenarios (``mpc-pinn sweep ... --set learner.target_window=1,4,8,16``, README).
+LOOP_TARGET_WINDOW = 8
+
+
 def loop_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
-    """The closed loop's learning: 10 samples per update, 20 iterations, emulated latency.
+    """The closed loop's learning: 10 windows per update, 20 iterations, emulated latency.
 
     The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds (README): more frequent,
-    smaller updates than the paper's 100 / 200 follow the wind better. ``lr`` is Adam's
-    learning rate (the paper's 2e-3 by default).
+    smaller updates than the paper's 100 / 200 follow the wind better. Windows of
+    :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. ``lr``
+    is Adam's learning rate (the paper's 2e-3 by default).
     """
-    return LearnerConfig(batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode=Mode.EMULATED)
+    return LearnerConfig(
+        batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode=Mode.EMULATED,
+        target_window=LOOP_TARGET_WINDOW,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -171,12 +213,20 @@ class PINNConfig:
             plus a learned drag correction, so the controller starts as good as the nominal MPC).
         jacobian: How much of the network's Jacobian the linearisation uses (:class:`Jacobian`;
             ``velocity`` by default, chosen by ``mpc-pinn ablation``, see the README).
+        in_estimator: The state estimator predicts with the controller's model: the network's
+            correction to the nominal model (and, with an observer, its d̂) is added to the
+            filter's prediction each period (false: the filter predicts with the nominal model).
     """
 
     checkpoint: str = ""
     jacobian: str = Jacobian.VELOCITY
+    in_estimator: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.in_estimator, bool):
+            raise ConfigError(
+                f"PINNConfig.in_estimator must be true or false, got {self.in_estimator!r}"
+            )
         try:
             object.__setattr__(self, "jacobian", Jacobian(self.jacobian))
         except ValueError:

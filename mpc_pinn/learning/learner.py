@@ -17,15 +17,15 @@ names (:class:`~mpc_pinn.learning.config.Mode`):
 * ``thread`` — :class:`ThreadLearner`: the same learner in a worker thread.
 * ``process`` — :class:`ProcessLearner`: the same learner in a child process.
 
-The learning itself (:class:`OnlineLearner`, the source paper's method): every
-``batch_samples`` new samples it runs ``iterations`` Adam steps on the new batch mixed with
-replay from a bounded reservoir of older data and with the physics loss, continual backprop
-after every step. What does not depend on the weights (nominal predictions, replay draws,
-collocation points and their targets) is computed once per sample, pool or update. Two
-networks: the *live* one is the last accepted; a *training* copy learns. A candidate replaces
-the live network only if it is not worse on a held-out slice of recent data (every
-``holdout_every``-th sample, never trained on); otherwise it is discarded and the training copy
-returns to the live weights.
+The learning itself (:class:`OnlineLearner`, the source paper's method made robust to noisy
+state estimates): the stream is cut into windows of consecutive samples whose mean derivative
+is the target (estimation noise telescopes away), every ``batch_samples`` new windows are first
+tested and then trained on (``iterations`` Adam steps mixed with replay from a bounded
+reservoir and with the physics loss, continual backprop after every step). Two networks: the
+*live* one is the last accepted; a *training* copy learns, and is proposed as a candidate
+that goes live only when a paired test on later, fresh data finds it better than the live
+one by more than the noise explains (:mod:`mpc_pinn.learning.gate`). A monitor falls back to
+the frozen starting network when the live one predicts worse than it.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -48,11 +49,11 @@ from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.learning.cbp import ContinualBackprop, dead_unit_fraction
 from mpc_pinn.learning.config import LearnerConfig, Mode
+from mpc_pinn.learning.gate import Monitor, Trial, Verdict
 from mpc_pinn.learning.losses import (
     CollocationPool,
     Envelope,
-    PrecomputedDerivativeLoss,
-    data_loss,
+    WindowedDerivativeLoss,
     physics_targets,
     sample_collocation,
 )
@@ -116,56 +117,48 @@ def make_learner(net: PINN, config: LearnerConfig) -> Learner:
     return ProcessLearner(net, config)
 
 
-class _Samples:
-    """Growable float64 arrays of (x, u, y) and the nominal model's next state for each."""
+class _Windows:
+    """Growable lists of data windows: k consecutive samples each, with targets (float64)."""
 
     def __init__(self) -> None:
-        self.x: list[np.ndarray] = []
-        self.u: list[np.ndarray] = []
-        self.y: list[np.ndarray] = []
-        self.nominal: list[np.ndarray] = []
+        self.x: list[np.ndarray] = []  # (k, 13) states
+        self.u: list[np.ndarray] = []  # (k, 4) thrusts
+        self.target: list[np.ndarray] = []  # (13,) mean derivative target (y − x) / T
+        self.nominal: list[np.ndarray] = []  # (k, 13) nominal mean derivatives
+        self.first: list[int] = []  # stream index of the window's first sample
 
     def __len__(self) -> int:
         return len(self.x)
 
-    def add(self, x: np.ndarray, u: np.ndarray, y: np.ndarray, nominal: np.ndarray) -> None:
-        self.x.append(x)
-        self.u.append(u)
-        self.y.append(y)
-        self.nominal.append(nominal)
-
-    def extend(self, other: _Samples) -> None:
-        for mine, theirs in zip(
-            (self.x, self.u, self.y, self.nominal),
-            (other.x, other.u, other.y, other.nominal),
-            strict=True,
-        ):
-            mine.extend(theirs)
-
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The samples as float64 tensors: x, u, y and the nominal next state."""
+        """As float64 tensors: x (W, k, 13), u (W, k, 4), target (W, 13), nominal (W, k, 13)."""
         return tuple(
             torch.as_tensor(np.asarray(a), dtype=torch.float64)
-            for a in (self.x, self.u, self.y, self.nominal)
+            for a in (self.x, self.u, self.target, self.nominal)
         )
 
 
 class Reservoir:
-    """Bounded uniform sample of everything offered (reservoir sampling), as tensors.
+    """Bounded uniform sample of every window offered (reservoir sampling), as tensors.
 
-    Each stored sample keeps its derivative target (y − x) / T and its nominal derivative,
+    Each stored window keeps its derivative target and its samples' nominal derivatives,
     computed once when it is offered, so an update does not recompute them for the buffer.
+
+    Args:
+        capacity: Windows kept.
+        rng: Source of the replacement draws.
+        k: Samples per window.
     """
 
-    def __init__(self, capacity: int, rng: np.random.Generator) -> None:
+    def __init__(self, capacity: int, rng: np.random.Generator, k: int = 1) -> None:
         self.capacity = capacity
         self.rng = rng
         self.seen = 0
         f64 = torch.float64
-        self.x = torch.empty(0, 13, dtype=f64)
-        self.u = torch.empty(0, 4, dtype=f64)
+        self.x = torch.empty(0, k, 13, dtype=f64)
+        self.u = torch.empty(0, k, 4, dtype=f64)
         self.target = torch.empty(0, 13, dtype=f64)
-        self.nominal = torch.empty(0, 13, dtype=f64)
+        self.nominal = torch.empty(0, k, 13, dtype=f64)
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -173,7 +166,7 @@ class Reservoir:
     def extend(
         self, x: torch.Tensor, u: torch.Tensor, target: torch.Tensor, nominal: torch.Tensor
     ) -> None:
-        """Offer samples; each of the ``seen`` so far stays with probability capacity/seen."""
+        """Offer windows; each of the ``seen`` so far stays with probability capacity/seen."""
         fill = min(self.capacity - len(self), x.shape[0])
         if fill > 0:  # while not full, everything is kept: one concatenation
             self.x = torch.cat((self.x, x[:fill]))
@@ -189,13 +182,56 @@ class Reservoir:
                 self.target[j], self.nominal[j] = target[i], nominal[i]
 
 
+@dataclass
+class _Snapshot:
+    """What a rollback restores: the training copy's weights, optimiser state and CBP state."""
+
+    weights: dict[str, torch.Tensor]
+    optimizer: dict[Any, dict[str, Any]]
+    cbp: dict[str, Any] | None
+
+
+@dataclass
+class _Candidate:
+    """A network on trial: its copy, the state to resume from if it goes live, its test."""
+
+    net: PINN
+    snapshot: _Snapshot
+    trained_through: int  # stream index of the last sample it was trained on
+    trial: Trial
+
+
 class OnlineLearner(Learner):
     """The online learner itself, training synchronously inside :meth:`push` (mode ``sync``).
 
+    The stream of samples is cut into windows of ``target_window`` consecutive samples (every
+    sample starts one; a refused sample breaks the stream), and windows into batches of
+    ``batch_samples``. Each batch is first *tested* and then *trained on* (prequential):
+
+    1. Test: the live network, the candidate on trial (if any) and the frozen network the
+       learner started from predict the batch's windows. A candidate is tested only on windows
+       that start after the last sample it was trained on, so its test data is later in time
+       than anything it learned from. The paired differences feed the candidate's
+       :class:`~mpc_pinn.learning.gate.Trial` and the :class:`~mpc_pinn.learning.gate.Monitor`.
+       Accepted: the candidate goes live. Rejected (significantly worse): the training copy
+       returns to the live network's weights, optimiser and CBP state. Expired (undecided):
+       dropped, training goes on. Monitor tripped (the live network significantly worse than
+       the frozen one, or non-finite): the frozen network goes live and training restarts
+       from it (``fallbacks``).
+    2. Train: ``iterations`` Adam steps on the batch mixed with replay from a bounded
+       reservoir of older windows and with the physics loss, continual backprop after every
+       step. What does not depend on the weights (nominal predictions, replay draws,
+       collocation points and their targets) is computed once per sample, pool or update.
+    3. Propose: with no candidate on trial, the training copy becomes the next candidate.
+
+    With ``gate = False`` every update goes live at once.
+
     Args:
-        net: The starting network (e.g. the offline checkpoint); it becomes the live network.
+        net: The starting network (e.g. the offline checkpoint); it becomes the live network
+            and the monitor's reference.
         config: Settings (its ``mode`` is not read here: see :func:`make_learner`).
-        replay_seed: Samples (x, u, y) to seed the replay reservoir with (e.g. offline data).
+        replay_seed: Samples (x, u, y) to seed the replay reservoir with (e.g. offline data),
+            taken as one contiguous stream.
     """
 
     def __init__(
@@ -208,7 +244,8 @@ class OnlineLearner(Learner):
         c = self.config
         set_torch_threads(c.torch_threads)
         self._live = net
-        self._fresh: PINN | None = None  # accepted, not yet polled
+        self._frozen = net  # never trained: the monitor's reference
+        self._fresh: PINN | None = None  # a new live network, not yet polled
         self._train = copy.deepcopy(net)
         self._gen = torch.Generator().manual_seed(c.seed)
         self._rng = np.random.default_rng(c.seed)
@@ -221,26 +258,26 @@ class OnlineLearner(Learner):
             if c.cbp
             else None
         )  # fmt: skip
-        self._replay = Reservoir(c.replay_capacity, self._rng)
-        empty = tuple(torch.empty(0, n, dtype=torch.float64) for n in (13, 4, 13))
-        self._add_replay(*(
-            (torch.as_tensor(a, dtype=torch.float64) for a in replay_seed) if replay_seed else empty
-        ))  # fmt: skip
-        self._pending = _Samples()
-        # Held-out (x, u, y, nominal next state) for the acceptance gate.
-        self._holdout: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(
-            maxlen=c.holdout_capacity
-        )
-        self._count = 0
+        self._k = c.target_window
+        self._replay = Reservoir(c.replay_capacity, self._rng, self._k)
+        if replay_seed is not None:
+            self._seed_replay(*(np.asarray(a, dtype=float) for a in replay_seed))
+        self._recent: deque[tuple[np.ndarray, ...]] = deque(maxlen=self._k)
+        self._pending = _Windows()
+        self._start = self._anchor = self._snapshot()
+        self._candidate: _Candidate | None = None
+        self._monitor = Monitor(c.gate_block, c.monitor_blocks, c.monitor_confidence)
+        self._count = 0  # samples taken (stream index of the next one)
+        self._trained_through = -1  # stream index of the last sample trained on
         self.stats: dict[str, Any] = {
-            "samples": 0, "refused": 0, "updates": 0, "accepted": 0, "rejected": 0,
-            "delivered": 0, "update_s": [], "replaced_units": 0, "last_gate": {},
-            "collocation_draws": [],
+            "samples": 0, "refused": 0, "windows": 0, "updates": 0, "proposed": 0,
+            "accepted": 0, "rejected": 0, "expired": 0, "fallbacks": 0, "delivered": 0,
+            "update_s": [], "replaced_units": 0, "last_gate": {}, "collocation_draws": [],
         }  # fmt: skip
         self._nominal = NominalModel(net.params, net.dt, "plant", net.substeps, 1, jit=False)
         self._pool: CollocationPool | None = None
         self._pool_age = 0  # updates the current pool has served
-        self._pool_flown = 0  # flown samples when it was drawn
+        self._pool_flown = 0  # flown windows when it was drawn
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -250,7 +287,7 @@ class OnlineLearner(Learner):
 
     @property
     def ready(self) -> bool:
-        """Whether enough new training samples wait for an update."""
+        """Whether enough new windows wait for an update."""
         return len(self._pending) >= self.config.batch_samples
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -269,12 +306,15 @@ class OnlineLearner(Learner):
     def add(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
         """Take one sample without training; False if it was refused as NaN or absurd.
 
-        The first refusal is logged, later ones only counted (:meth:`summary`).
+        Samples are taken as consecutive control steps: each completes the window of the last
+        ``target_window`` ones. A refused sample breaks the stream (no window spans it). The
+        first refusal is logged, later ones only counted (:meth:`summary`).
         """
         x, u, x_next = (np.asarray(a, dtype=float) for a in (x, u, x_next))
         reason = self._refusal(x, u, x_next)
         if reason:
             self.stats["refused"] += 1
+            self._recent.clear()
             if self.stats["refused"] == 1:
                 log.warning(
                     "learner refused sample %d: %s (further refusals are only counted)",
@@ -283,23 +323,30 @@ class OnlineLearner(Learner):
                 )
             return False
         self.stats["samples"] += 1
+        dt = self._live.dt
+        nominal = (self._nominal.step(x, u) - x) / dt
+        self._recent.append((x, u, (x_next - x) / dt, nominal, self._count))
         self._count += 1
-        nominal = self._nominal.step(x, u)
-        if self._count % self.config.holdout_every == 0:
-            self._holdout.append((x, u, x_next, nominal))
-        else:
-            self._pending.add(x, u, x_next, nominal)
+        if len(self._recent) == self._k:
+            xs, us, targets, nominals, index = zip(*self._recent, strict=True)
+            p = self._pending
+            p.x.append(np.stack(xs))
+            p.u.append(np.stack(us))
+            p.target.append(np.mean(targets, axis=0))
+            p.nominal.append(np.stack(nominals))
+            p.first.append(index[0])
+            self.stats["windows"] += 1
         return True
 
     def update(self) -> bool:
-        """Train on every pending sample (one update) and gate the result; True if accepted.
+        """Test the live and candidate networks on the pending windows, then train on them.
 
-        An update that fails (an exception in training) is counted as ``failed_updates``,
-        logged the first time, and undone: the training copy returns to the live weights and
-        the optimiser forgets the failed steps, as after a rejection.
+        Returns True if a new network went live (accepted, or the monitor's fallback): it is
+        handed out by the next :meth:`poll`. An update that fails (an exception in training)
+        is counted as ``failed_updates``, logged the first time, and undone like a rejection.
         """
-        batch, self._pending = self._pending, _Samples()
-        accepted = self.stats["accepted"]
+        batch, self._pending = self._pending, _Windows()
+        fresh = self._fresh
         try:
             self._update(batch)
         except Exception as err:
@@ -307,20 +354,19 @@ class OnlineLearner(Learner):
             if self.stats["failed_updates"] == 1:
                 log.exception("learner update failed (%s); live weights kept, further "
                               "failures are only counted", type(err).__name__)  # fmt: skip
-            self._train.load_state_dict(self._live.state_dict())
-            self._opt.state.clear()
-            return False
-        return self.stats["accepted"] > accepted
+            self._restore(self._anchor)
+            self._candidate = None
+        return self._fresh is not None and self._fresh is not fresh
 
     def push(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
-        """Offer one sample; once ``batch_samples`` training samples wait, update at once."""
+        """Offer one sample; once ``batch_samples`` windows wait, update at once."""
         taken = self.add(x, u, x_next)
         if taken and self.ready:
             self.update()
         return taken
 
     def poll(self) -> PINN | None:
-        """The network the last accepted update produced, once."""
+        """The network that last went live, once."""
         fresh, self._fresh = self._fresh, None
         if fresh is not None:
             self.stats["delivered"] += 1
@@ -366,62 +412,154 @@ class OnlineLearner(Learner):
             return "next quaternion not of unit norm"
         return ""
 
-    def _update(self, batch: _Samples) -> None:
-        """One update: ``iterations`` steps, then the acceptance gate.
+    def _update(self, batch: _Windows) -> None:
+        """Test on the batch (gate and monitor), train on it, propose a candidate."""
+        c = self.config
+        tic = time.perf_counter()
+        windows = batch.tensors()
+        fell_back = self._test(windows, np.asarray(batch.first))
+        self._train_on(windows)
+        self._trained_through = batch.first[-1] + self._k - 1
+        if not c.gate and not fell_back:  # a fallback flies for at least one batch
+            self._go_live(copy.deepcopy(self._train))
+            self._anchor = self._snapshot()
+            self.stats["accepted"] += 1
+        elif self._candidate is None:
+            self._candidate = _Candidate(
+                copy.deepcopy(self._train), self._snapshot(), self._trained_through,
+                Trial(c.gate_block, c.gate_min_blocks, c.gate_max_blocks, c.gate_confidence),
+            )  # fmt: skip
+            self.stats["proposed"] += 1
+        # The update's time is recorded before its result is published: a reader that sees a
+        # new network then finds this update's time at ``update_s[-1]``.
+        self.stats["update_s"].append(time.perf_counter() - tic)
+        if self._cbp is not None:
+            self.stats["replaced_units"] = int(self._cbp.replaced_total)
 
-        Each step is one forward pass over [new batch; replay sample; collocation points]
-        against their derivative targets (see :func:`~mpc_pinn.learning.losses.derivative_loss`).
+    def _test(self, windows: tuple[torch.Tensor, ...], first: np.ndarray) -> bool:
+        """Score fresh windows: candidate against live, live against frozen; act on verdicts.
+
+        Returns True if the monitor fell back to the frozen network.
+        """
+        c = self.config
+        cand = self._candidate
+        if cand is None and not c.monitor:
+            return False
+        scorer = WindowedDerivativeLoss(self._live, windows)
+        with torch.no_grad():
+            live = scorer(self._live)[0].squeeze(-1).double().numpy()
+            if cand is not None:
+                later = first > cand.trained_through
+                if later.any():
+                    ahead = scorer(cand.net)[0].squeeze(-1).double().numpy()
+                    cand.trial.add((ahead - live)[later])
+            if c.monitor and self._live is not self._frozen:
+                frozen = scorer(self._frozen)[0].squeeze(-1).double().numpy()
+                if self._monitor.add(live - frozen):
+                    self._fall_back()
+                    return True
+        if cand is None:
+            return False
+        verdict = cand.trial.verdict()
+        if verdict is None:
+            return False
+        self.stats["last_gate"] = cand.trial.summary() | {"verdict": str(verdict)}
+        self._candidate = None
+        if verdict is Verdict.ACCEPT:
+            self._go_live(cand.net)
+            self._anchor = cand.snapshot
+            self.stats["accepted"] += 1
+        elif verdict is Verdict.REJECT:
+            self._restore(self._anchor)
+            self.stats["rejected"] += 1
+            log.debug("candidate rejected: %s", self.stats["last_gate"])
+        else:
+            self.stats["expired"] += 1
+        return False
+
+    def _go_live(self, net: PINN) -> None:
+        # The monitor keeps its window: it judges whatever flew over its last blocks.
+        self._live = self._fresh = net
+
+    def _fall_back(self) -> None:
+        """The live network predicts worse than the frozen one: fly and train from the latter."""
+        self.stats["fallbacks"] += 1
+        if self.stats["fallbacks"] == 1:
+            log.warning(
+                "learner: the live network predicted worse than the frozen one it started "
+                "from; falling back to the frozen one (further fallbacks are only counted)"
+            )
+        self._candidate = None
+        self._restore(self._start)
+        self._anchor = self._start
+        self._go_live(self._frozen)
+        self._monitor.reset()
+
+    def _snapshot(self) -> _Snapshot:
+        """The training copy's weights, optimiser and CBP state, copied."""
+        return _Snapshot(
+            {k: v.detach().clone() for k, v in self._train.state_dict().items()},
+            {
+                p: {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in s.items()}
+                for p, s in self._opt.state.items()
+            },
+            self._cbp.state_dict() if self._cbp is not None else None,
+        )
+
+    def _restore(self, snap: _Snapshot) -> None:
+        """Return the training copy to ``snap`` (its tensors are copied, ``snap`` stays valid)."""
+        self._train.load_state_dict(snap.weights)
+        self._opt.state.clear()
+        for p, s in snap.optimizer.items():
+            self._opt.state[p] = {
+                k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in s.items()
+            }
+        if self._cbp is not None and snap.cbp is not None:
+            self._cbp.load_state_dict(snap.cbp)
+
+    def _train_on(self, windows: tuple[torch.Tensor, ...]) -> None:
+        """``iterations`` steps on [new windows; replay windows; collocation points].
+
         Everything that does not depend on the weights (the replay indices, the collocation
         points, the f̂ draws, hence the targets) is drawn for all steps at once.
         """
         c = self.config
-        tic = time.perf_counter()
         net, opt, gen = self._train, self._opt, self._gen
-        xb, ub, yb, nb_next = batch.tensors()
-        nom_b = (nb_next - xb) / net.dt
-        tgt_b = (yb - xb) / net.dt
+        xb, ub, tgt_b, nom_b = windows
         steps, nb = c.iterations, xb.shape[0]
         nr = min(c.replay_per_iteration, len(self._replay))
         nc = c.collocation_per_iteration if c.physics_weight > 0 else 0
-        # Per part, (steps, samples, features); the new batch is in every step.
-        xs, us, tg, nm = ([t.expand(steps, -1, -1)] for t in (xb, ub, tgt_b, nom_b))
+        # Per part, (steps, items, ...); the new batch is in every step.
+        xs, us, tg, nm = ([t.expand(steps, *t.shape)] for t in (xb, ub, tgt_b, nom_b))
         if nr:
             idx = torch.randint(0, len(self._replay), (steps, nr), generator=gen)
             xs.append(self._replay.x[idx])
             us.append(self._replay.u[idx])
             tg.append(self._replay.target[idx])
             nm.append(self._replay.nominal[idx])
+        windows_all = tuple(torch.cat(v, dim=1) for v in (xs, us, tg, nm))
+        points = None
         if nc:
-            pool = self._collocation_pool(xb, ub)
+            pool = self._collocation_pool(xb[:, 0], ub[:, 0])
             xc, uc, fc = pool.sample(steps * nc, gen)
-            xs.append(xc.view(steps, nc, 13))
-            us.append(uc.view(steps, nc, 4))
-            tg.append(physics_targets(net, fc, c.disturbance, gen).view(steps, nc, 13))
-            nm.append(fc.view(steps, nc, 13))
-        x_all, u_all, tgt_all, nom_all = (torch.cat(v, dim=1) for v in (xs, us, tg, nm))
+            target_c = physics_targets(net, fc, c.disturbance, gen)
+            points = tuple(t.view(steps, nc, -1) for t in (xc, uc, target_c, fc))
         weights = torch.cat((
             torch.ones(nb + nr, 1, dtype=torch.float64),
             torch.full((nc, 1), c.physics_weight, dtype=torch.float64),
         ))  # fmt: skip
-        weights = weights / weights.sum()
-        batches = PrecomputedDerivativeLoss(net, x_all, u_all, tgt_all, nom_all)
-        weights = weights.to(torch.float32)
-        loss = torch.tensor(float("nan"))
+        weights = (weights / weights.sum()).to(torch.float32)
+        batches = WindowedDerivativeLoss(net, windows_all, points)
         for i in range(steps):
-            per_sample, hidden = batches(net, i)
-            loss = (weights * per_sample).sum()
+            per_item, hidden = batches(net, i)
+            loss = (weights * per_item).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             if self._cbp is not None:
                 self._cbp.step([h.detach() for h in hidden])
         self._replay.extend(xb, ub, tgt_b, nom_b)
-        # The update's time is recorded before the gate publishes its result: a reader that sees
-        # ``accepted`` grow then finds this update's time at ``update_s[-1]``.
-        self.stats["update_s"].append(time.perf_counter() - tic)
-        self._gate(float(loss.detach()))
-        if self._cbp is not None:
-            self.stats["replaced_units"] = int(self._cbp.replaced_total)
+        self.stats["updates"] += 1
 
     def _collocation_pool(self, xb: torch.Tensor, ub: torch.Tensor) -> CollocationPool:
         """The physics loss's points, redrawn every ``collocation_refresh`` updates.
@@ -438,7 +576,10 @@ class OnlineLearner(Learner):
             or self._pool_age >= c.collocation_refresh
             or flown >= 2 * self._pool_flown
         ):
-            anchors = (torch.cat((xb, self._replay.x)), torch.cat((ub, self._replay.u)))
+            anchors = (
+                torch.cat((xb, self._replay.x[:, 0])),
+                torch.cat((ub, self._replay.u[:, 0])),
+            )
             n_pool = max(10 * c.collocation_per_iteration, 500)
             points = sample_collocation(
                 n_pool, self._gen, Envelope(), self._train.params, anchors, 0.8
@@ -449,41 +590,17 @@ class OnlineLearner(Learner):
         self._pool_age += 1
         return self._pool
 
-    def _add_replay(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
-        """Offer samples to the reservoir with their derivative targets."""
+    def _seed_replay(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+        """Offer a contiguous stream of samples to the reservoir as windows."""
+        k, n = self._k, len(x)
+        if n < k:
+            return
+        xt, ut, yt = (torch.as_tensor(a, dtype=torch.float64) for a in (x, u, y))
         with torch.no_grad():
-            nominal = self._train.nominal_derivative(x, u)
-        self._replay.extend(x, u, (y - x) / self._train.dt, nominal)
-
-    def _gate(self, final_train_loss: float) -> None:
-        self.stats["updates"] += 1
-        if not self._holdout:
-            accept, cand, live = True, float("nan"), float("nan")
-        else:
-            xh, uh, yh, nh = (
-                torch.as_tensor(np.asarray(a), dtype=torch.float64)
-                for a in zip(*self._holdout, strict=True)
-            )
-            with torch.no_grad():
-                cand = float(data_loss(self._train, xh, uh, yh, nominal_next=nh))
-                live = float(data_loss(self._live, xh, uh, yh, nominal_next=nh))
-            accept = math.isfinite(cand) and cand <= live * (1.0 + self.config.gate_tolerance)
-        self.stats["last_gate"] = {
-            "candidate": cand, "live": live, "final_train_loss": final_train_loss,
-        }  # fmt: skip
-        if accept:
-            self._live = self._fresh = copy.deepcopy(self._train)
-            self.stats["accepted"] += 1
-        else:
-            self.stats["rejected"] += 1
-            log.debug(
-                "update %d rejected: held-out loss %.3g > live %.3g",
-                self.stats["updates"],
-                cand,
-                live,
-            )
-            self._train.load_state_dict(self._live.state_dict())
-            self._opt.state.clear()  # the discarded steps' moments go with them
+            nominal = self._train.nominal_derivative(xt, ut)
+        target = (yt - xt) / self._train.dt
+        starts = torch.arange(n - k + 1)[:, None] + torch.arange(k)
+        self._replay.extend(xt[starts], ut[starts], target[starts].mean(dim=1), nominal[starts])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -195,6 +195,68 @@ class PrecomputedDerivativeLoss:
         return per_sample, hidden
 
 
+class WindowedDerivativeLoss:
+    """Per-item derivative loss over windows of consecutive samples and single points, precomputed.
+
+    A *window* is k consecutive samples of one flight; its target is the mean of their
+    derivative targets (y − x) / T, and the model's prediction the mean of its derivatives at
+    the k samples (each evaluated at its measured state, not rolled out). For a contiguous
+    stream (each y is the next x) the target telescopes to (x_{t+k} − x_t) / (k T): the
+    estimation noise of the states enters at the two ends only, k times smaller than in a
+    one-step target, while the model is still fitted at every sample. Points (the physics
+    loss's collocation points) are windows of one. As in :class:`PrecomputedDerivativeLoss`, the
+    derivative is affine in the layers' raw output, so the mean over a window is taken on the raw
+    output and everything that does not depend on the weights is done here.
+
+    Args:
+        net: The network (its normalisation buffers and structure; not its weights).
+        windows: (x (..., W, k, 13), u (..., W, k, 4), target (..., W, 13), nominal
+            derivatives (..., W, k, 13)), or None.
+        points: (x (..., P, 13), u (..., P, 4), target (..., P, 13), nominal derivatives
+            (..., P, 13)), or None.
+    """
+
+    def __init__(
+        self,
+        net: PINN,
+        windows: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None,
+        points: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    ) -> None:
+        residual = net.structure is Structure.RESIDUAL
+        inputs, gaps = [], []
+        self.n_windows, self.k = 0, 1
+        with torch.no_grad():
+            m, m0 = net.derivative_map()
+            if windows is not None:
+                xw, uw, tw, nw = windows
+                self.n_windows, self.k = xw.shape[-3], xw.shape[-2]
+                inputs.append(net.normalized_input(xw, uw).flatten(-3, -2))
+                base = nw.mean(dim=-2) if residual else 0.0
+                gaps.append((tw - base - m0) / net.out_std)
+            if points is not None:
+                xp, up, tp, np_ = points
+                inputs.append(net.normalized_input(xp, up))
+                gaps.append((tp - (np_ if residual else 0.0) - m0) / net.out_std)
+            self.inputs = torch.cat(inputs, dim=-2)
+            self.gap = torch.cat(gaps, dim=-2).to(torch.float32)
+            self.m_scaled = (m / net.out_std).to(torch.float32)
+
+    def __call__(
+        self, net: PINN, index: int | slice | tuple = ()
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Per-item loss (..., W + P, 1) of ``[index]`` (leading dims), and hidden activations.
+
+        The hidden activations are per sample: (..., W k + P, width) per hidden layer.
+        """
+        raw, hidden = net.layers_forward(self.inputs[index])
+        rows = self.n_windows * self.k
+        if self.n_windows and self.k > 1:
+            mean = raw[..., :rows, :].unflatten(-2, (self.n_windows, self.k)).mean(dim=-2)
+            raw = torch.cat((mean, raw[..., rows:, :]), dim=-2)
+        per_item = ((raw @ self.m_scaled - self.gap[index]) ** 2).mean(dim=-1, keepdim=True)
+        return per_item, hidden
+
+
 def derivative_loss(
     net: PINN,
     x: torch.Tensor,

@@ -36,6 +36,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.control.controller import Transition
+from mpc_pinn.control.estimator import Estimator
 from mpc_pinn.control.mpc import DOBController, MPCController, nominal_model
 from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError, MpcPinnError
@@ -50,7 +51,7 @@ from mpc_pinn.learning.config import (
 from mpc_pinn.learning.learner import Learner, make_learner, set_torch_threads
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NX
+from mpc_pinn.vehicle.state import NX, OMEGA, VEL
 from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
@@ -112,14 +113,30 @@ class _PINNMixin:
         return self.pinn
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
+    def attach_estimator(self, estimator: Estimator) -> None:
+        """Keep the estimator, to hand it the model's correction (``pinn.in_estimator``)."""
+        super().attach_estimator(estimator)  # type: ignore[misc]
+        self._estimator = estimator if self.settings.pinn.in_estimator else None
+
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's newest network (between steps only), then one MPC step."""
+        """Swap in the learner's newest network (between steps only), then one MPC step.
+
+        With ``pinn.in_estimator``, the estimator is then told the model's correction over the
+        period: what the network adds to the nominal prediction from (x, the period's mean
+        thrust), as acceleration and angular acceleration, plus the observer's d̂ if any.
+        """
         if self.learner is not None:
             net = self.learner.poll()
             if net is not None:
                 self.pinn.set_network(net)
                 self.applied_updates += 1
-        return super().step(t, x)  # type: ignore[misc]
+        u = super().step(t, x)  # type: ignore[misc]
+        if getattr(self, "_estimator", None) is not None:
+            thrust = u if self.motor is None else self.motor.mean_last(u)
+            change = self.pinn.step(x, thrust) - self.pinn.nominal.step(x, thrust)
+            accel = change[VEL] / self.dt + self.disturbance()  # type: ignore[attr-defined]
+            self._estimator.set_model_correction(accel, change[OMEGA] / self.dt)
+        return u
 
     def observe(self, transition: Transition) -> None:
         """The base class's observation (the observer, if any), then learning."""
