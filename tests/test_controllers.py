@@ -26,12 +26,13 @@ def test_every_registered_controller_flies(name: str) -> None:
     assert s["pos_rmse_m"] < 0.06  # the PID, the worst here, tracks to a few cm
     assert log.provenance["controller"] == name and log.provenance["controller_config"]
     if name in LEARNING:
-        assert s["learner_updates"] >= 5 and s["learner_applied"] <= s["learner_accepted"]
+        assert s["learner_updates"] >= 5
+        assert s["learner_applied"] <= s["learner_accepted"] + s["learner_fallbacks"]
         assert s["learner_applied"] == s["learner_delivered"]  # each network handed out flew
 
 
 def test_learning_controllers_are_the_online_ones() -> None:
-    assert LEARNING == ["pinn-online", "pinn-online-adam", "pinn-online-dob"]
+    assert LEARNING == ["pinn-online", "pinn-online-adam", "pinn-online-kf", "pinn-online-dob"]
 
 
 @pytest.mark.parametrize("mode", ["process", "emulated"])
@@ -42,7 +43,8 @@ def test_pinn_online_applies_the_networks_its_learner_hands_out(mode: str) -> No
     s = summarize(log)
     assert not log.crashed
     assert s["learner_applied"] > 0 and s["learner_applied"] == s["learner_delivered"]
-    assert s["learner_delivered"] <= s["learner_accepted"] <= s["learner_updates"]
+    assert s["learner_delivered"] <= s["learner_accepted"] + s["learner_fallbacks"]
+    assert s["learner_accepted"] <= s["learner_proposed"] <= s["learner_updates"]
     assert s["learner_samples"] == log.n_steps  # every step reached the learner
     # Learning removes much of the nominal model's wind offset either way.
     nominal = summarize(run(sc, controller_factory("nominal")))

@@ -203,3 +203,31 @@ def test_hybrid_learns_the_step_less_the_observers_share(observer_in_target: boo
     want = x_next - share if observer_in_target else x_next
     np.testing.assert_allclose(x + target * ctl.dt, want, rtol=0, atol=1e-15)
     assert np.abs(share).max() > 1e-3 and not np.allclose(ctl._d_hat, 0.2)  # the observer moved
+
+
+def test_the_two_time_scale_controller_adapts_its_output_layer_every_window() -> None:
+    from mpc_pinn.experiments.metrics import summarize
+    from mpc_pinn.experiments.registry import controller_factory, resolve_settings
+    from mpc_pinn.experiments.runner import run
+    from mpc_pinn.world.scenario import load_scenario
+
+    sc = load_scenario("square_wind").with_overrides(duration_s=3.0)
+    settings = resolve_settings("pinn-online-kf", sc)
+    log = run(sc, controller_factory("pinn-online-kf", settings))
+    s = summarize(log)
+    # One filter step per full window of observed steps (a new network restarts the window).
+    assert 0 < s["head_updates"] <= s["learner_samples"] - settings.head.window + 1
+    assert s["head_skipped"] == 0 and not log.crashed
+
+
+def test_the_two_time_scale_controller_needs_a_residual_network(tmp_path) -> None:
+    from mpc_pinn.errors import ConfigError
+    from mpc_pinn.experiments.registry import make_controller, resolve_settings
+    from mpc_pinn.learning.checkpoint import shipped_checkpoint
+    from mpc_pinn.vehicle.params import CRAZYFLIE
+    from mpc_pinn.world.trajectories import Hover
+
+    full = str(shipped_checkpoint("full"))
+    settings = resolve_settings("pinn-online-kf", overrides={"pinn.checkpoint": full})
+    with pytest.raises(ConfigError, match="residual"):
+        make_controller("pinn-online-kf", Hover(), CRAZYFLIE, 1 / 48, settings)

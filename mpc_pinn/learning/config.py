@@ -300,3 +300,46 @@ class PINNOnlineDOBSettings(PINNOnlineSettings):
     learner: LearnerConfig = field(default_factory=lambda: loop_learner_config(lr=HYBRID_LR))
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     observer_in_target: bool = True
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """The Kalman filter on the output layer of ``pinn-online-kf`` (:mod:`mpc_pinn.learning.head`).
+
+    Weights and outputs are scaled by the network's output statistics (velocity rows by
+    their sd, in m/s²; body-rate rows in rad/s²).
+
+    Attributes:
+        process_noise: Variance added to every scaled weight per window: how fast Θ may
+            wander.
+        measurement_noise: Variance of one scaled window measurement.
+        prior_variance: Variance of every scaled weight when the filter starts from a network.
+        window: Samples per measurement window (their mean targets telescope).
+    """
+
+    process_noise: float = 1e-4
+    measurement_noise: float = 0.25
+    prior_variance: float = 1e-2
+    window: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("process_noise", "measurement_noise", "prior_variance"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"HeadConfig.{name} must be finite and > 0, got {value!r}")
+        if self.window < 1:
+            raise ConfigError(f"HeadConfig.window must be >= 1 sample, got {self.window}")
+
+
+@dataclass(frozen=True)
+class PINNOnlineKFSettings(PINNOnlineSettings):
+    """Settings of ``pinn-online-kf``: slow features by CBP, a fast output layer by a Kalman filter.
+
+    Attributes:
+        learner: Online learning of the whole network at :data:`HYBRID_LR` (the slow time
+            scale: its networks give the features).
+        head: The Kalman filter on the output layer (the fast time scale).
+    """
+
+    learner: LearnerConfig = field(default_factory=lambda: loop_learner_config(lr=HYBRID_LR))
+    head: HeadConfig = field(default_factory=HeadConfig)

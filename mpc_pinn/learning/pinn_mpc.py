@@ -3,6 +3,8 @@
 * ``pinn-offline`` — the shipped offline checkpoint, frozen;
 * ``pinn-online`` — learning online from the closed loop with continual backprop;
 * ``pinn-online-adam`` — learning online with plain Adam;
+* ``pinn-online-kf`` — two time scales: the features learn slowly by continual backprop, the
+  output layer adapts at every step by a Kalman filter (Neural-Fly's composite adaptation);
 * ``pinn-online-dob`` — the learning PINN plus the disturbance observer of ``dob``, which then
   estimates only what the PINN still mispredicts;
 * ``pinn-offline-dob`` — the frozen PINN plus the same observer.
@@ -29,11 +31,13 @@ those slopes the MPC tracks worse (``mpc-pinn ablation``; the README has the num
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
 
 from mpc_pinn.control.controller import Transition
 from mpc_pinn.control.estimator import Estimator
@@ -45,10 +49,13 @@ from mpc_pinn.learning.config import (
     PINNOfflineDOBSettings,
     PINNOnlineAdamSettings,
     PINNOnlineDOBSettings,
+    PINNOnlineKFSettings,
     PINNOnlineSettings,
     PINNSettings,
 )
+from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, set_torch_threads
+from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import NX, OMEGA, VEL
@@ -128,7 +135,7 @@ class _PINNMixin:
         if self.learner is not None:
             net = self.learner.poll()
             if net is not None:
-                self.pinn.set_network(net)
+                self._apply_network(net)
                 self.applied_updates += 1
         u = super().step(t, x)  # type: ignore[misc]
         if getattr(self, "_estimator", None) is not None:
@@ -137,6 +144,10 @@ class _PINNMixin:
             accel = change[VEL] / self.dt + self.disturbance()  # type: ignore[attr-defined]
             self._estimator.set_model_correction(accel, change[OMEGA] / self.dt)
         return u
+
+    def _apply_network(self, net: PINN) -> None:
+        """Predict with ``net`` from this step on."""
+        self.pinn.set_network(net)
 
     def observe(self, transition: Transition) -> None:
         """The base class's observation (the observer, if any), then learning."""
@@ -209,6 +220,85 @@ class PINNOnlineAdamController(PINNController):
     name: ClassVar[str] = "pinn-online-adam"
     Settings: ClassVar[type] = PINNOnlineAdamSettings
     learn: ClassVar[bool] = True
+
+
+class PINNOnlineKFController(PINNController):
+    """Two time scales (``pinn-online-kf``): CBP features, a Kalman-filtered output layer.
+
+    The learner trains the whole network slowly (:data:`~mpc_pinn.learning.config.HYBRID_LR`);
+    every network it hands out gives the features φ, and the output layer on them adapts at
+    every step by a Kalman filter (:class:`~mpc_pinn.learning.head.KalmanHead`) from the same
+    measured steps, as in Neural-Fly. A new network restarts the filter from its own output
+    layer. Needs a ``residual`` checkpoint: only its correction is linear in the output layer.
+    """
+
+    name: ClassVar[str] = "pinn-online-kf"
+    Settings: ClassVar[type] = PINNOnlineKFSettings
+    learn: ClassVar[bool] = True
+
+    def __init__(
+        self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
+    ) -> None:
+        super().__init__(trajectory, params, dt, settings)
+        if self.pinn.net.structure is not Structure.RESIDUAL:
+            self.close()
+            raise ConfigError(
+                f"controller {self.name!r} needs a residual PINN checkpoint, got a "
+                f"{self.pinn.net.structure.value!r} one ({self.checkpoint})"
+            )
+        self._adopt(self.pinn.net)
+
+    def _adopt(self, net: PINN) -> None:
+        """Fly a copy of ``net`` whose output layer the filter owns; restart the filter."""
+        self._net = copy.deepcopy(net)
+        last = self._net.linears[-1]
+        rows = list(RESIDUAL_ROWS)
+        with torch.no_grad():
+            std = self._net.out_std[rows].numpy()
+            w = last.weight.double().numpy()[rows] * std[:, None]
+            b = last.bias.double().numpy()[rows] * std + self._net.out_mean[rows].numpy()
+        theta = np.concatenate((w, b[:, None]), axis=1)
+        h = self.settings.head
+        if getattr(self, "head", None) is None:
+            self.head = KalmanHead(
+                theta, std, h.process_noise, h.measurement_noise, h.prior_variance, h.window
+            )
+        else:
+            self.head.rebase(theta)
+        self.pinn.set_network(self._net)
+
+    def _apply_network(self, net: PINN) -> None:
+        """A new network from the learner restarts the filter on its features."""
+        self._adopt(net)
+
+    def observe(self, transition: Transition) -> None:
+        """Learning (slow), then one filter step on the output layer (fast)."""
+        super().observe(transition)
+        sample = self._learning_sample(transition)
+        x = torch.as_tensor(sample.x, dtype=torch.float64)
+        u = torch.as_tensor(sample.u, dtype=torch.float64)
+        with torch.no_grad():
+            _, hidden = self._net.network(x, u, return_hidden=True)
+        phi = np.append(hidden[-1].double().numpy(), 1.0)
+        change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u)
+        y = np.concatenate((change[VEL], change[OMEGA])) / self.dt
+        if self.head.update(phi, y):
+            theta = self.head.theta
+            rows = list(RESIDUAL_ROWS)
+            last = self._net.linears[-1]
+            std = self._net.out_std[rows]
+            with torch.no_grad():
+                last.weight[rows] = (torch.as_tensor(theta[:, :-1]) / std[:, None]).float()
+                last.bias[rows] = (
+                    (torch.as_tensor(theta[:, -1]) - self._net.out_mean[rows]) / std
+                ).float()
+            self.pinn.set_network(self._net)
+
+    def summary(self) -> dict[str, Any]:
+        """Also the filter's updates and skipped samples."""
+        return super().summary() | {
+            "head_updates": self.head.updates, "head_skipped": self.head.skipped,
+        }  # fmt: skip
 
 
 class PINNOnlineDOBController(_PINNMixin, DOBController):

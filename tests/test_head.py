@@ -1,0 +1,42 @@
+"""The Kalman filter on the output layer (``pinn-online-kf``'s fast time scale)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.learning.head import KalmanHead
+
+
+def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
+    rng = np.random.default_rng(0)
+    m, n = 6, 9
+    truth = rng.normal(0.0, 1.0, (m, n))
+    scale = np.array([0.2, 0.2, 0.2, 1.0, 1.0, 1.0])
+    head = KalmanHead(np.zeros((m, n)), scale, 1e-4, 0.05, 1.0, window=4)
+
+    def feed(theta: np.ndarray, steps: int) -> None:
+        for _ in range(steps):
+            phi = np.append(rng.uniform(0.0, 2.0, n - 1), 1.0)
+            head.update(phi, theta @ phi + scale * rng.normal(0.0, 0.3, m))
+
+    feed(truth, 2000)
+    assert np.abs(head.theta - truth).max() < 0.15 * np.abs(truth).max()
+    assert head.updates == 2000 - 3  # one per full window
+    changed = truth.copy()
+    changed[:, -1] += 2.0  # the bias jumps (a gust)
+    feed(changed, 600)
+    assert np.abs(head.theta[:, -1] - changed[:, -1]).max() < 0.3
+
+
+def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:
+    head = KalmanHead(np.ones((2, 3)), np.ones(2), 1e-4, 0.1, 1.0, window=2)
+    assert not head.update(np.array([1.0, np.nan, 1.0]), np.zeros(2))
+    assert head.skipped == 1
+    assert not head.update(np.ones(3), np.zeros(2))  # the window was cleared: one sample
+    assert head.update(np.ones(3), np.zeros(2))
+    head.rebase(np.full((2, 3), 5.0))
+    np.testing.assert_array_equal(head.theta, np.full((2, 3), 5.0))
+    with pytest.raises(ConfigError, match="measurement_noise"):
+        KalmanHead(np.ones((2, 3)), np.ones(2), 1e-4, 0.0, 1.0, window=2)
