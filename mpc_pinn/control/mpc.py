@@ -33,6 +33,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.control.controller import Controller, ReferenceWindow, Transition
+from mpc_pinn.control.estimator import Estimator
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.control.prediction import (
     MotorEstimate,
@@ -82,9 +83,20 @@ class MPCSettings:
 
     Attributes:
         mpc: The MPC (QP, weights, horizon, solver, model discretisation).
+        estimator_model: The state estimator predicts with the MPC's model: each period the
+            model's correction to the nominal one (the observer's d̂, a learned network's
+            output) is handed to the filter (:meth:`MPCController.model_correction`); false:
+            the filter predicts with the nominal model alone.
     """
 
     mpc: MPCConfig = field(default_factory=MPCConfig)
+    estimator_model: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.estimator_model, bool):
+            raise ConfigError(
+                f"estimator_model must be true or false, got {self.estimator_model!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -162,6 +174,7 @@ class MPCController(Controller):
     ) -> None:
         super().__init__(trajectory, params, dt, settings)
         self.config: MPCConfig = self.settings.mpc
+        self._model_estimator: Estimator | None = None
         c = self.config
         base = model or nominal_model(params, dt, c.integrator, c.model_substeps, c.horizon, c.jit)
         self.model: PredictionModel = with_motor_states(
@@ -259,7 +272,26 @@ class MPCController(Controller):
         self._u_prev = u
         if self.motor is not None:
             self.motor.advance(u)
+        if self._model_estimator is not None:
+            self._model_estimator.set_model_correction(*self.model_correction(x, u))
         return u
+
+    def attach_estimator(self, estimator: Estimator) -> None:
+        """Keep the estimator to hand it the model's correction (``estimator_model``)."""
+        self._model_estimator = estimator if self.settings.estimator_model else None
+
+    def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What this controller's model adds to the nominal one over the period just planned.
+
+        Args:
+            x: The state estimate the step started from, (13,).
+            u: The thrusts commanded for the period, N, (4,).
+
+        Returns:
+            Acceleration (world, m/s², (3,)) and angular acceleration (body, rad/s², (3,)):
+            here the assumed disturbance :meth:`disturbance` and no angular part.
+        """
+        return self.disturbance(), np.zeros(3)
 
     def _linearisation_points(
         self, z: np.ndarray, x_ref: np.ndarray, u_ff: np.ndarray

@@ -82,6 +82,11 @@ class OffsetFreeController(MPCController):
 
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the filter whose d̂ the MPC predicts with."""
+        if self.settings.estimator_model:
+            raise ConfigError(
+                f"controller {self.name!r}: estimator_model must be false (its filter holds the "
+                "disturbance as a state already)"
+            )
         if not getattr(estimator, "config", None) or not estimator.config.disturbance:
             raise MpcPinnError(
                 f"controller {self.name!r} needs an estimator with disturbance states, got "

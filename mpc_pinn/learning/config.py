@@ -213,20 +213,12 @@ class PINNConfig:
             plus a learned drag correction, so the controller starts as good as the nominal MPC).
         jacobian: How much of the network's Jacobian the linearisation uses (:class:`Jacobian`;
             ``velocity`` by default, chosen by ``mpc-pinn ablation``, see the README).
-        in_estimator: The state estimator predicts with the controller's model: the network's
-            correction to the nominal model (and, with an observer, its d̂) is added to the
-            filter's prediction each period (false: the filter predicts with the nominal model).
     """
 
     checkpoint: str = ""
     jacobian: str = Jacobian.VELOCITY
-    in_estimator: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.in_estimator, bool):
-            raise ConfigError(
-                f"PINNConfig.in_estimator must be true or false, got {self.in_estimator!r}"
-            )
         try:
             object.__setattr__(self, "jacobian", Jacobian(self.jacobian))
         except ValueError:
@@ -242,9 +234,13 @@ class PINNSettings(MPCSettings):
 
     Attributes:
         pinn: The PINN prediction model.
+        estimator_model: As the nominal MPC's, true by default: the state estimator predicts
+            with the PINN (and any observer's d̂), so a better model gives a better estimate
+            (chosen on tuning seeds of the realistic scenarios, README).
     """
 
     pinn: PINNConfig = field(default_factory=PINNConfig)
+    estimator_model: bool = True
 
 
 @dataclass(frozen=True)

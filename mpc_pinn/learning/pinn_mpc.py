@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 from mpc_pinn.control.controller import Transition
-from mpc_pinn.control.estimator import Estimator
 from mpc_pinn.control.mpc import DOBController, MPCController, nominal_model
 from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError, MpcPinnError
@@ -120,30 +119,25 @@ class _PINNMixin:
         return self.pinn
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
-    def attach_estimator(self, estimator: Estimator) -> None:
-        """Keep the estimator, to hand it the model's correction (``pinn.in_estimator``)."""
-        super().attach_estimator(estimator)  # type: ignore[misc]
-        self._estimator = estimator if self.settings.pinn.in_estimator else None
-
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's newest network (between steps only), then one MPC step.
-
-        With ``pinn.in_estimator``, the estimator is then told the model's correction over the
-        period: what the network adds to the nominal prediction from (x, the period's mean
-        thrust), as acceleration and angular acceleration, plus the observer's d̂ if any.
-        """
+        """Swap in the learner's newest network (between steps only), then one MPC step."""
         if self.learner is not None:
             net = self.learner.poll()
             if net is not None:
                 self._apply_network(net)
                 self.applied_updates += 1
-        u = super().step(t, x)  # type: ignore[misc]
-        if getattr(self, "_estimator", None) is not None:
-            thrust = u if self.motor is None else self.motor.mean_last(u)
-            change = self.pinn.step(x, thrust) - self.pinn.nominal.step(x, thrust)
-            accel = change[VEL] / self.dt + self.disturbance()  # type: ignore[attr-defined]
-            self._estimator.set_model_correction(accel, change[OMEGA] / self.dt)
-        return u
+        return super().step(t, x)  # type: ignore[misc]
+
+    def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network's correction to the nominal prediction over the period, plus any d̂.
+
+        From (x, the period's mean thrust): the change the network adds to the nominal next
+        state, as acceleration and angular acceleration, for the estimator to predict with.
+        """
+        thrust = u if self.motor is None else self.motor.mean_last(u)
+        change = self.pinn.step(x, thrust) - self.pinn.nominal.step(x, thrust)
+        accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
+        return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
 
     def _apply_network(self, net: PINN) -> None:
         """Predict with ``net`` from this step on."""
