@@ -1,4 +1,5 @@
-"""Continual backprop: replacement invariants, optimiser-state reset, rates, utility, seeding."""
+"""Continual backprop: replacement invariants, optimiser-state reset, fresh units' step sizes,
+rates, utility, seeding and checkpoints."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import torch
 from torch import nn
 
 from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.learning.adam import UnitAdam
 from mpc_pinn.learning.cbp import ContinualBackprop, dead_unit_fraction
 
 
@@ -127,6 +129,8 @@ def test_ties_go_to_lowest_index_and_lowest_utility_first() -> None:
         (torch.float64, torch.optim.Adam, {}),
         (torch.float32, torch.optim.Adam, {}),
         (torch.float32, torch.optim.AdamW, {"amsgrad": True}),
+        (torch.float32, UnitAdam, {}),
+        (torch.float64, UnitAdam, {}),
     ],
 )
 def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
@@ -134,7 +138,9 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         dtype=dtype, opt_cls=opt_cls, opt_kw=opt_kw, replacement_rate=0.25, maturity=5
     )
     x = _batch(dtype=dtype)
+    # The per-element state; UnitAdam's step counts are per element too.
     keys = ["exp_avg", "exp_avg_sq"] + (["max_exp_avg_sq"] if opt_kw.get("amsgrad") else [])
+    keys += ["step"] if opt_cls is UnitAdam else []
     for _ in range(5):  # ages 1..5: nothing is mature yet
         assert cbp.step(_train_step(net, opt, x)) == 0
     hidden = _train_step(net, opt, x)
@@ -162,7 +168,8 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         for k in keys:
             assert torch.all(state[k][m] == 0), k
             assert torch.equal(state[k][~m], os[k][~m]), k
-        assert torch.equal(state["step"], os["step"])  # per-tensor counter stays
+        if "step" not in keys:
+            assert torch.equal(state["step"], os["step"])  # torch's per-tensor counter stays
         assert torch.equal(p.detach()[~m], op[~m])  # untouched parameters
 
     for li, r in enumerate(rows):
@@ -183,6 +190,93 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         others = torch.ones(16, dtype=torch.bool)
         others[r] = False
         assert torch.all(cbp.age(li)[others] == 6)
+
+
+# ------------------------------------------------------------------ fresh units' step sizes
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+def test_first_update_of_a_replaced_unit(opt_cls) -> None:
+    """The outgoing weights of a fresh unit: Adam's first step (≈ lr) only under UnitAdam."""
+    lr, steps = 1e-2, 300
+    net, opt, cbp = _setup(opt_cls=opt_cls, replacement_rate=0.0, maturity=0)
+    x = _batch()
+    for _ in range(steps):
+        _train_step(net, opt, x)
+    cbp = ContinualBackprop(list(net.linears), opt, replacement_rate=0.25, maturity=0, decay=0.9)
+    assert cbp.step(_train_step(net, opt, x)) == 8
+    rows = (cbp.age(0) == 0).nonzero().squeeze(1)
+    w = net.linears[1].weight  # replaced unit i's outgoing weights: column i, zero now
+    before = w.detach().clone()
+    _train_step(net, opt, x)
+    g = w.grad[:, rows].abs()
+    assert int((g > 1e-4).sum()) >= 20  # live entries (a dead unit's column gets no gradient)
+    step = (w.detach() - before)[:, rows].abs()
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    if opt_cls is UnitAdam:  # a fresh start: m̂ = g, √v̂ = |g|
+        expected = lr * g / (g + eps)
+    else:  # fresh moments under the tensor's bias correction (step 302)
+        t = steps + 2
+        m_hat, v_hat = (1 - b1) * g / (1 - b1**t), (1 - b2) * g**2 / (1 - b2**t)
+        expected = lr * m_hat / (v_hat.sqrt() + eps)
+        assert float((expected / lr)[g > 1e-4].min()) > 1.5  # vs ≈ 1 under UnitAdam
+    torch.testing.assert_close(step, expected, rtol=1e-6, atol=1e-12)
+
+
+def _fresh_over_old_step_ratio(opt_cls, seed: int = 0) -> float:
+    """Mean |Δw|/lr of fresh units' input weights over their first 100 steps, over old units'.
+
+    The audit's measurement: 1000 plain steps (torch Adam's shared bias correction is then
+    near 1), then CBP at a high rate with maturity 100, so a fresh unit lives its first 100
+    steps; old units are those never replaced, over the same steps.
+    """
+    lr, width, maturity = 1e-3, 16, 100
+    torch.manual_seed(seed)
+    net = MLP(sizes=(5, width, width, 3), dtype=torch.float32)
+    opt = opt_cls(net.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seed + 1)
+
+    def step() -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        x = torch.randn(32, 5, generator=gen)
+        before = [lin.weight.detach().clone() for lin in net.linears[:-1]]
+        hidden = _train_step(net, opt, x)
+        moved = [
+            (lin.weight.detach() - b).abs().mean(dim=1) / lr
+            for lin, b in zip(net.linears[:-1], before, strict=True)
+        ]  # per unit, this optimiser step only (before CBP redraws rows)
+        return hidden, moved
+
+    for _ in range(1000):
+        step()
+    cbp = ContinualBackprop(
+        list(net.linears), opt, replacement_rate=3e-3, maturity=maturity, decay=0.99,
+        generator=torch.Generator().manual_seed(seed + 2),
+    )  # fmt: skip
+    fresh = [torch.zeros(width, dtype=torch.bool) for _ in range(2)]
+    sums = {"fresh": [0.0, 0], "old": [0.0, 0]}
+    for _ in range(700):
+        ages = [cbp.age(li) for li in range(2)]  # this step is a fresh unit's (age + 1)-th
+        hidden, moved = step()
+        for li in range(2):
+            for name, mask in (("fresh", fresh[li] & (ages[li] < 100)), ("old", ~fresh[li])):
+                sums[name][0] += float(moved[li][mask].sum())
+                sums[name][1] += int(mask.sum())
+        cbp.step(hidden)
+        for li in range(2):
+            fresh[li] |= cbp.age(li) == 0
+    assert cbp.replaced_total >= 30
+    assert sums["fresh"][1] >= 2000 and sums["old"][1] >= 2000  # unit-steps averaged
+    return (sums["fresh"][0] / sums["fresh"][1]) / (sums["old"][0] / sums["old"][1])
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+def test_fresh_units_step_size_against_old_units(opt_cls) -> None:
+    """Torch Adam gives a fresh unit several times an old unit's steps; UnitAdam about 1x."""
+    ratio = _fresh_over_old_step_ratio(opt_cls)
+    if opt_cls is UnitAdam:
+        assert 0.5 <= ratio <= 2.0, ratio
+    else:
+        assert ratio >= 3.0, ratio
 
 
 # ------------------------------------------------------------------ rates and utilities

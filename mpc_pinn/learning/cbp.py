@@ -16,7 +16,8 @@ with the smallest bias-corrected utility ``û = u / (1 − η^age)``: fresh inpu
 bias 0, outgoing weights 0, utility 0, age 0. The zero outgoing weights mean the *new* unit does
 not affect the output; the output changes only by the removed unit's contribution, which is
 the smallest of the eligible units' (zero for a dead unit). The optimiser's per-element state of
-the replaced weights is reset too.
+the replaced weights is reset too: with :class:`~mpc_pinn.learning.adam.UnitAdam` that includes
+the per-element step counts, so a fresh unit's Adam bias correction starts from its own count.
 
 Layout: ``linears[l]`` maps hidden layer ``l − 1`` (the input for ``l = 0``) to hidden layer
 ``l``, with a ReLU after every linear but the last (the output layer). Hidden unit ``i`` of
@@ -52,14 +53,17 @@ class ContinualBackprop:
         linears: The network's linear layers in forward order (at least 2); all but the last
             are followed by a ReLU, whose outputs are the hidden layers. ``linears[l + 1]`` must
             take ``linears[l].out_features`` inputs.
-        optimizer: Optimiser owning the weights (and biases) of every layer in ``linears``;
-            typically ``torch.optim.Adam`` or ``AdamW``. Every state tensor with the shape of
-            its parameter (Adam: ``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq`` with amsgrad)
-            has the replaced entries zeroed. Adam's ``step`` counter is one scalar per parameter
-            tensor and cannot be reset per unit, so it is left alone: a fresh unit's moments
-            restart from 0 but get the tensor's (≈1) bias correction, which makes its first
-            updates larger than lr (≈ lr·(1 − β1^n)/√(1 − β2^n) after n steps, ~3 lr at first).
-            Dohare et al.'s ``AdamGnT`` instead keeps per-element step counts and resets them.
+        optimizer: Optimiser owning the weights (and biases) of every layer in ``linears``.
+            Every state tensor with the shape of its parameter has the replaced entries zeroed.
+            With :class:`~mpc_pinn.learning.adam.UnitAdam` (recommended) those are
+            ``exp_avg``, ``exp_avg_sq`` and the per-element ``step``: a fresh unit is a fresh
+            Adam start, bias-corrected by its own step count, and its first update is ≈ lr in
+            size, as with Dohare et al.'s ``AdamGnT``. ``torch.optim.Adam`` / ``AdamW`` have
+            their moments (and amsgrad's ``max_exp_avg_sq``) zeroed, but their ``step`` is
+            one scalar per parameter tensor and is left alone: a fresh unit's moments restart
+            from 0 under the tensor's (≈1) bias correction, so its first updates are larger
+            than lr, ≈ lr·(1 − β1^n)/√(1 − β2^n) at its n-th step for a steady gradient
+            (default betas: 3.2 lr at the first, up to 6.5 lr around the tenth).
         replacement_rate: ρ in [0, 1], replacements per eligible unit per step (e.g. 1e-4 for
             online learning, 1e-2 offline).
         maturity: m >= 0, steps a unit must exceed (age > m) before it may be replaced.
@@ -282,6 +286,13 @@ class ContinualBackprop:
         self._reset_state(nxt.weight, 1, rows)
 
     def _reset_state(self, p: torch.Tensor, dim: int, rows: torch.Tensor) -> None:
+        """Zero entries ``rows`` along ``dim`` of every optimiser-state tensor shaped like ``p``.
+
+        That is the per-element state: Adam's moments, and UnitAdam's ``step`` counts, so the
+        replaced entries restart their bias correction. A scalar ``step`` (torch Adam's) has
+        another shape and is left alone. A parameter without state is skipped (zero state and
+        none are alike for UnitAdam; torch Adam creates all of it at the next step).
+        """
         # .get: indexing the defaultdict would add an empty entry for a parameter with no state.
         state = self._opt.state.get(p)
         if not state:
