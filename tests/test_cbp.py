@@ -1,5 +1,5 @@
 """Continual backprop: replacement invariants, optimiser-state reset, fresh units' step sizes,
-rates, utility, seeding and checkpoints."""
+rates, utility, seeding, checkpoints and rollback."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from torch import nn
 
 from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.learning.adam import UnitAdam
-from mpc_pinn.learning.cbp import ContinualBackprop, dead_unit_fraction
+from mpc_pinn.learning.cbp import CbpSnapshot, ContinualBackprop, dead_unit_fraction
 
 
 class MLP(nn.Module):
@@ -440,6 +440,101 @@ def test_eligibility_restored_from_a_state_dict_follows_the_ages() -> None:
             count[li] -= k
             assert other.replaced_per_layer[li] - before[li] == k
     assert sum(other.replaced_per_layer) > sum(start)
+
+
+# ------------------------------------------------------------------ rollback
+
+
+def _observables(cbp: ContinualBackprop) -> tuple:
+    return (
+        [cbp.utility(li) for li in range(2)],
+        [cbp.age(li) for li in range(2)],
+        cbp.replaced_per_layer,
+        cbp.replaced_total,
+        cbp.state_dict()["count"],
+    )
+
+
+def _assert_same(a: tuple, b: tuple) -> None:
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, list) and x and isinstance(x[0], torch.Tensor):
+            assert all(torch.equal(p, q) for p, q in zip(x, y, strict=True))
+        else:
+            assert x == y
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+@pytest.mark.parametrize("how", ["state_dict", "snapshot"])
+def test_rollback_reproduces_a_cbp_that_never_took_the_steps(opt_cls, how) -> None:
+    """Weights, optimiser and CBP rolled back: the next replacements and weights are those of a
+    twin that never took the discarded steps (the replacement schedule after
+    load_state_dict's rebuilt eligibility included)."""
+    rho, m = 0.1, 4
+    twins = [_setup(opt_cls=opt_cls, replacement_rate=rho, maturity=m) for _ in range(2)]
+    gen = torch.Generator().manual_seed(5)
+    xs = [torch.randn(32, 5, dtype=torch.float64, generator=gen) for _ in range(90)]
+    for x in xs[:23]:  # both: units of many ages, some not yet mature, a fractional count
+        for net, opt, cbp in twins:
+            cbp.step(_train_step(net, opt, x))
+    (net, opt, cbp), (net_b, opt_b, cbp_b) = twins
+    assert any(bool(((cbp.age(li) > 0) & (cbp.age(li) <= m)).any()) for li in range(2))
+    before = _observables(cbp)
+
+    weights = copy.deepcopy(net.state_dict())
+    cbp_gen = cbp._gen
+    if how == "snapshot":
+        saved_cbp = cbp.snapshot()
+        saved_opt = opt.snapshot() if opt_cls is UnitAdam else copy.deepcopy(opt.state_dict())
+    else:
+        saved_cbp, gen_state = cbp.state_dict(), cbp_gen.get_state()
+        saved_opt = copy.deepcopy(opt.state_dict())  # state_dict() is the live state
+    replaced = cbp.replaced_total
+    for x in xs[23:40]:  # the discarded steps, on other data
+        cbp.step(_train_step(net, opt, x + 1.0))
+    assert cbp.replaced_total > replaced + 10
+
+    for attempt in range(2):  # twice from the same saved states: nothing consumed them
+        net.load_state_dict(weights)
+        if how == "snapshot":
+            cbp.restore(saved_cbp)
+            if opt_cls is UnitAdam:
+                opt.restore(saved_opt)
+            else:  # torch's load_state_dict keeps the tensors it is given: give it copies
+                opt.load_state_dict(copy.deepcopy(saved_opt))
+        else:
+            cbp.load_state_dict(saved_cbp)
+            cbp_gen.set_state(gen_state)
+            opt.load_state_dict(copy.deepcopy(saved_opt))
+        _assert_same(_observables(cbp), before)
+        if attempt == 0:
+            continue
+        for x in xs[23:]:
+            counts = (cbp.step(_train_step(net, opt, x)), cbp_b.step(_train_step(net_b, opt_b, x)))
+            assert counts[0] == counts[1]
+            _assert_same(_observables(cbp), _observables(cbp_b))
+        assert cbp.replaced_total > replaced + 50
+        for p, q in zip(net.parameters(), net_b.parameters(), strict=True):
+            assert torch.equal(p, q)
+
+
+def test_snapshot_is_a_copy_and_checked() -> None:
+    net, opt, cbp = _setup(replacement_rate=0.1, maturity=2)
+    x = _batch()
+    for _ in range(10):
+        cbp.step(_train_step(net, opt, x))
+    snap = cbp.snapshot()
+    assert isinstance(snap, CbpSnapshot)
+    ages = cbp.age(0)
+    cbp.step(_train_step(net, opt, x))
+    assert torch.equal(snap.age[0], ages)  # the snapshot does not follow the CBP
+    other = ContinualBackprop(list(net.linears), opt, replacement_rate=0.1, maturity=3, decay=0.9)
+    with pytest.raises(ConfigError, match="maturity"):
+        other.restore(snap)
+    no_gen = ContinualBackprop(list(net.linears), opt, replacement_rate=0.1, maturity=2, decay=0.9)
+    with pytest.raises(ConfigError, match="generator"):
+        no_gen.restore(snap)
+    with pytest.raises(ConfigError, match="CbpSnapshot"):
+        cbp.restore(cbp.state_dict())  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ validation and metric

@@ -19,6 +19,10 @@ the smallest of the eligible units' (zero for a dead unit). The optimiser's per-
 the replaced weights is reset too: with :class:`~mpc_pinn.learning.adam.UnitAdam` that includes
 the per-element step counts, so a fresh unit's Adam bias correction starts from its own count.
 
+Rollback (undo some steps, e.g. an update an acceptance gate rejects): :meth:`snapshot` and
+:meth:`restore`, alongside the network's weights and the optimiser's state
+(:meth:`UnitAdam.snapshot <mpc_pinn.learning.adam.UnitAdam.snapshot>`).
+
 Layout: ``linears[l]`` maps hidden layer ``l − 1`` (the input for ``l = 0``) to hidden layer
 ``l``, with a ReLU after every linear but the last (the output layer). Hidden unit ``i`` of
 layer ``l`` has input weights ``linears[l].weight[i, :]``, input bias ``linears[l].bias[i]`` and
@@ -31,6 +35,7 @@ import math
 import numbers
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -38,12 +43,41 @@ from torch import nn
 
 from mpc_pinn.errors import ConfigError, InputError
 
-__all__ = ["ContinualBackprop", "InitFn", "dead_unit_fraction"]
+__all__ = ["CbpSnapshot", "ContinualBackprop", "InitFn", "dead_unit_fraction"]
 
 #: ``init(layer, rows)`` overwrites, in place and under ``torch.no_grad()``, the rows ``rows``
 #: (int64 indices) of ``layer.weight`` with fresh input weights. The bias is zeroed afterwards
 #: by :class:`ContinualBackprop`, whatever ``init`` does to it.
 InitFn = Callable[[nn.Linear, torch.Tensor], None]
+
+
+@dataclass(frozen=True)
+class CbpSnapshot:
+    """Everything a :class:`ContinualBackprop` carries from step to step, from its snapshot().
+
+    Attributes:
+        widths: Hidden layer widths of the CBP it was taken from.
+        maturity: That CBP's maturity m (the eligibility times below depend on it).
+        utility: Raw running utilities u per hidden layer (copies).
+        age: Unit ages per hidden layer, int64 (copies).
+        count: Fractional replacement counters per layer.
+        replaced: Units replaced per layer.
+        t: Steps taken, the clock of ``maturing``.
+        n_eligible: Units older than m per layer.
+        maturing: Per layer, (step at which they turn eligible, count) of the younger units.
+        generator: The generator's state (a copy), None if the CBP has no generator.
+    """
+
+    widths: tuple[int, ...]
+    maturity: int
+    utility: tuple[torch.Tensor, ...]
+    age: tuple[torch.Tensor, ...]
+    count: tuple[float, ...]
+    replaced: tuple[int, ...]
+    t: int
+    n_eligible: tuple[int, ...]
+    maturing: tuple[tuple[tuple[int, int], ...], ...]
+    generator: torch.Tensor | None
 
 
 class ContinualBackprop:
@@ -73,7 +107,8 @@ class ContinualBackprop:
             ``kaiming_uniform_(a=√5)`` gives), drawn from ``generator``.
         generator: Source of the default ``init``'s draws, on the weights' device; seed it for
             reproducible runs. ``None``: torch's global generator. Not part of
-            :meth:`state_dict`: checkpoint it yourself if runs must resume bit-identically.
+            :meth:`state_dict` (checkpoint it yourself if runs must resume bit-identically);
+            :meth:`snapshot` does include it.
 
     Raises:
         ConfigError: An argument is invalid; the message names it and its value.
@@ -320,10 +355,70 @@ class ContinualBackprop:
         if not 0 <= j < len(self._widths):
             raise IndexError(f"hidden layer index must be in [0, {len(self._widths)}), got {j}")
 
+    # ------------------------------------------------------------------ rollback
+
+    def snapshot(self) -> CbpSnapshot:
+        """A copy of the whole state, for :meth:`restore`: cheap, meant for once per update.
+
+        It holds utilities, ages, replacement counts, fractional counters, eligibility and the
+        generator's state (if a generator was given; the global one is never touched).
+        """
+        return CbpSnapshot(
+            widths=self._widths,
+            maturity=self._maturity,
+            utility=tuple(u.clone() for u in self._u),
+            age=tuple(a.clone() for a in self._age),
+            count=tuple(self._count),
+            replaced=tuple(self._replaced),
+            t=self._t,
+            n_eligible=tuple(self._n_eligible),
+            maturing=tuple(tuple(q) for q in self._maturing),
+            generator=None if self._gen is None else self._gen.get_state(),
+        )
+
+    def restore(self, snapshot: CbpSnapshot) -> None:
+        """Return to the state of :meth:`snapshot` exactly (copied: the snapshot stays reusable).
+
+        With the weights and the optimiser's state restored too, the following steps are those
+        of a CBP that never took the steps since the snapshot, replacements and draws included.
+
+        Args:
+            snapshot: From :meth:`snapshot` of this CBP (or one of the same widths and maturity).
+
+        Raises:
+            ConfigError: ``snapshot`` is not a CbpSnapshot of these widths and maturity, or has
+                a generator state while this CBP has no generator.
+        """
+        if (
+            not isinstance(snapshot, CbpSnapshot)
+            or snapshot.widths != self._widths
+            or snapshot.maturity != self._maturity
+        ):
+            raise ConfigError(
+                f"snapshot must be a CbpSnapshot of widths {self._widths} and maturity "
+                f"{self._maturity}, got {snapshot!r:.120}"
+            )
+        if snapshot.generator is not None and self._gen is None:
+            raise ConfigError("snapshot holds a generator state but this CBP has no generator")
+        for j in range(len(self._widths)):
+            self._u[j].copy_(snapshot.utility[j])
+            self._age[j].copy_(snapshot.age[j])
+            self._maturing[j] = deque(snapshot.maturing[j])
+        self._count = list(snapshot.count)
+        self._replaced = list(snapshot.replaced)
+        self._n_eligible = list(snapshot.n_eligible)
+        self._t = snapshot.t
+        if snapshot.generator is not None:
+            self._gen.set_state(snapshot.generator)  # type: ignore[union-attr]
+
     # ------------------------------------------------------------------ checkpointing
 
     def state_dict(self) -> dict[str, Any]:
         """CBP's own state, for checkpointing alongside the network and the optimiser.
+
+        A round trip through :meth:`load_state_dict` is exact (eligibility is rebuilt from the
+        ages), so it also serves for rollback; :meth:`snapshot` is the cheaper way and
+        includes the generator.
 
         Returns:
             ``utility`` (raw running utilities u, not bias-corrected) and ``age``: lists of
@@ -339,6 +434,10 @@ class ContinualBackprop:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore the state saved by :meth:`state_dict` (values are copied).
+
+        The step clock restarts at 0 and the eligibility queue is rebuilt from the ages (a unit
+        of age a ≤ m turns eligible m + 1 − a steps later), which is the schedule the saved CBP
+        would have followed.
 
         Args:
             state: As returned by :meth:`state_dict` of a CBP over layers of the same widths.
