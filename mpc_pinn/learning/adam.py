@@ -20,7 +20,7 @@ For speed, each parameter group's state lives in three flat buffers (``step``, `
 of them, so in-place edits of the state (such as CBP's resets) reach the buffers. A step is
 a handful of whole-group ops: the per-element factors that carry the bias corrections are
 gathered, by count, from a table computed once per (betas, eps, dtype, device) up to the
-count where both corrections round to 1 (a few times 1/(1 − β) steps), which is cheaper than
+count where both corrections round to 1 (a few tens of 1/(1 − β) steps, larger β), cheaper than
 evaluating powers per element. State that was replaced rather than edited in place
 (``state.clear()``, a new tensor assigned, :meth:`UnitAdam.load_state_dict`) is copied into
 fresh buffers at the next step. Counts are stored in the parameters' dtype; in float32 they
@@ -51,7 +51,7 @@ __all__ = ["UnitAdam", "UnitAdamSnapshot"]
 
 #: State keys of a parameter, in buffer order.
 _KEYS = ("step", "exp_avg", "exp_avg_sq")
-#: Longest bias-correction table (entries); a β whose correction needs more uses the formula.
+#: Longest bias-correction table (counts); betas whose corrections need more use the formula.
 _MAX_TABLE = 1 << 21
 
 
@@ -240,7 +240,7 @@ class UnitAdam(torch.optim.Optimizer):
         sq.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
         torch.sqrt(sq, out=den)
         table = self._table(b1, b2, eps, den.dtype, den.device)
-        if table is None:  # β too close to 1 for a table: the formula, about 2x slower
+        if table is None:  # β too close to 1 for a table: the formula (slower)
             den.div_(torch.mul(step, math.log(b2)).expm1_().neg_().sqrt_()).add_(eps)
             if b1 > 0.0:  # β1 = 0: 1 − β1^t = 1
                 den.mul_(torch.mul(step, math.log(b1)).expm1_().neg_())
