@@ -1,4 +1,5 @@
-"""Continual backprop: replacement invariants, optimiser-state reset, rates, utility, seeding."""
+"""Continual backprop: replacement invariants, optimiser-state reset, fresh units' step sizes,
+rates, utility, seeding, checkpoints and rollback."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import torch
 from torch import nn
 
 from mpc_pinn.errors import ConfigError, InputError
-from mpc_pinn.learning.cbp import ContinualBackprop, dead_unit_fraction
+from mpc_pinn.learning.adam import UnitAdam
+from mpc_pinn.learning.cbp import CbpSnapshot, ContinualBackprop, dead_unit_fraction
 
 
 class MLP(nn.Module):
@@ -127,6 +129,8 @@ def test_ties_go_to_lowest_index_and_lowest_utility_first() -> None:
         (torch.float64, torch.optim.Adam, {}),
         (torch.float32, torch.optim.Adam, {}),
         (torch.float32, torch.optim.AdamW, {"amsgrad": True}),
+        (torch.float32, UnitAdam, {}),
+        (torch.float64, UnitAdam, {}),
     ],
 )
 def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
@@ -134,7 +138,9 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         dtype=dtype, opt_cls=opt_cls, opt_kw=opt_kw, replacement_rate=0.25, maturity=5
     )
     x = _batch(dtype=dtype)
+    # The per-element state; UnitAdam's step counts are per element too.
     keys = ["exp_avg", "exp_avg_sq"] + (["max_exp_avg_sq"] if opt_kw.get("amsgrad") else [])
+    keys += ["step"] if opt_cls is UnitAdam else []
     for _ in range(5):  # ages 1..5: nothing is mature yet
         assert cbp.step(_train_step(net, opt, x)) == 0
     hidden = _train_step(net, opt, x)
@@ -162,7 +168,8 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         for k in keys:
             assert torch.all(state[k][m] == 0), k
             assert torch.equal(state[k][~m], os[k][~m]), k
-        assert torch.equal(state["step"], os["step"])  # per-tensor counter stays
+        if "step" not in keys:
+            assert torch.equal(state["step"], os["step"])  # torch's per-tensor counter stays
         assert torch.equal(p.detach()[~m], op[~m])  # untouched parameters
 
     for li, r in enumerate(rows):
@@ -183,6 +190,93 @@ def test_replaced_units_state_and_weights_reset(dtype, opt_cls, opt_kw) -> None:
         others = torch.ones(16, dtype=torch.bool)
         others[r] = False
         assert torch.all(cbp.age(li)[others] == 6)
+
+
+# ------------------------------------------------------------------ fresh units' step sizes
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+def test_first_update_of_a_replaced_unit(opt_cls) -> None:
+    """The outgoing weights of a fresh unit: Adam's first step (≈ lr) only under UnitAdam."""
+    lr, steps = 1e-2, 300
+    net, opt, cbp = _setup(opt_cls=opt_cls, replacement_rate=0.0, maturity=0)
+    x = _batch()
+    for _ in range(steps):
+        _train_step(net, opt, x)
+    cbp = ContinualBackprop(list(net.linears), opt, replacement_rate=0.25, maturity=0, decay=0.9)
+    assert cbp.step(_train_step(net, opt, x)) == 8
+    rows = (cbp.age(0) == 0).nonzero().squeeze(1)
+    w = net.linears[1].weight  # replaced unit i's outgoing weights: column i, zero now
+    before = w.detach().clone()
+    _train_step(net, opt, x)
+    g = w.grad[:, rows].abs()
+    assert int((g > 1e-4).sum()) >= 20  # live entries (a dead unit's column gets no gradient)
+    step = (w.detach() - before)[:, rows].abs()
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    if opt_cls is UnitAdam:  # a fresh start: m̂ = g, √v̂ = |g|
+        expected = lr * g / (g + eps)
+    else:  # fresh moments under the tensor's bias correction (step 302)
+        t = steps + 2
+        m_hat, v_hat = (1 - b1) * g / (1 - b1**t), (1 - b2) * g**2 / (1 - b2**t)
+        expected = lr * m_hat / (v_hat.sqrt() + eps)
+        assert float((expected / lr)[g > 1e-4].min()) > 1.5  # vs ≈ 1 under UnitAdam
+    torch.testing.assert_close(step, expected, rtol=1e-6, atol=1e-12)
+
+
+def _fresh_over_old_step_ratio(opt_cls, seed: int = 0) -> float:
+    """Mean |Δw|/lr of fresh units' input weights over their first 100 steps, over old units'.
+
+    The audit's measurement: 1000 plain steps (torch Adam's shared bias correction is then
+    near 1), then CBP at a high rate with maturity 100, so a fresh unit lives its first 100
+    steps; old units are those never replaced, over the same steps.
+    """
+    lr, width, maturity = 1e-3, 16, 100
+    torch.manual_seed(seed)
+    net = MLP(sizes=(5, width, width, 3), dtype=torch.float32)
+    opt = opt_cls(net.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(seed + 1)
+
+    def step() -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        x = torch.randn(32, 5, generator=gen)
+        before = [lin.weight.detach().clone() for lin in net.linears[:-1]]
+        hidden = _train_step(net, opt, x)
+        moved = [
+            (lin.weight.detach() - b).abs().mean(dim=1) / lr
+            for lin, b in zip(net.linears[:-1], before, strict=True)
+        ]  # per unit, this optimiser step only (before CBP redraws rows)
+        return hidden, moved
+
+    for _ in range(1000):
+        step()
+    cbp = ContinualBackprop(
+        list(net.linears), opt, replacement_rate=3e-3, maturity=maturity, decay=0.99,
+        generator=torch.Generator().manual_seed(seed + 2),
+    )  # fmt: skip
+    fresh = [torch.zeros(width, dtype=torch.bool) for _ in range(2)]
+    sums = {"fresh": [0.0, 0], "old": [0.0, 0]}
+    for _ in range(700):
+        ages = [cbp.age(li) for li in range(2)]  # this step is a fresh unit's (age + 1)-th
+        hidden, moved = step()
+        for li in range(2):
+            for name, mask in (("fresh", fresh[li] & (ages[li] < 100)), ("old", ~fresh[li])):
+                sums[name][0] += float(moved[li][mask].sum())
+                sums[name][1] += int(mask.sum())
+        cbp.step(hidden)
+        for li in range(2):
+            fresh[li] |= cbp.age(li) == 0
+    assert cbp.replaced_total >= 30
+    assert sums["fresh"][1] >= 2000 and sums["old"][1] >= 2000  # unit-steps averaged
+    return (sums["fresh"][0] / sums["fresh"][1]) / (sums["old"][0] / sums["old"][1])
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+def test_fresh_units_step_size_against_old_units(opt_cls) -> None:
+    """Torch Adam gives a fresh unit several times an old unit's steps; UnitAdam about 1x."""
+    ratio = _fresh_over_old_step_ratio(opt_cls)
+    if opt_cls is UnitAdam:
+        assert 0.5 <= ratio <= 2.0, ratio
+    else:
+        assert ratio >= 3.0, ratio
 
 
 # ------------------------------------------------------------------ rates and utilities
@@ -346,6 +440,101 @@ def test_eligibility_restored_from_a_state_dict_follows_the_ages() -> None:
             count[li] -= k
             assert other.replaced_per_layer[li] - before[li] == k
     assert sum(other.replaced_per_layer) > sum(start)
+
+
+# ------------------------------------------------------------------ rollback
+
+
+def _observables(cbp: ContinualBackprop) -> tuple:
+    return (
+        [cbp.utility(li) for li in range(2)],
+        [cbp.age(li) for li in range(2)],
+        cbp.replaced_per_layer,
+        cbp.replaced_total,
+        cbp.state_dict()["count"],
+    )
+
+
+def _assert_same(a: tuple, b: tuple) -> None:
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, list) and x and isinstance(x[0], torch.Tensor):
+            assert all(torch.equal(p, q) for p, q in zip(x, y, strict=True))
+        else:
+            assert x == y
+
+
+@pytest.mark.parametrize("opt_cls", [torch.optim.Adam, UnitAdam])
+@pytest.mark.parametrize("how", ["state_dict", "snapshot"])
+def test_rollback_reproduces_a_cbp_that_never_took_the_steps(opt_cls, how) -> None:
+    """Weights, optimiser and CBP rolled back: the next replacements and weights are those of a
+    twin that never took the discarded steps (the replacement schedule after
+    load_state_dict's rebuilt eligibility included)."""
+    rho, m = 0.1, 4
+    twins = [_setup(opt_cls=opt_cls, replacement_rate=rho, maturity=m) for _ in range(2)]
+    gen = torch.Generator().manual_seed(5)
+    xs = [torch.randn(32, 5, dtype=torch.float64, generator=gen) for _ in range(90)]
+    for x in xs[:23]:  # both: units of many ages, some not yet mature, a fractional count
+        for net, opt, cbp in twins:
+            cbp.step(_train_step(net, opt, x))
+    (net, opt, cbp), (net_b, opt_b, cbp_b) = twins
+    assert any(bool(((cbp.age(li) > 0) & (cbp.age(li) <= m)).any()) for li in range(2))
+    before = _observables(cbp)
+
+    weights = copy.deepcopy(net.state_dict())
+    cbp_gen = cbp._gen
+    if how == "snapshot":
+        saved_cbp = cbp.snapshot()
+        saved_opt = opt.snapshot() if opt_cls is UnitAdam else copy.deepcopy(opt.state_dict())
+    else:
+        saved_cbp, gen_state = cbp.state_dict(), cbp_gen.get_state()
+        saved_opt = copy.deepcopy(opt.state_dict())  # state_dict() is the live state
+    replaced = cbp.replaced_total
+    for x in xs[23:40]:  # the discarded steps, on other data
+        cbp.step(_train_step(net, opt, x + 1.0))
+    assert cbp.replaced_total > replaced + 10
+
+    for attempt in range(2):  # twice from the same saved states: nothing consumed them
+        net.load_state_dict(weights)
+        if how == "snapshot":
+            cbp.restore(saved_cbp)
+            if opt_cls is UnitAdam:
+                opt.restore(saved_opt)
+            else:  # torch's load_state_dict keeps the tensors it is given: give it copies
+                opt.load_state_dict(copy.deepcopy(saved_opt))
+        else:
+            cbp.load_state_dict(saved_cbp)
+            cbp_gen.set_state(gen_state)
+            opt.load_state_dict(copy.deepcopy(saved_opt))
+        _assert_same(_observables(cbp), before)
+        if attempt == 0:
+            continue
+        for x in xs[23:]:
+            counts = (cbp.step(_train_step(net, opt, x)), cbp_b.step(_train_step(net_b, opt_b, x)))
+            assert counts[0] == counts[1]
+            _assert_same(_observables(cbp), _observables(cbp_b))
+        assert cbp.replaced_total > replaced + 50
+        for p, q in zip(net.parameters(), net_b.parameters(), strict=True):
+            assert torch.equal(p, q)
+
+
+def test_snapshot_is_a_copy_and_checked() -> None:
+    net, opt, cbp = _setup(replacement_rate=0.1, maturity=2)
+    x = _batch()
+    for _ in range(10):
+        cbp.step(_train_step(net, opt, x))
+    snap = cbp.snapshot()
+    assert isinstance(snap, CbpSnapshot)
+    ages = cbp.age(0)
+    cbp.step(_train_step(net, opt, x))
+    assert torch.equal(snap.age[0], ages)  # the snapshot does not follow the CBP
+    other = ContinualBackprop(list(net.linears), opt, replacement_rate=0.1, maturity=3, decay=0.9)
+    with pytest.raises(ConfigError, match="maturity"):
+        other.restore(snap)
+    no_gen = ContinualBackprop(list(net.linears), opt, replacement_rate=0.1, maturity=2, decay=0.9)
+    with pytest.raises(ConfigError, match="generator"):
+        no_gen.restore(snap)
+    with pytest.raises(ConfigError, match="CbpSnapshot"):
+        cbp.restore(cbp.state_dict())  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------ validation and metric
