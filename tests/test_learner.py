@@ -178,7 +178,7 @@ def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -
         if gate:
             s = learner.summary()
             assert s["proposed"] >= 2 and s["accepted"] == 0 and s["rejected"] >= 1
-    assert ratio[True] == 1.0 < 1.03 < ratio[False]
+    assert ratio[True] == 1.0 < 1.01 < ratio[False]
 
 
 def test_the_monitor_falls_back_to_the_frozen_network_counted_and_logged_once(

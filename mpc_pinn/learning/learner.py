@@ -47,7 +47,8 @@ import torch
 
 from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import MpcPinnError
-from mpc_pinn.learning.cbp import ContinualBackprop, dead_unit_fraction
+from mpc_pinn.learning.adam import UnitAdam, UnitAdamSnapshot
+from mpc_pinn.learning.cbp import CbpSnapshot, ContinualBackprop, dead_unit_fraction
 from mpc_pinn.learning.config import LearnerConfig, Mode
 from mpc_pinn.learning.gate import Monitor, Trial, Verdict
 from mpc_pinn.learning.losses import (
@@ -187,8 +188,8 @@ class _Snapshot:
     """What a rollback restores: the training copy's weights, optimiser state and CBP state."""
 
     weights: dict[str, torch.Tensor]
-    optimizer: dict[Any, dict[str, Any]]
-    cbp: dict[str, Any] | None
+    optimizer: UnitAdamSnapshot
+    cbp: CbpSnapshot | None
 
 
 @dataclass
@@ -249,7 +250,9 @@ class OnlineLearner(Learner):
         self._train = copy.deepcopy(net)
         self._gen = torch.Generator().manual_seed(c.seed)
         self._rng = np.random.default_rng(c.seed)
-        self._opt = torch.optim.Adam(self._train.parameters(), lr=c.lr, fused=True)
+        # Per-weight step counts, so a unit CBP replaces restarts Adam's bias correction (and
+        # both arms, with CBP and without, run the same optimiser).
+        self._opt = UnitAdam(self._train.parameters(), lr=c.lr)
         self._cbp = (
             ContinualBackprop(
                 self._train.hidden_linears, self._opt, c.replacement_rate, c.maturity, c.decay,
@@ -499,23 +502,16 @@ class OnlineLearner(Learner):
         """The training copy's weights, optimiser and CBP state, copied."""
         return _Snapshot(
             {k: v.detach().clone() for k, v in self._train.state_dict().items()},
-            {
-                p: {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in s.items()}
-                for p, s in self._opt.state.items()
-            },
-            self._cbp.state_dict() if self._cbp is not None else None,
+            self._opt.snapshot(),
+            self._cbp.snapshot() if self._cbp is not None else None,
         )
 
     def _restore(self, snap: _Snapshot) -> None:
-        """Return the training copy to ``snap`` (its tensors are copied, ``snap`` stays valid)."""
+        """Return the training copy to ``snap`` (copied in: ``snap`` stays valid)."""
         self._train.load_state_dict(snap.weights)
-        self._opt.state.clear()
-        for p, s in snap.optimizer.items():
-            self._opt.state[p] = {
-                k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in s.items()
-            }
+        self._opt.restore(snap.optimizer)
         if self._cbp is not None and snap.cbp is not None:
-            self._cbp.load_state_dict(snap.cbp)
+            self._cbp.restore(snap.cbp)
 
     def _train_on(self, windows: tuple[torch.Tensor, ...]) -> None:
         """``iterations`` steps on [new windows; replay windows; collocation points].
