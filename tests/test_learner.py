@@ -379,3 +379,20 @@ def test_a_failing_update_is_counted_undone_and_learning_goes_on(
     assert s["accepted"] >= 1
     # The failed steps were undone: the first accepted network did not start from them.
     assert max((learner.net.state_dict()[k] - live[k]).abs().max() for k in live) < 1.0
+
+
+def test_the_reset_arm_starts_again_from_the_frozen_network(windy: Dataset) -> None:
+    start = PINN("residual")
+    cfg = LearnerConfig(**FAST, gate=False, reset_at_s=(3.0,))
+    learner = OnlineLearner(start, cfg)
+    handed = []
+    for i in range(len(windy)):
+        learner.push(windy.x[i], windy.u[i], windy.y[i])
+        if (net := learner.poll()) is not None:
+            handed.append((i, net))
+    s = learner.summary()
+    assert s["resets"] == 1
+    # At 3 s (sample 144) the frozen network went live again.
+    assert [i for i, net in handed if net is start] == [144]
+    probe = learner.plasticity(windy.x[:64], windy.u[:64])
+    assert 1.0 <= probe["effective_rank"] <= 64 and 0.0 <= probe["dead_unit_fraction"] <= 1.0

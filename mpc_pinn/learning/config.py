@@ -94,6 +94,9 @@ class LearnerConfig:
         monitor_blocks: Blocks of fresh windows the monitor judges over.
         monitor_confidence: One-sided confidence with which the live network must be worse
             than the frozen one for the monitor to fall back.
+        reset_at_s: Times (s from the first sample, one sample per control period) at which
+            the learner starts again from the frozen network, weights, optimiser and CBP
+            state (the continual-learning study's reset arm); empty: never.
         max_speed: Samples with |v| above this (m/s) are refused as absurd.
         max_step_change: Samples whose position changes more than this in one step (m) are
             refused as absurd.
@@ -130,6 +133,7 @@ class LearnerConfig:
     monitor: bool = True
     monitor_blocks: int = 8
     monitor_confidence: float = 0.95
+    reset_at_s: tuple[float, ...] = ()
     max_speed: float = 20.0
     max_step_change: float = 1.0
     mode: str = Mode.SYNC
@@ -172,6 +176,17 @@ class LearnerConfig:
             value = getattr(self, name)
             if not 0.5 < value < 1.0:
                 raise ConfigError(f"LearnerConfig.{name} must be in (0.5, 1), got {value!r}")
+        try:
+            times = tuple(float(t) for t in self.reset_at_s)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"LearnerConfig.reset_at_s must be a list of times in s, got {self.reset_at_s!r}"
+            ) from None
+        if any(not (math.isfinite(t) and t > 0) for t in times) or list(times) != sorted(times):
+            raise ConfigError(
+                f"LearnerConfig.reset_at_s must be increasing times > 0 s, got {self.reset_at_s!r}"
+            )
+        object.__setattr__(self, "reset_at_s", times)
         for name in ("cbp", "gate", "monitor"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(
@@ -237,10 +252,15 @@ class PINNSettings(MPCSettings):
         estimator_model: As the nominal MPC's, true by default: the state estimator predicts
             with the PINN (and any observer's d̂), so a better model gives a better estimate
             (chosen on tuning seeds of the realistic scenarios, README).
+        record_prediction_error: Log, every step, the velocity error of the network in use
+            and of the frozen starting network on the step just flown (m/s): against the
+            estimated next state, and, as a diagnostic the controller never acts on, on the
+            plant's true states where the runner gives them.
     """
 
     pinn: PINNConfig = field(default_factory=PINNConfig)
     estimator_model: bool = True
+    record_prediction_error: bool = False
 
 
 @dataclass(frozen=True)
@@ -303,7 +323,9 @@ class HeadConfig:
     """The Kalman filter on the output layer of ``pinn-online-kf`` (:mod:`mpc_pinn.learning.head`).
 
     Weights and outputs are scaled by the network's output statistics (velocity rows by
-    their sd, in m/s²; body-rate rows in rad/s²).
+    their sd, in m/s²; body-rate rows in rad/s²). The noises were chosen on tuning seeds of
+    ``square_real`` (``mpc-pinn sweep square_real --seeds 1-3 --controllers pinn-online-kf
+    --set head.process_noise=1e-5,1e-4,1e-3 --set head.measurement_noise=0.05,0.25,1.0``).
 
     Attributes:
         process_noise: Variance added to every scaled weight per window: how fast Θ may
@@ -313,8 +335,8 @@ class HeadConfig:
         window: Samples per measurement window (their mean targets telescope).
     """
 
-    process_noise: float = 1e-4
-    measurement_noise: float = 0.25
+    process_noise: float = 1e-5
+    measurement_noise: float = 0.05
     prior_variance: float = 1e-2
     window: int = 8
 

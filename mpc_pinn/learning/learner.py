@@ -77,6 +77,21 @@ def set_torch_threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
+def effective_rank(features: torch.Tensor) -> float:
+    """exp(H(p)) with p the singular values of ``features`` (n, width) normalised to sum 1.
+
+    Roy & Vetterli's effective rank: the number of directions the features really span
+    (0 for all-zero features).
+    """
+    sv = torch.linalg.svdvals(features.double())
+    total = sv.sum()
+    if total <= 0:
+        return 0.0
+    p = sv / total
+    p = p[p > 0]
+    return float(torch.exp(-(p * p.log()).sum()))
+
+
 class Learner(ABC):
     """What a controller needs of an online learner (see the module docstring)."""
 
@@ -271,10 +286,12 @@ class OnlineLearner(Learner):
         self._candidate: _Candidate | None = None
         self._monitor = Monitor(c.gate_block, c.monitor_blocks, c.monitor_confidence)
         self._count = 0  # samples taken (stream index of the next one)
+        self._resets = list(c.reset_at_s)
         self._trained_through = -1  # stream index of the last sample trained on
         self.stats: dict[str, Any] = {
             "samples": 0, "refused": 0, "windows": 0, "updates": 0, "proposed": 0,
-            "accepted": 0, "rejected": 0, "expired": 0, "fallbacks": 0, "delivered": 0,
+            "accepted": 0, "rejected": 0, "expired": 0, "fallbacks": 0, "resets": 0,
+            "delivered": 0,
             "update_s": [], "replaced_units": 0, "last_gate": {}, "collocation_draws": [],
         }  # fmt: skip
         self._nominal = NominalModel(net.params, net.dt, "plant", net.substeps, 1, jit=False)
@@ -327,6 +344,9 @@ class OnlineLearner(Learner):
             return False
         self.stats["samples"] += 1
         dt = self._live.dt
+        if self._resets and self._count * dt >= self._resets[0]:
+            self._resets.pop(0)
+            self._reset()
         nominal = (self._nominal.step(x, u) - x) / dt
         self._recent.append((x, u, (x_next - x) / dt, nominal, self._count))
         self._count += 1
@@ -376,7 +396,12 @@ class OnlineLearner(Learner):
         return fresh
 
     def plasticity(self, x: np.ndarray, u: np.ndarray) -> dict[str, float]:
-        """Dead-unit fraction on a probe batch, mean |weight|, units replaced so far."""
+        """Plasticity of the live network on a probe batch x (n, 13), u (n, 4).
+
+        Dead-unit fraction (units zero on every probe sample), the effective rank of the last
+        hidden layer's features (Roy & Vetterli: exp of the entropy of the normalised singular
+        values; at most its width), mean |weight| and units replaced so far.
+        """
         net = self._live
         with torch.no_grad():
             _, hidden = net(
@@ -387,6 +412,7 @@ class OnlineLearner(Learner):
             weights = torch.cat([lin.weight.abs().flatten() for lin in net.linears])
         return {
             "dead_unit_fraction": dead_unit_fraction(hidden),
+            "effective_rank": effective_rank(hidden[-1]),
             "mean_abs_weight": float(weights.mean()),
             "units_replaced": int(self._cbp.replaced_total) if self._cbp else 0,
         }
@@ -492,6 +518,15 @@ class OnlineLearner(Learner):
                 "learner: the live network predicted worse than the frozen one it started "
                 "from; falling back to the frozen one (further fallbacks are only counted)"
             )
+        self._candidate = None
+        self._restore(self._start)
+        self._anchor = self._start
+        self._go_live(self._frozen)
+        self._monitor.reset()
+
+    def _reset(self) -> None:
+        """Start again from the frozen network (``reset_at_s``); the replay buffer stays."""
+        self.stats["resets"] += 1
         self._candidate = None
         self._restore(self._start)
         self._anchor = self._start
@@ -644,6 +679,11 @@ class EmulatedLearner(Learner):
         if due is not None:
             self._delivered += 1
         return due
+
+    @property
+    def core(self) -> OnlineLearner:
+        """The learner that trains (for studies that probe it between steps)."""
+        return self._core
 
     def summary(self) -> dict[str, Any]:
         """The learner's counts; ``delivered`` counts the networks handed out."""

@@ -62,6 +62,12 @@ from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
 
+#: Per-step keys of ``record_prediction_error`` (m/s): the network in use and the frozen one,
+#: on the estimated states and (diagnostic) on the true ones.
+_PREDICTION_ERRORS = (
+    "live_vel_err_mps", "frozen_vel_err_mps", "true_live_vel_err_mps", "true_frozen_vel_err_mps",
+)  # fmt: skip
+
 #: Structure of the shipped checkpoint the PINN controllers start from. The residual one starts
 #: as the nominal model plus a small learned drag correction, so the controller starts as good as
 #: the nominal MPC; the full one's Jacobians come from the network alone.
@@ -88,6 +94,14 @@ class _PINNMixin:
         settings = self.checked_settings(settings)  # type: ignore[attr-defined]
         model = self._setup_pinn(settings, dt)
         super().__init__(trajectory, params, dt, settings, model)  # type: ignore[call-arg]
+        self._frozen_pinn: PINNModel | None = None
+        if self.settings.record_prediction_error:
+            self._frozen_pinn = PINNModel(
+                self.pinn.net, settings.mpc.horizon, settings.mpc.jit, settings.pinn.jacobian,
+                self.pinn.nominal,
+            )  # fmt: skip
+            for key in _PREDICTION_ERRORS:
+                self._info[key] = float("nan")  # type: ignore[attr-defined]
         # The learner last, so that a settings error above leaves no worker running.
         if self.learn:
             self.learner = make_learner(self.pinn.net, self.settings.learner)
@@ -145,12 +159,34 @@ class _PINNMixin:
 
     def observe(self, transition: Transition) -> None:
         """The base class's observation (the observer, if any), then learning."""
+        if self._frozen_pinn is not None:
+            self._record_prediction_error(transition)
         if self.learner is None:
             super().observe(transition)  # type: ignore[misc]
             return
         sample = self._learning_sample(transition)  # before the observer moves
         super().observe(transition)  # type: ignore[misc]
         self.learner.push(sample.x, sample.u, sample.x_next)
+
+    def _record_prediction_error(self, transition: Transition) -> None:
+        """Velocity errors of the network in use and of the frozen one on the step just flown.
+
+        Logged with the next step (``step_info``). The ``true_`` errors predict from the
+        plant's true state to its true next state, free of estimation noise: a diagnostic for
+        studies, never used by the controller.
+        """
+        assert self._frozen_pinn is not None
+        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+        info = self._info  # type: ignore[attr-defined]
+        for prefix, x, x_next in (
+            ("", transition.x, transition.x_next),
+            ("true_", transition.x_true, transition.x_true_next),
+        ):
+            if x is None or x_next is None:
+                continue
+            for name, model in (("live", self.pinn), ("frozen", self._frozen_pinn)):
+                err = model.step(x, thrust)[VEL] - x_next[VEL]
+                info[f"{prefix}{name}_vel_err_mps"] = float(np.linalg.norm(err))
 
     def _learning_sample(self, transition: Transition) -> Transition:
         """What the learner is given of a step: the measured step with the thrust that acted.
