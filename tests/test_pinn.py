@@ -186,3 +186,22 @@ def test_the_shipped_checkpoints_load_and_predict_well(structure: str, flights: 
     assert 0 < info["best_iteration"] <= info["iterations"]
     errs = velocity_errors(net, flights)
     assert max(errs["vel_max_err_mps"]) < 0.015  # the offline target
+
+
+def test_checkpoints_keep_the_activation_and_old_ones_load_as_relu(tmp_path: Path) -> None:
+    net = PINN("residual", hidden=8, layers=3, activation="silu")
+    with torch.no_grad():
+        net.linears[-1].bias.fill_(0.1)  # so that the activation shows in the output
+    back, _ = load_checkpoint(save_checkpoint(net, tmp_path / "silu.pt"))
+    assert back.activation == "silu"
+    x, u = random_inputs(5)
+    with torch.no_grad():
+        torch.testing.assert_close(back(x, u), net(x, u), rtol=0, atol=0)
+    blob = torch.load(tmp_path / "silu.pt", weights_only=True)
+    del blob["activation"]  # as written before networks had a choice
+    torch.save(blob, tmp_path / "old.pt")
+    assert load_checkpoint(tmp_path / "old.pt")[0].activation == "relu"
+    blob["activation"] = "gelu"
+    torch.save(blob, tmp_path / "gelu.pt")
+    with pytest.raises(CheckpointError, match=r"activation must be one of.*'gelu'"):
+        load_checkpoint(tmp_path / "gelu.pt")

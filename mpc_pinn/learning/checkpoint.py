@@ -1,4 +1,8 @@
-"""Versioned PINN checkpoints: architecture, normalisation and weights, checked on load."""
+"""Versioned PINN checkpoints: architecture, normalisation and weights, checked on load.
+
+The hidden activation is stored under ``activation``; checkpoints written before networks had
+a choice of activation have no such key and load as ReLU (what they were trained with).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ from typing import Any
 import torch
 
 from mpc_pinn.errors import MpcPinnError
-from mpc_pinn.learning.network import PINN
+from mpc_pinn.learning.network import PINN, Activation
 from mpc_pinn.vehicle.params import CrazyflieParams
 
 #: Format tag stored in every checkpoint (kept from before the package layout changed, so
@@ -35,6 +39,7 @@ def save_checkpoint(net: PINN, path: str | Path, info: dict[str, Any] | None = N
             "structure": str(net.structure),
             "hidden": net.hidden,
             "layers": net.n_layers,
+            "activation": str(net.activation),
             "dt": net.dt,
             "substeps": net.substeps,
             "params": {
@@ -78,9 +83,15 @@ def load_checkpoint(path: str | Path) -> tuple[PINN, dict[str, Any]]:
         raw["inertia"] = tuple(raw["inertia"])
         params = CrazyflieParams(**raw)
         net = PINN(
-            blob["structure"], blob["hidden"], blob["layers"], blob["dt"], blob["substeps"], params
+            blob["structure"],
+            blob["hidden"],
+            blob["layers"],
+            blob["dt"],
+            blob["substeps"],
+            params,
+            blob.get("activation", Activation.RELU),
         )
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError) as err:  # ConfigError is a ValueError
         raise CheckpointError(f"{path}: bad architecture fields ({err})") from err
     state = blob.get("state_dict")
     if not isinstance(state, dict):

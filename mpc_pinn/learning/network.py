@@ -1,4 +1,7 @@
-"""The PINN: 17 inputs (state, thrusts) -> 13 outputs (a state derivative), ReLU MLP.
+"""The PINN: 17 inputs (state, thrusts) -> 13 outputs (a state derivative), an MLP.
+
+The hidden activation is ReLU by default (its exact Jacobian is the MPC's fast path,
+:mod:`~mpc_pinn.learning.pinn_model`), or SiLU or tanh (:class:`Activation`).
 
 Two structures behind one class:
 
@@ -13,13 +16,15 @@ Two structures behind one class:
 Both expose :meth:`PINN.derivative` (the mean derivative over the step, what the physics loss
 constrains) and :meth:`PINN.forward` (the next state, what the data loss and the MPC use).
 Inputs and outputs are normalised with statistics stored as buffers (so in checkpoints); the
-layers compute in float32, everything around them in float64.
+layers compute in float32 (or in whatever dtype they are converted to), everything around them
+in float64.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from enum import StrEnum
 
 import torch
@@ -43,6 +48,62 @@ class Structure(StrEnum):
     """Nominal model plus a learned velocity / body-rate correction, starting at zero."""
 
 
+class Activation(StrEnum):
+    """The hidden layers' activation."""
+
+    RELU = "relu"
+    """max(0, z): piecewise linear, so its Jacobian is exact and cheap to write out."""
+    SILU = "silu"
+    """z σ(z): smooth, ReLU-like for large |z|."""
+    TANH = "tanh"
+    """tanh(z): smooth and bounded."""
+
+
+_ACTIVATION_FN: dict[Activation, Callable[[torch.Tensor], torch.Tensor]] = {
+    Activation.RELU: torch.relu,
+    Activation.SILU: nn.functional.silu,
+    Activation.TANH: torch.tanh,
+}
+
+
+def accel_matrix(dt: float, substeps: int) -> torch.Tensor:
+    """E (13, 3): the next-state change of a constant acceleration (m/s²) over one step, float64.
+
+    The nominal model's disturbance matrix for the plant integrator with ``substeps``
+    semi-implicit Euler substeps over ``dt`` s: Δp = h² n(n+1)/2 a, Δv = T a (h = T / n).
+    """
+    h = dt / substeps
+    e = torch.zeros(NX, 3, dtype=torch.float64)
+    e[0:3] = torch.eye(3, dtype=torch.float64) * h * h * substeps * (substeps + 1) / 2
+    e[7:10] = torch.eye(3, dtype=torch.float64) * dt
+    return e
+
+
+def output_map(structure: Structure, dt: float, substeps: int) -> torch.Tensor:
+    """G (13, 13): the next-state change per unit of a correction's output, float64.
+
+    ``residual``: E a on position and velocity (output rows 7:10, m/s²), T α on the body rates
+    (rows 10:13, rad/s²); ``full``: T I (the output is the mean state derivative).
+    """
+    g = torch.zeros(NX, NX, dtype=torch.float64)
+    if structure is Structure.RESIDUAL:
+        g[:, 7:10] = accel_matrix(dt, substeps)
+        g[10:13, 10:13] = dt * torch.eye(3, dtype=torch.float64)
+    else:
+        g[:, :] = dt * torch.eye(NX, dtype=torch.float64)
+    return g
+
+
+def output_mask(structure: Structure) -> torch.Tensor:
+    """(13,) float64: 1 on the output rows a ``structure`` uses, 0 elsewhere."""
+    mask = torch.zeros(NX, dtype=torch.float64)
+    if structure is Structure.RESIDUAL:
+        mask[list(RESIDUAL_ROWS)] = 1.0
+    else:
+        mask[:] = 1.0
+    return mask
+
+
 class PINN(nn.Module):
     """Physics-informed next-state predictor.
 
@@ -54,6 +115,7 @@ class PINN(nn.Module):
         substeps: Semi-implicit Euler substeps of the nominal step (``residual``; and the
             nominal mean derivative used as the physics target).
         params: Vehicle parameters of the nominal model.
+        activation: The hidden layers' activation, ``"relu"``, ``"silu"`` or ``"tanh"``.
     """
 
     def __init__(
@@ -64,6 +126,7 @@ class PINN(nn.Module):
         dt: float = 1.0 / 48.0,
         substeps: int = 5,
         params: CrazyflieParams = CRAZYFLIE,
+        activation: str = Activation.RELU,
     ) -> None:
         super().__init__()
         try:
@@ -71,6 +134,13 @@ class PINN(nn.Module):
         except ValueError:
             raise ConfigError(
                 f"PINN structure must be one of {[s.value for s in Structure]}, got {structure!r}"
+            ) from None
+        try:
+            self.activation = Activation(activation)
+        except ValueError:
+            raise ConfigError(
+                f"PINN activation must be one of {[a.value for a in Activation]}, "
+                f"got {activation!r}"
             ) from None
         if layers < 2 or hidden < 1:
             raise ConfigError(f"PINN needs layers >= 2 and hidden >= 1, got {layers}, {hidden}")
@@ -86,23 +156,13 @@ class PINN(nn.Module):
         self.register_buffer("in_std", torch.ones(NX + NU, dtype=torch.float64))
         self.register_buffer("out_mean", torch.zeros(NX, dtype=torch.float64))
         self.register_buffer("out_std", torch.ones(NX, dtype=torch.float64))
-        mask = torch.zeros(NX, dtype=torch.float64)
         if self.structure is Structure.RESIDUAL:
-            mask[list(RESIDUAL_ROWS)] = 1.0
             with torch.no_grad():
                 self.linears[-1].weight.zero_()
                 self.linears[-1].bias.zero_()
-        else:
-            mask[:] = 1.0
-        self.register_buffer("out_mask", mask)
+        self.register_buffer("out_mask", output_mask(self.structure))
         self.nominal = TorchDynamics(params)
-        # Effect on the next state of a constant acceleration over one plant step (the
-        # nominal model's disturbance matrix): Δp = h² n(n+1)/2 a, Δv = T a.
-        h = dt / substeps
-        e = torch.zeros(NX, 3, dtype=torch.float64)
-        e[0:3] = torch.eye(3, dtype=torch.float64) * h * h * substeps * (substeps + 1) / 2
-        e[7:10] = torch.eye(3, dtype=torch.float64) * dt
-        self.register_buffer("accel_matrix", e)
+        self.register_buffer("accel_matrix", accel_matrix(dt, substeps))
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -125,17 +185,22 @@ class PINN(nn.Module):
             self.out_std.copy_(torch.clamp(out_std, min=1e-6))
 
     def normalized_input(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The layers' input: (x, u) normalised, float32, (..., 17)."""
+        """The layers' input: (x, u) normalised, in the layers' dtype (float32), (..., 17)."""
         # Normalise in float64, run the layers in float32 (faster than float64 for layers this
         # small; the outputs need nothing like float32's 1e-7 relative precision), scale back
-        # in float64.
-        return ((torch.cat((x, u), dim=-1) - self.in_mean) / self.in_std).to(torch.float32)
+        # in float64. Layers converted to float64 (``net.linears.double()``) run in float64.
+        z = (torch.cat((x, u), dim=-1) - self.in_mean) / self.in_std
+        return z.to(self.linears[0].weight.dtype)
 
     def layers_forward(self, h: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """The raw (normalised, float32) output of the layers, and each hidden activation."""
+        """The raw (normalised) output of the layers, and each hidden layer's activation.
+
+        The hidden tensors are post-activation (what continual backprop measures).
+        """
+        act = _ACTIVATION_FN[self.activation]
         hidden: list[torch.Tensor] = []
         for lin in self.linears[:-1]:
-            h = torch.relu(lin(h))
+            h = act(lin(h))
             hidden.append(h)
         return self.linears[-1](h), hidden
 
@@ -147,7 +212,7 @@ class PINN(nn.Module):
         Args:
             x: States, (..., 13).
             u: Thrusts, N, (..., 4).
-            return_hidden: Also return the post-ReLU activations of each hidden layer.
+            return_hidden: Also return the post-activation outputs of each hidden layer.
         """
         raw, hidden = self.layers_forward(self.normalized_input(x, u))
         out = (raw.to(torch.float64) * self.out_std + self.out_mean) * self.out_mask
@@ -158,13 +223,7 @@ class PINN(nn.Module):
 
         ``residual``: E a on position and velocity, T α on the body rates; ``full``: T I.
         """
-        g = torch.zeros(NX, NX, dtype=torch.float64)
-        if self.structure is Structure.RESIDUAL:
-            g[:, 7:10] = self.accel_matrix
-            g[10:13, 10:13] = self.dt * torch.eye(3, dtype=torch.float64)
-        else:
-            g[:, :] = self.dt * torch.eye(NX, dtype=torch.float64)
-        return g
+        return output_map(self.structure, self.dt, self.substeps)
 
     def derivative_map(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(M (13, 13), m0 (13,)) with φ̇ = base + raw M + m0, raw from :meth:`layers_forward`.

@@ -1,44 +1,215 @@
-"""The PINN behind the MPC's prediction-model protocol (``control.prediction.PredictionModel``).
+"""A learned network behind the MPC's prediction-model protocol (``control.prediction``).
 
-``linearize`` uses the exact Jacobian of the ReLU network, written out: with the activation
-pattern D_l = diag(1[z_l > 0]) of each hidden layer fixed, the network is linear, so
+The learned model is a nominal part plus a network's output ``out(x, u)`` (13 rows, physical
+units) mapped to the next state by G (:meth:`~mpc_pinn.learning.network.PINN.output_map`):
 
-    ∂out/∂(x, u) = diag(out_std) W_L D_{L−1} W_{L−1} ⋯ D_1 W_1 diag(1 / in_std)
+* ``full``: x⁺ = n(x + T out), ``out`` the mean state derivative over the step and n
+  renormalising the quaternion, so A = N (I + T ∂out/∂x), B = N T ∂out/∂u with N the Jacobian
+  of n.
+* ``residual``: x⁺ = F̄(x, u) + G out(x, u), ``out`` an acceleration a (rows 7:10, m/s²) and
+  an angular acceleration α (rows 10:13, rad/s²) held over the step; G moves position and
+  velocity by E a (E the nominal model's disturbance matrix) and the body rates by T α. The
+  nominal part F̄ and its Jacobians come from the CasADi nominal model
+  (:class:`~mpc_pinn.control.prediction.NominalModel`), so a residual network whose output is
+  zero *is* the nominal model, bit for bit.
 
-evaluated for the whole horizon at once (a test holds it equal to ``torch.func.jacrev``). A ReLU
-network's Jacobian is piecewise constant: fine for an LTV-MPC.
+The network's Jacobian ∂out/∂(x, u) comes from one of two back-ends (``jacobian_backend``):
 
-* ``full``: x⁺ = n(x + T φ̇(x, u)), n renormalising the quaternion, so
-  A = N (I + T ∂φ̇/∂x), B = N T ∂φ̇/∂u with N the Jacobian of n.
-* ``residual``: x⁺ = F̄(x, u) + G out(x, u) with G mapping the corrected rows (velocity and
-  body rates, read as accelerations) to the next state; the nominal part F̄ and its Jacobians
-  come from the CasADi nominal model (:class:`~mpc_pinn.control.prediction.NominalModel`), so
-  a residual PINN whose output layer is zero *is* the nominal model, bit for bit.
+* ``exact_relu`` (the fast path; a :class:`~mpc_pinn.learning.network.PINN` with ReLU): with
+  the activation pattern D_l = diag(1[z_l > 0]) of each hidden layer fixed, the network is
+  linear, so ∂out/∂(x, u) = diag(out_std) W_L D_{L−1} W_{L−1} ⋯ D_1 W_1 diag(1 / in_std),
+  written out in float64 numpy for the whole horizon at once (the weights are copied out once
+  per network swap; faster than the same chain in small torch ops). A ReLU network's Jacobian
+  is piecewise constant: fine for an LTV-MPC.
+* ``torch_func`` (any network, smooth activations included):
+  ``torch.func.vmap(torch.func.jacrev(...))`` over the horizon, on a snapshot of the weights
+  taken at the swap (``torch.func.functional_call``), in the dtype the network's layers use.
+  Reverse mode, over the rows the output mask keeps: fewer passes than forward mode's 17.
+
+``auto`` (the default) takes ``exact_relu`` for a ReLU PINN and ``torch_func`` otherwise
+(``mpc-pinn bench`` times both on the same horizons).
+
+Any network with this interface can be the learned model (:class:`LearnedNetwork`): an
+``nn.Module`` with ``structure``, ``dt`` (s), ``substeps``, ``params`` (the nominal part's
+vehicle), ``out_mask`` (13,), ``output_map()`` (G, 13 × 13) and ``network(x, u)``. A plain
+``nn.Module`` gets them from :class:`Correction`: its ``forward(x, u)`` maps float64 states
+(..., 13) and thrusts (..., 4, N) to the correction (..., 13) in the units above (or (..., 6),
+(a, α), for ``residual``), for any leading shape including none (the Jacobian is taken per
+sample under ``vmap``: torch ops only, no in-place updates of its inputs, no ``.item()`` or
+branching on values). Learning online (continual backprop) needs a PINN; flying a fixed
+network needs only this.
 
 For ``residual`` the MPC may see only part of the network's Jacobian (:class:`Jacobian`): the
 columns left out move into c, so the affine model stays exact at the linearisation points and
 the correction's value along the horizon is kept; only its slopes in those inputs are dropped.
-
-The weights are copied to numpy once per network swap and the Jacobian is accumulated in
-reverse mode over the rows the output mask keeps: faster than the same chain in small torch
-ops (``mpc-pinn bench`` prints the linearisation time). The network in use is replaced only
-between control steps, by :meth:`PINNModel.set_network`.
+The network in use is replaced only between control steps, by :meth:`PINNModel.set_network`.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+from enum import StrEnum
+from typing import Protocol, runtime_checkable
+
 import numpy as np
 import torch
+from torch import nn
+from torch.func import functional_call, jacrev, vmap
 
 from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.learning.config import Jacobian
-from mpc_pinn.learning.network import PINN, Structure
+from mpc_pinn.learning.network import PINN, Activation, Structure, output_map, output_mask
+from mpc_pinn.vehicle.dynamics_torch import TorchDynamics
+from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX, VEL
 
 
+class JacobianBackend(StrEnum):
+    """How :class:`PINNModel` computes the network's Jacobian."""
+
+    AUTO = "auto"
+    """``exact_relu`` for a ReLU :class:`PINN`, ``torch_func`` for any other network."""
+    EXACT_RELU = "exact_relu"
+    """The ReLU network's Jacobian written out in numpy (a ReLU PINN only)."""
+    TORCH_FUNC = "torch_func"
+    """``torch.func.vmap(jacrev(...))`` of the network's output (any network)."""
+
+
+@runtime_checkable
+class LearnedNetwork(Protocol):
+    """What :class:`PINNModel` needs of a network (a :class:`PINN` or a :class:`Correction`).
+
+    It must also be an ``nn.Module`` (its weights are snapshotted with ``state_dict`` names).
+    """
+
+    #: ``"residual"`` (nominal step plus the correction) or ``"full"`` (the whole derivative).
+    structure: str
+    #: Control period the prediction spans, s.
+    dt: float
+    #: Semi-implicit Euler substeps of the nominal step (the plant's integrator).
+    substeps: int
+    #: Vehicle parameters of the nominal part.
+    params: CrazyflieParams
+    #: (13,) float64: 1 on the output rows used, 0 on those :meth:`network` returns as zero.
+    out_mask: torch.Tensor
+
+    def output_map(self) -> torch.Tensor:
+        """G (13, 13), float64: the next-state change per unit of :meth:`network`'s output."""
+        ...
+
+    def network(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The correction (..., 13), float64, physical units, from x (..., 13), u (..., 4, N)."""
+        ...
+
+
+class Correction(nn.Module):
+    """A plain ``nn.Module`` as the learned model: gives it what :class:`PINNModel` needs.
+
+    Args:
+        module: ``forward(x, u)``: float64 states (..., 13) and thrusts (..., 4, N) to the
+            correction (..., 13): for ``residual`` an acceleration (rows 7:10, m/s²) and angular
+            acceleration (rows 10:13, rad/s²) held over the step, other rows ignored, or just
+            those six, (..., 6); for ``full`` the mean state derivative over the step (units of
+            ẋ). Any leading shape, including none (see the module docstring).
+        structure: ``"residual"`` or ``"full"``.
+        dt: Control period the prediction spans, s.
+        substeps: Semi-implicit Euler substeps of the nominal step.
+        params: Vehicle parameters of the nominal part.
+
+    Raises:
+        ConfigError: A bad structure, dt or substeps, or ``module`` does not map one hover
+            state and thrust to a finite correction of a shape above.
+    """
+
+    def __init__(
+        self,
+        module: nn.Module,
+        structure: str = Structure.RESIDUAL,
+        dt: float = 1.0 / 48.0,
+        substeps: int = 5,
+        params: CrazyflieParams = CRAZYFLIE,
+    ) -> None:
+        super().__init__()
+        try:
+            self.structure = Structure(structure)
+        except ValueError:
+            raise ConfigError(
+                f"Correction structure must be one of {[s.value for s in Structure]}, "
+                f"got {structure!r}"
+            ) from None
+        if not (math.isfinite(dt) and dt > 0):
+            raise ConfigError(f"Correction dt must be > 0 s, got {dt!r}")
+        if not (isinstance(substeps, int) and substeps >= 1):
+            raise ConfigError(f"Correction substeps must be an int >= 1, got {substeps!r}")
+        self.module, self.dt, self.substeps, self.params = module, dt, substeps, params
+        self.register_buffer("out_mask", output_mask(self.structure))
+        self.nominal = TorchDynamics(params)
+        # Check the signature once here, not at the first control step.
+        x = torch.zeros(1, NX, dtype=torch.float64)
+        x[0, 3] = 1.0
+        u = torch.full((1, NU), params.hover_thrust, dtype=torch.float64)
+        with torch.no_grad():
+            try:
+                out = module(x, u)
+            except Exception as err:
+                raise ConfigError(
+                    f"Correction: {type(module).__name__}.forward(x (1, 13), u (1, 4)) failed on "
+                    f"float64 inputs ({type(err).__name__}: {err})"
+                ) from err
+        widths = (NX, 6) if self.structure is Structure.RESIDUAL else (NX,)
+        if not isinstance(out, torch.Tensor) or tuple(out.shape) not in {(1, w) for w in widths}:
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ConfigError(
+                f"Correction ({self.structure.value}): {type(module).__name__}.forward(x (1, 13), "
+                f"u (1, 4)) must return a tensor of shape "
+                f"{' or '.join(f'(1, {w})' for w in widths)}, got {shape}"
+            )
+        if not torch.all(torch.isfinite(out)):
+            raise ConfigError(f"Correction: {type(module).__name__} returned non-finite values")
+
+    def output_map(self) -> torch.Tensor:
+        """G (13, 13), float64 (as :meth:`PINN.output_map`)."""
+        return output_map(self.structure, self.dt, self.substeps)
+
+    def network(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The correction (..., 13), float64, unused rows zero."""
+        out = self.module(x, u).to(torch.float64)
+        if out.shape[-1] == 6:  # (a, α) of a residual correction
+            out = nn.functional.pad(out, (7, 0))
+        return out * self.out_mask
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Predicted next state (..., 13), quaternion renormalised (as :meth:`PINN.forward`)."""
+        g_out = self.network(x, u) @ self.output_map().T
+        if self.structure is Structure.RESIDUAL:
+            nxt = self.nominal.plant(x, u, self.dt, self.substeps) + g_out
+        else:
+            nxt = x + g_out
+        q = nxt[..., 3:7] / torch.linalg.vector_norm(nxt[..., 3:7], dim=-1, keepdim=True)
+        return torch.cat((nxt[..., 0:3], q, nxt[..., 7:13]), dim=-1)
+
+
+class _NetworkOutput(nn.Module):
+    """``forward(z)`` = ``net.network(x, u)`` with z = (x, u) (17,): what ``jacrev`` sees."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net.network(z[..., :NX], z[..., NX:])
+
+
 class PINNModel:
-    """A PINN as the MPC's prediction model.
+    """A learned network as the MPC's prediction model.
+
+    The network is a :class:`PINN` (any activation) or any ``nn.Module`` with the
+    :class:`LearnedNetwork` interface: a plain module whose ``forward(x, u)`` maps float64
+    states (..., 13) and thrusts (..., 4, N) to a correction in the units of
+    :meth:`PINN.network` flies wrapped in :class:`Correction`, e.g.
+    ``PINNModel(Correction(my_tanh_mlp))`` as the residual correction of the nominal model.
 
     Args:
         net: The network (the learner swaps in new ones with :meth:`set_network`).
@@ -48,6 +219,8 @@ class PINNModel:
             (:class:`Jacobian`; only ``network`` for a ``full`` network).
         nominal: A nominal model to share (compiling one takes a while); it must step like the
             network's: the plant integrator with the network's parameters, dt and substeps.
+        jacobian_backend: How the network's Jacobian is computed (:class:`JacobianBackend`):
+            ``auto``, ``exact_relu`` (a ReLU PINN only) or ``torch_func``.
     """
 
     #: 13 states: the rigid body (``control.prediction.MotorStateModel`` adds motor states).
@@ -55,11 +228,12 @@ class PINNModel:
 
     def __init__(
         self,
-        net: PINN,
+        net: LearnedNetwork,
         horizon: int = 20,
         jit: bool = True,
         jacobian: str = "network",
         nominal: NominalModel | None = None,
+        jacobian_backend: str = JacobianBackend.AUTO,
     ) -> None:
         try:
             self.jacobian = Jacobian(jacobian)
@@ -67,7 +241,15 @@ class PINNModel:
             raise ConfigError(
                 f"PINNModel jacobian must be one of {[j.value for j in Jacobian]}, got {jacobian!r}"
             ) from None
-        if self.jacobian is not Jacobian.NETWORK and net.structure is not Structure.RESIDUAL:
+        try:
+            self._requested = JacobianBackend(jacobian_backend)
+        except ValueError:
+            raise ConfigError(
+                f"PINNModel jacobian_backend must be one of {[b.value for b in JacobianBackend]}, "
+                f"got {jacobian_backend!r}"
+            ) from None
+        structure = _structure(net)
+        if self.jacobian is not Jacobian.NETWORK and structure is not Structure.RESIDUAL:
             raise ConfigError(
                 f"PINNModel jacobian={jacobian!r} needs a residual network (a full one is the "
                 "whole model: its Jacobian cannot be left out)"
@@ -95,17 +277,48 @@ class PINNModel:
         self.set_network(net)
 
     @property
-    def net(self) -> PINN:
+    def net(self) -> LearnedNetwork:
         """The network in use."""
         return self._net
 
-    def set_network(self, net: PINN) -> None:
+    @property
+    def jacobian_backend(self) -> JacobianBackend:
+        """The back-end in use for the current network: ``exact_relu`` or ``torch_func``."""
+        return self._backend
+
+    def set_network(self, net: LearnedNetwork) -> None:
         """Use ``net`` from the next call on (call between control steps only).
 
-        The weights are copied out to numpy here, once per swap: a horizon's Jacobian in numpy
-        is faster than the same chain of small torch ops.
+        The weights are copied here, once per swap (to numpy for ``exact_relu``, to a detached
+        snapshot for ``torch_func``), so later changes to ``net`` do not reach the model.
+
+        Raises:
+            ConfigError: ``net`` lacks the :class:`LearnedNetwork` interface, or
+                ``exact_relu`` was asked for and ``net`` is not a ReLU :class:`PINN`.
         """
+        self._structure = _structure(net)
+        relu_pinn = isinstance(net, PINN) and net.activation is Activation.RELU
+        if self._requested is JacobianBackend.EXACT_RELU and not relu_pinn:
+            what = (
+                f"a PINN with activation {str(net.activation)!r}"
+                if isinstance(net, PINN)
+                else f"a {type(net).__name__}"
+            )
+            raise ConfigError(
+                f"PINNModel jacobian_backend='exact_relu' needs a PINN with ReLU activations, got "
+                f"{what}; use 'torch_func' or 'auto'"
+            )
         self._net = net
+        self._rows = np.flatnonzero(net.out_mask.numpy())
+        if self._requested is JacobianBackend.TORCH_FUNC or not relu_pinn:
+            self._backend = JacobianBackend.TORCH_FUNC
+            self._set_torch_func(net)
+        else:
+            self._backend = JacobianBackend.EXACT_RELU
+            self._set_exact_relu(net)
+
+    def _set_exact_relu(self, net: PINN) -> None:
+        """Copy the weights out to numpy, normalisation folded in."""
         with torch.no_grad():
             lins = [(lin.weight.double().numpy(), lin.bias.double().numpy()) for lin in net.linears]
             in_std = net.in_std.numpy()
@@ -121,7 +334,29 @@ class PINNModel:
             )
         self._hidden = lins[:-1]
         self._last = (w_out, b_out)  # network output (derivative units)
-        self._rows = np.flatnonzero(net.out_mask.numpy())
+
+    def _set_torch_func(self, net: LearnedNetwork) -> None:
+        """The output and its per-sample Jacobian as torch.func functions of z = (x, u)."""
+        if not isinstance(net, nn.Module):
+            raise ConfigError(
+                f"PINNModel needs an nn.Module for jacobian_backend='torch_func', got a "
+                f"{type(net).__name__}"
+            )
+        caller = _NetworkOutput(net)
+        # A detached copy: no autograd graph outside the transforms, and the weights fixed at
+        # the swap as on the exact path.
+        state = {k: v.detach().clone() for k, v in caller.state_dict(keep_vars=True).items()}
+        rows = torch.as_tensor(self._rows)
+
+        def output(z: torch.Tensor) -> torch.Tensor:
+            return functional_call(caller, state, (z,))
+
+        def rows_and_output(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            out = output(z)
+            return out.index_select(-1, rows), out
+
+        self._output: Callable[[torch.Tensor], torch.Tensor] = output
+        self._jac_fn = vmap(jacrev(rows_and_output, has_aux=True))
 
     @property
     def disturbance_matrix(self) -> np.ndarray:
@@ -130,14 +365,21 @@ class PINNModel:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next state (13,) from ``x`` (13,) and thrusts ``u`` (4,, N); as :meth:`PINN.forward`."""
-        out, _ = self._forward(x[None], np.asarray(u, dtype=float)[None])
-        base = self.nominal.step(x, u) if self._net.structure is Structure.RESIDUAL else x
+        out = self._output_of(x[None], np.asarray(u, dtype=float)[None])
+        base = self.nominal.step(x, u) if self._structure is Structure.RESIDUAL else x
         nxt = base + self._g @ out[0]
         nxt[3:7] /= np.linalg.norm(nxt[3:7])
         return nxt
 
+    def _output_of(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """Network output (N, 13), physical units, float64, by the back-end in use."""
+        if self._backend is JacobianBackend.EXACT_RELU:
+            return self._forward(xs, us)[0]
+        with torch.no_grad():
+            return self._output(_inputs(xs, us)).to(torch.float64).numpy()
+
     def _forward(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Network output (N, 13), physical units, and each hidden layer's activation pattern."""
+        """``exact_relu``: network output (N, 13) and each hidden layer's activation pattern."""
         h = np.concatenate((xs, us), axis=-1)
         active = []
         for w, b in self._hidden:
@@ -150,9 +392,13 @@ class PINNModel:
     def _chain(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Network output (N, 13) and the Jacobian of its unmasked rows, (N, rows, 17).
 
-        Reverse mode, over the rows the output mask keeps only (6 of 13 for ``residual``):
+        ``torch_func``: ``vmap(jacrev)`` of the network. ``exact_relu``: reverse mode, over
+        the rows the output mask keeps only (6 of 13 for ``residual``):
         J = W_L D_{L−1} W_{L−1} ⋯ D_1 W_1, each step one (N·rows × 64) @ (64 × 64) product.
         """
+        if self._backend is JacobianBackend.TORCH_FUNC:
+            jac, out = self._jac_fn(_inputs(xs, us))
+            return out.to(torch.float64).numpy(), jac.to(torch.float64).numpy()
         out, active = self._forward(xs, us)
         w_rows = self._last[0][self._rows]
         n = xs.shape[0]
@@ -162,7 +408,7 @@ class PINNModel:
         return out, jac
 
     def network_jacobian(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Network output (N, 13) and its exact Jacobian w.r.t. (x, u), (N, 13, 17)."""
+        """Network output (N, 13) and its Jacobian w.r.t. (x, u), (N, 13, 17), by the back-end."""
         out, jac_rows = self._chain(xs, us)
         jac = np.zeros((len(xs), NX, jac_rows.shape[-1]))
         jac[:, self._rows] = jac_rows
@@ -177,7 +423,7 @@ class PINNModel:
         g_out, gj = out @ self._g.T, self._g[:, self._rows] @ jac_rows
         gj = gj * self._columns  # the columns left out: the correction enters as c only
         gx, gu = gj[:, :, :NX], gj[:, :, NX:]
-        if self._net.structure is Structure.RESIDUAL:
+        if self._structure is Structure.RESIDUAL:
             a_nom, b_nom, c_nom = self.nominal.linearize(xs, us)
             # Written so that a zero network leaves (A, B, c) bit-identical to the nominal ones.
             c = c_nom + (g_out - np.einsum("nik,nk->ni", gj, np.concatenate((xs, us), 1)))
@@ -196,3 +442,27 @@ class PINNModel:
         y[:, 3:7] = qn
         c = y - np.einsum("nij,nj->ni", a, xs) - np.einsum("nij,nj->ni", b, us)
         return a, b, c
+
+
+def _structure(net: object) -> Structure:
+    """``net``'s structure, checking that it has the :class:`LearnedNetwork` interface."""
+    if not isinstance(net, LearnedNetwork):
+        names = ("structure", "dt", "substeps", "params", "out_mask", "output_map", "network")
+        missing = [name for name in names if not hasattr(net, name)]
+        raise ConfigError(
+            f"PINNModel needs a PINN or a network with the LearnedNetwork interface; "
+            f"{type(net).__name__} lacks {', '.join(missing)} (wrap a plain nn.Module whose "
+            "forward(x, u) returns the correction in Correction(module))"
+        )
+    try:
+        return Structure(net.structure)
+    except ValueError:
+        raise ConfigError(
+            f"PINNModel network structure must be one of {[s.value for s in Structure]}, got "
+            f"{net.structure!r}"
+        ) from None
+
+
+def _inputs(xs: np.ndarray, us: np.ndarray) -> torch.Tensor:
+    """The stacked inputs z = (x, u), (N, 17) float64, for the ``torch_func`` back-end."""
+    return torch.from_numpy(np.concatenate((xs, us), axis=1, dtype=np.float64))
