@@ -342,7 +342,11 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.bench import bench_controllers, bench_qp_backends
+    from mpc_pinn.experiments.bench import (
+        bench_controllers,
+        bench_linearization,
+        bench_qp_backends,
+    )
     from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
     from mpc_pinn.experiments.provenance import provenance
     from mpc_pinn.world.scenario import load_scenario
@@ -370,6 +374,8 @@ def _bench(args: argparse.Namespace) -> int:
         rows |= {f"{n} +motors": e for n, e in result["motor_states"].items()}
     say("QP back-ends: OSQP direct vs CasADi conic (the nominal MPC's settings)")
     result["qp_backends"] = bench_qp_backends(sc, overrides=overrides)
+    say("linearisation back-ends: exact ReLU vs torch.func (on pinn-offline's horizons)")
+    result["linearization"] = bench_linearization(sc, overrides=overrides)
     write_json(out / "bench.json", {"provenance": provenance(scenario=sc, overrides=overrides),
                                     **result})  # fmt: skip
     cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7), ("QP p50", 8),
@@ -400,6 +406,18 @@ def _bench(args: argparse.Namespace) -> int:
         f"QP over {qb['qps']} closed-loop problems: OSQP direct p50 {d['p50']:.3f} / p99 "
         f"{d['p99']:.3f} ms; CasADi conic(osqp) p50 {c['p50']:.3f} / p99 {c['p99']:.3f} ms"
     )
+    lb = result["linearization"]
+    print(f"linearisation over {lb['horizons']} pinn-offline horizons of {lb['horizon']}, "
+          f"x{lb['repeats']} ({lb['structure']} {lb['activation'] or 'user'} network, jacobian "
+          f"{lb['jacobian']}; the controller used {lb['controller_backend']}):")  # fmt: skip
+    g = lb["torch_func_ms"]
+    line = f"torch.func p50 {g['p50']:.3f} / p99 {g['p99']:.3f} ms"
+    if "exact_relu_ms" in lb:
+        e = lb["exact_relu_ms"]
+        line = (f"exact ReLU p50 {e['p50']:.3f} / p99 {e['p99']:.3f} ms; {line}; torch.func / "
+                f"exact x{lb['ratio_p50']:.1f} p50, x{lb['ratio_p99']:.1f} p99; (A, B, c) agree "
+                f"to {lb['max_relative_difference']:.0e} relative")  # fmt: skip
+    print("  " + line)
     print(f"wrote {out / 'bench.json'}")
     return 0
 
@@ -710,7 +728,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly.set_defaults(func=_fly)
 
     bench = sub.add_parser("bench", parents=[common],
-                           help="time the controllers' steps in closed loop")  # fmt: skip
+                           help="time the controllers' steps in closed loop, and the QP and "
+                           "linearisation back-ends")  # fmt: skip
     bench.add_argument("--out", help="output folder (default: a fresh runs/bench-TIMESTAMP)")
     bench.add_argument("--scenario", default="lemniscate_wind")
     bench.add_argument("--duration", type=float, default=12.0,

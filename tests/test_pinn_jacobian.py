@@ -244,3 +244,20 @@ def test_silu_pinn_hidden_activations_are_post_activation() -> None:
     first = nn.functional.silu(net.linears[0](net.normalized_input(x, u)))
     torch.testing.assert_close(hidden[0], first)
     assert (hidden[0] < 0).any()  # SiLU, not ReLU
+
+
+def test_bench_times_both_backends_on_the_same_horizons(tmp_path) -> None:
+    from mpc_pinn.experiments.bench import bench_linearization
+    from mpc_pinn.learning.checkpoint import save_checkpoint
+
+    sc = load_scenario("lemniscate_wind").with_overrides(duration_s=3.0)
+    b = bench_linearization(sc, repeats=1)
+    assert b["horizons"] == 144 and b["horizon"] == 20 and b["controller_backend"] == "exact_relu"
+    assert len({b["exact_relu_ms"]["p50"], b["torch_func_ms"]["p50"]}) == 2
+    assert b["ratio_p50"] == b["torch_func_ms"]["p50"] / b["exact_relu_ms"]["p50"]
+    assert b["max_relative_difference"] < 1e-6  # float32 layers on the torch path
+    ckpt = save_checkpoint(PINN("residual", activation="silu"), tmp_path / "silu.pt")
+    silu = bench_linearization(sc, repeats=1, overrides={"pinn.checkpoint": str(ckpt)})
+    assert silu["activation"] == "silu" and silu["controller_backend"] == "torch_func"
+    assert "exact_relu_ms" not in silu and "ratio_p50" not in silu
+    assert silu["torch_func_ms"]["p50"] > 0

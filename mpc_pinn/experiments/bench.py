@@ -1,4 +1,7 @@
-"""Step-time benchmarks: per controller over a closed-loop flight, and the QP back-end choice.
+"""Step-time benchmarks: controllers in closed loop, QP back-ends, linearisation back-ends.
+
+Per controller over a closed-loop flight; the QP back-end choice on the nominal MPC's QPs; the
+learned model's Jacobian back-ends on the horizons ``pinn-offline`` linearised along.
 
 Times are wall-clock on whatever else the machine is doing: quote medians and p99s, and rerun
 when a number looks off.
@@ -172,3 +175,96 @@ def bench_qp_backends(
         "casadi_conic_osqp_ms": _stats(1e3 * np.asarray(t_casadi)),
         "max_first_input_difference_n": max(du) if du else float("nan"),
     }
+
+
+def _record_horizons(scenario: Scenario, settings: Any) -> tuple[Any, list[tuple[np.ndarray, ...]]]:
+    """Fly ``pinn-offline``; its controller and every (xs, us) its MPC linearised along."""
+    from mpc_pinn.learning.pinn_mpc import PINNController
+
+    store: list[tuple[np.ndarray, ...]] = []
+    built: list[PINNController] = []
+
+    class Recorder(PINNController):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            built.append(self)
+            linearize = self.pinn.linearize
+
+            def record(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
+                store.append((xs.copy(), us.copy()))
+                return linearize(xs, us)
+
+            self.pinn.linearize = record  # type: ignore[method-assign]
+
+    run(scenario, partial(Recorder, settings=settings))
+    return built[0], store
+
+
+def bench_linearization(
+    scenario: Scenario | None = None,
+    repeats: int = 3,
+    overrides: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The learned model's linearisation per control step by each Jacobian back-end.
+
+    The horizons are those ``pinn-offline``'s MPC linearised along over ``scenario`` (default:
+    12 s of lemniscate_wind), with its settings after ``overrides`` (``pinn.checkpoint``,
+    ``pinn.jacobian``). Each is linearised ``repeats`` times by a ``PINNModel`` per back-end
+    (``exact_relu``, if the network is a ReLU PINN, and ``torch_func``), the two taking turns
+    in the same run, so they share the machine's load. A time is one whole ``linearize`` (the
+    network's Jacobian and, for ``residual``, the nominal model's), what an MPC step pays.
+
+    Returns:
+        The horizons timed and their length, the network (structure, activation, checkpoint),
+        the back-end the controller used, per back-end the times in ms (p50, p99, max, mean),
+        the p50 and p99 ratios torch_func / exact_relu, and the largest difference between the
+        back-ends' (A, B, c) relative to the largest entry of each.
+    """
+    from mpc_pinn.learning.network import PINN, Activation
+    from mpc_pinn.learning.pinn_model import JacobianBackend, PINNModel
+
+    if repeats < 1:
+        raise ConfigError(f"bench_linearization repeats must be >= 1, got {repeats!r}")
+    sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
+    settings = resolve_settings("pinn-offline", sc, overrides)
+    ctl, horizons = _record_horizons(sc, settings)
+    net = ctl.pinn.net
+    backends = [JacobianBackend.TORCH_FUNC]
+    if isinstance(net, PINN) and net.activation is Activation.RELU:
+        backends.insert(0, JacobianBackend.EXACT_RELU)
+    models = {
+        b: PINNModel(net, settings.mpc.horizon, settings.mpc.jit, settings.pinn.jacobian,
+                     ctl.pinn.nominal, jacobian_backend=b)
+        for b in backends
+    }  # fmt: skip
+    times: dict[str, list[float]] = {b: [] for b in backends}
+    for r in range(repeats):
+        for i, (xs, us) in enumerate(horizons):
+            order = backends if (i + r) % 2 == 0 else backends[::-1]
+            for b in order:
+                tic = time.perf_counter()
+                models[b].linearize(xs, us)
+                times[b].append(time.perf_counter() - tic)
+    out: dict[str, Any] = {
+        "horizons": len(horizons),
+        "horizon": settings.mpc.horizon,
+        "repeats": repeats,
+        "checkpoint": ctl.checkpoint,
+        "structure": str(net.structure),
+        "activation": str(getattr(net, "activation", "")),
+        "jacobian": str(settings.pinn.jacobian),
+        "controller_backend": str(ctl.pinn.jacobian_backend),
+    }
+    for b in backends:
+        out[f"{b}_ms"] = _stats(1e3 * np.asarray(times[b]))
+    if JacobianBackend.EXACT_RELU in models:
+        exact, general = out["exact_relu_ms"], out["torch_func_ms"]
+        out["ratio_p50"] = general["p50"] / exact["p50"]
+        out["ratio_p99"] = general["p99"] / exact["p99"]
+        diff = 0.0
+        for xs, us in horizons:
+            pairs = zip(*(models[b].linearize(xs, us) for b in backends), strict=True)
+            for m_e, m_g in pairs:
+                diff = max(diff, float(np.abs(m_g - m_e).max() / max(np.abs(m_e).max(), 1e-300)))
+        out["max_relative_difference"] = diff
+    return out

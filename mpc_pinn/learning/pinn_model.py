@@ -65,6 +65,9 @@ from mpc_pinn.vehicle.dynamics_torch import TorchDynamics
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX, VEL
 
+#: Whether this process has made its first (slow) torch.func call.
+_torch_func_ready = False
+
 
 class JacobianBackend(StrEnum):
     """How :class:`PINNModel` computes the network's Jacobian."""
@@ -357,6 +360,14 @@ class PINNModel:
 
         self._output: Callable[[torch.Tensor], torch.Tensor] = output
         self._jac_fn = vmap(jacrev(rows_and_output, has_aux=True))
+        global _torch_func_ready
+        if not _torch_func_ready:
+            # The first torch.func call in a process sets torch.func up (seconds): pay it at
+            # the swap, not in a control step.
+            z = torch.zeros(1, NX + NU, dtype=torch.float64)
+            z[0, 3], z[0, NX:] = 1.0, net.params.hover_thrust
+            self._jac_fn(z)
+            _torch_func_ready = True
 
     @property
     def disturbance_matrix(self) -> np.ndarray:
