@@ -480,7 +480,10 @@ def _train(args: argparse.Namespace) -> int:
     histories = {}
     for structure in structures:
         config = TrainConfig(
-            structure=structure, max_iterations=args.max_iterations, seed=args.seed
+            structure=structure,
+            max_iterations=args.max_iterations,
+            seed=args.seed,
+            activation=args.activation,
         )
         bar = _progress_bar(config.max_iterations, f"train {structure}", args.quiet)
 
@@ -765,6 +768,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--flight-s", type=float, default=20.0,
                        help="length of each of the four data flights, s")  # fmt: skip
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--activation", choices=["relu", "silu", "tanh"], default="relu",
+                       help="hidden activation (relu: the MPC's exact-Jacobian fast path; silu, "
+                       "tanh: smooth, linearised with torch.func)")  # fmt: skip
     train.set_defaults(func=_train)
 
     est = sub.add_parser("estimate", parents=[common],

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mpc_pinn.control.prediction import NominalModel
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.flights import offline_flights
 from mpc_pinn.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from mpc_pinn.learning.dataset import Dataset
@@ -205,3 +206,14 @@ def test_checkpoints_keep_the_activation_and_old_ones_load_as_relu(tmp_path: Pat
     torch.save(blob, tmp_path / "gelu.pt")
     with pytest.raises(CheckpointError, match=r"activation must be one of.*'gelu'"):
         load_checkpoint(tmp_path / "gelu.pt")
+
+
+def test_offline_training_trains_the_configured_activation(flights: Dataset) -> None:
+    cfg = TrainConfig(
+        structure="residual", activation="tanh", max_iterations=100, eval_every=50, pool=2000
+    )
+    net, info = train_offline(flights, cfg)
+    assert net.activation == "tanh" and info["config"]["activation"] == "tanh"
+    assert net.linears[-1].weight.abs().max() > 0  # trained away from its zero start
+    with pytest.raises(ConfigError, match=r"activation must be one of.*'elu'"):
+        TrainConfig(activation="elu")

@@ -31,7 +31,7 @@ from mpc_pinn.learning.losses import (
     physics_targets,
     sample_collocation,
 )
-from mpc_pinn.learning.network import PINN, Structure
+from mpc_pinn.learning.network import PINN, Activation, Structure
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 
 #: Called every evaluation with (iteration, max iterations, record of that evaluation).
@@ -61,6 +61,8 @@ class TrainConfig:
         seed: Seed of initialisation and sampling.
         hidden: Units per hidden layer.
         layers: Linear layers.
+        activation: Hidden activation, ``"relu"``, ``"silu"`` or ``"tanh"``
+            (:class:`~mpc_pinn.learning.network.Activation`).
     """
 
     structure: str = Structure.FULL
@@ -80,6 +82,7 @@ class TrainConfig:
     seed: int = 0
     hidden: int = 64
     layers: int = 5
+    activation: str = Activation.RELU
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1 or self.eval_every < 1 or self.patience < 1:
@@ -90,6 +93,13 @@ class TrainConfig:
             raise ConfigError(
                 f"TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}"
             )
+        try:
+            object.__setattr__(self, "activation", Activation(self.activation))
+        except ValueError:
+            raise ConfigError(
+                f"TrainConfig.activation must be one of {[a.value for a in Activation]}, "
+                f"got {self.activation!r}"
+            ) from None
 
 
 def split_blocks(n: int, fraction: float, block: int = 48, seed: int = 0) -> np.ndarray:
@@ -149,7 +159,9 @@ def train_offline(
     config = config or TrainConfig()
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
-    net = PINN(config.structure, config.hidden, config.layers, dt, substeps, params)
+    net = PINN(
+        config.structure, config.hidden, config.layers, dt, substeps, params, config.activation
+    )
     val_mask = split_blocks(len(data), config.val_fraction, seed=config.seed)
     train_set, val_set = data.subset(~val_mask), data.subset(val_mask)
     fit_normalization(net, train_set, config, gen)
