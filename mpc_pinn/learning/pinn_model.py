@@ -209,10 +209,12 @@ class PINNModel:
     """A learned network as the MPC's prediction model.
 
     The network is a :class:`PINN` (any activation) or any ``nn.Module`` with the
-    :class:`LearnedNetwork` interface: a plain module whose ``forward(x, u)`` maps float64
+    :class:`LearnedNetwork` interface. A plain module whose ``forward(x, u)`` maps float64
     states (..., 13) and thrusts (..., 4, N) to a correction in the units of
-    :meth:`PINN.network` flies wrapped in :class:`Correction`, e.g.
-    ``PINNModel(Correction(my_tanh_mlp))`` as the residual correction of the nominal model.
+    :meth:`PINN.network` gets that interface from :class:`Correction`:
+    ``PINNModel(Correction(my_tanh_mlp))`` flies it as the residual correction of the nominal
+    model (``MPCController(..., model=...)``). ReLU PINNs are linearised by the exact
+    ``exact_relu`` path, any other network by ``torch_func`` (:attr:`jacobian_backend`).
 
     Args:
         net: The network (the learner swaps in new ones with :meth:`set_network`).
