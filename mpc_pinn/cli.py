@@ -794,6 +794,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mpc-pinn`` console script."""
+    import os
+
+    from mpc_pinn.experiments import ONE_THREAD_ENV
+
+    for key, value in ONE_THREAD_ENV.items():  # before any command imports numpy
+        os.environ.setdefault(key, value)
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,

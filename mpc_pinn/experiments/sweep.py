@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments import ONE_THREAD_ENV
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
@@ -41,13 +42,9 @@ if TYPE_CHECKING:  # pandas loads with the first table, not with the module
 
 log = logging.getLogger(__name__)
 
-#: Threads each worker process may use for torch and the BLAS libraries: one, so that one
-#: worker per core does not oversubscribe the machine.
-WORKER_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-}
+#: Threads each worker process may use for the BLAS libraries: one, so that one worker per
+#: core does not oversubscribe the machine.
+WORKER_ENV = ONE_THREAD_ENV
 #: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
 IN_FLIGHT_PER_WORKER = 2
 

@@ -3,7 +3,7 @@
 Continual backpropagation (CBP) keeps a network plastic under a never-ending stream of data by
 reinitialising, at a small rate, the hidden units that contribute least to its output. It works
 alongside an ordinary optimiser: call :meth:`ContinualBackprop.step` right after every
-``optimizer.step()`` with the post-ReLU hidden activations of that iteration's forward pass.
+``optimizer.step()`` with the post-activation hidden outputs of that iteration's forward pass.
 
 Per hidden layer and call, every unit ages by one step and its *contribution utility*
 
@@ -24,9 +24,9 @@ Rollback (undo some steps, e.g. an update an acceptance gate rejects): :meth:`sn
 (:meth:`UnitAdam.snapshot <mpc_pinn.learning.adam.UnitAdam.snapshot>`).
 
 Layout: ``linears[l]`` maps hidden layer ``l − 1`` (the input for ``l = 0``) to hidden layer
-``l``, with a ReLU after every linear but the last (the output layer). Hidden unit ``i`` of
-layer ``l`` has input weights ``linears[l].weight[i, :]``, input bias ``linears[l].bias[i]`` and
-outgoing weights ``linears[l + 1].weight[:, i]``.
+``l``, with an activation (ReLU, SiLU, tanh) after every linear but the last (the output
+layer). Hidden unit ``i`` of layer ``l`` has input weights ``linears[l].weight[i, :]``, input
+bias ``linears[l].bias[i]`` and outgoing weights ``linears[l + 1].weight[:, i]``.
 """
 
 from __future__ import annotations
@@ -85,8 +85,8 @@ class ContinualBackprop:
 
     Args:
         linears: The network's linear layers in forward order (at least 2); all but the last
-            are followed by a ReLU, whose outputs are the hidden layers. ``linears[l + 1]`` must
-            take ``linears[l].out_features`` inputs.
+            are followed by an activation, whose outputs are the hidden layers.
+            ``linears[l + 1]`` must take ``linears[l].out_features`` inputs.
         optimizer: Optimiser owning the weights (and biases) of every layer in ``linears``.
             Every state tensor with the shape of its parameter has the replaced entries zeroed.
             With :class:`~mpc_pinn.learning.adam.UnitAdam` (recommended) those are
@@ -242,7 +242,7 @@ class ContinualBackprop:
         Call right after ``optimizer.step()``.
 
         Args:
-            hidden: Post-ReLU activations of every hidden layer from this iteration's forward
+            hidden: Post-activation outputs of every hidden layer from this iteration's forward
                 pass, ``hidden[l]`` of shape (batch, width_l), len(linears) − 1 tensors.
 
         Returns:
@@ -480,7 +480,7 @@ def dead_unit_fraction(hidden: Sequence[torch.Tensor]) -> float:
     A plasticity metric: dead ReLU units get no gradient and no longer learn.
 
     Args:
-        hidden: Post-ReLU activations, one tensor of shape (batch >= 1, width_l) per layer.
+        hidden: Post-activation outputs, one tensor of shape (batch >= 1, width_l) per layer.
 
     Returns:
         Dead units over all units of all layers, in [0, 1].

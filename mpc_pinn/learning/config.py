@@ -228,12 +228,21 @@ class PINNConfig:
             plus a learned drag correction, so the controller starts as good as the nominal MPC).
         jacobian: How much of the network's Jacobian the linearisation uses (:class:`Jacobian`;
             ``velocity`` by default, chosen by ``mpc-pinn ablation``, see the README).
+        jacobian_backend: How the network is linearised: ``auto`` (the exact ReLU Jacobian for
+            a ReLU PINN, ``torch.func`` otherwise), ``exact_relu`` or ``torch_func``.
     """
 
     checkpoint: str = ""
     jacobian: str = Jacobian.VELOCITY
+    jacobian_backend: str = "auto"
 
     def __post_init__(self) -> None:
+        backends = ("auto", "exact_relu", "torch_func")
+        if self.jacobian_backend not in backends:
+            raise ConfigError(
+                f"PINNConfig.jacobian_backend must be one of {list(backends)}, "
+                f"got {self.jacobian_backend!r}"
+            )
         try:
             object.__setattr__(self, "jacobian", Jacobian(self.jacobian))
         except ValueError:

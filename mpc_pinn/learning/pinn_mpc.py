@@ -98,7 +98,7 @@ class _PINNMixin:
         if self.settings.record_prediction_error:
             self._frozen_pinn = PINNModel(
                 self.pinn.net, settings.mpc.horizon, settings.mpc.jit, settings.pinn.jacobian,
-                self.pinn.nominal,
+                self.pinn.nominal, settings.pinn.jacobian_backend,
             )  # fmt: skip
             for key in _PREDICTION_ERRORS:
                 self._info[key] = float("nan")  # type: ignore[attr-defined]
@@ -129,7 +129,10 @@ class _PINNMixin:
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
-        self.pinn = PINNModel(net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal)
+        self.pinn = PINNModel(
+            net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal,
+            settings.pinn.jacobian_backend,
+        )  # fmt: skip
         return self.pinn
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
