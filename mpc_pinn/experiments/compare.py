@@ -35,7 +35,8 @@ from mpc_pinn.world.scenario import load_scenario
 DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
 DEFAULT_CONTROLLERS = (
     "pid", "nominal", "dob", "oracle", "offset-free",
-    "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-dob", "pinn-offline-dob",
+    "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-kf", "pinn-online-dob",
+    "pinn-offline-dob",
 )  # fmt: skip
 
 
