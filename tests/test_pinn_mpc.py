@@ -231,3 +231,21 @@ def test_the_two_time_scale_controller_needs_a_residual_network(tmp_path) -> Non
     settings = resolve_settings("pinn-online-kf", overrides={"pinn.checkpoint": full})
     with pytest.raises(ConfigError, match="residual"):
         make_controller("pinn-online-kf", Hover(), CRAZYFLIE, 1 / 48, settings)
+
+
+def test_prediction_errors_are_recorded_for_the_live_and_the_frozen_network() -> None:
+    from mpc_pinn.experiments.registry import controller_factory, resolve_settings
+    from mpc_pinn.experiments.runner import run
+    from mpc_pinn.world.scenario import load_scenario
+
+    sc = load_scenario("square_wind").with_overrides(duration_s=6.0)
+    overrides = {"record_prediction_error": True, "learner.latency_steps": 1}
+    log = run(sc, controller_factory("pinn-online", resolve_settings("pinn-online", sc, overrides)))
+    live, frozen = log.info["live_vel_err_mps"], log.info["frozen_vel_err_mps"]
+    assert np.all(np.isfinite(live)) and np.all(np.isfinite(frozen))
+    # Perfect sensing: the estimated states are the true ones.
+    np.testing.assert_array_equal(live, log.info["true_live_vel_err_mps"])
+    # Until the first network goes live the two are one model; then learning pays in wind.
+    assert live[0] == frozen[0]
+    late = slice(len(live) // 2, None)
+    assert np.sqrt(np.mean(live[late] ** 2)) < 0.7 * np.sqrt(np.mean(frozen[late] ** 2))

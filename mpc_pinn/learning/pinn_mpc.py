@@ -174,9 +174,9 @@ class _PINNMixin:
     def _record_prediction_error(self, transition: Transition) -> None:
         """Velocity errors of the network in use and of the frozen one on the step just flown.
 
-        Logged with the next step (``step_info``). The ``true_`` errors predict from the
-        plant's true state to its true next state, free of estimation noise: a diagnostic for
-        studies, never used by the controller.
+        Logged with the step (``step_info`` is read after ``observe``). The ``true_`` errors
+        predict from the plant's true state to its true next state, free of estimation noise:
+        a diagnostic for studies, never used by the controller.
         """
         assert self._frozen_pinn is not None
         thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
