@@ -38,14 +38,13 @@ the dict's own tensors after the first restore; :meth:`UnitAdam.load_state_dict`
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, check_real
 
 __all__ = ["UnitAdam", "UnitAdamSnapshot"]
 
@@ -124,13 +123,13 @@ class UnitAdam(torch.optim.Optimizer):
         eps: float = 1e-8,
         weight_decay: float = 0.0,
     ) -> None:
-        lr = _check_real("lr", lr, 0.0, math.inf)
-        eps = _check_real("eps", eps, 0.0, math.inf)
-        weight_decay = _check_real("weight_decay", weight_decay, 0.0, math.inf)
+        lr = check_real("lr", lr, 0.0, math.inf)
+        eps = check_real("eps", eps, 0.0, math.inf)
+        weight_decay = check_real("weight_decay", weight_decay, 0.0, math.inf)
         if not isinstance(betas, Sequence) or len(betas) != 2:
             raise ConfigError(f"betas must be a pair (beta1, beta2), got {betas!r}")
-        b1 = _check_real("betas[0]", betas[0], 0.0, 1.0, upper_open=True)
-        b2 = _check_real("betas[1]", betas[1], 0.0, 1.0, upper_open=True)
+        b1 = check_real("betas[0]", betas[0], 0.0, 1.0, upper_open=True)
+        b2 = check_real("betas[1]", betas[1], 0.0, 1.0, upper_open=True)
         defaults = {"lr": lr, "betas": (b1, b2), "eps": eps, "weight_decay": weight_decay}
         # Before super().__init__: it calls add_param_group.
         self._packs: list[_Pack | None] = []
@@ -376,15 +375,3 @@ class UnitAdam(torch.optim.Optimizer):
                     )
             for dst, src in zip(pack.flat, saved, strict=True):
                 dst.copy_(src)
-
-
-def _check_real(name: str, value: Any, lo: float, hi: float, *, upper_open: bool = False) -> float:
-    """``value`` as a float in [lo, hi] (or [lo, hi)), else ConfigError naming it."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        value = float(value)
-        ok = lo <= value < hi if upper_open else lo <= value <= hi
-    if not ok:
-        bracket = ")" if upper_open else "]"
-        raise ConfigError(f"{name} must be a real number in [{lo}, {hi}{bracket}, got {value!r}")
-    return value

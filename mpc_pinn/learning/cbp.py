@@ -41,7 +41,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.errors import ConfigError, InputError, check_real
 
 __all__ = ["CbpSnapshot", "ContinualBackprop", "InitFn", "dead_unit_fraction"]
 
@@ -125,8 +125,8 @@ class ContinualBackprop:
         generator: torch.Generator | None = None,
     ) -> None:
         self._linears = _check_linears(linears)
-        self._rho = _check_real("replacement_rate", replacement_rate, 0.0, 1.0, upper_open=False)
-        self._eta = _check_real("decay", decay, 0.0, 1.0, upper_open=True)
+        self._rho = check_real("replacement_rate", replacement_rate, 0.0, 1.0, upper_open=False)
+        self._eta = check_real("decay", decay, 0.0, 1.0, upper_open=True)
         if (
             isinstance(maturity, bool)
             or not isinstance(maturity, numbers.Integral)
@@ -516,14 +516,3 @@ def _check_linears(linears: Sequence[nn.Linear]) -> list[nn.Linear]:
                 f"linears[{j}].out_features = {layers[j].out_features}"
             )
     return layers
-
-
-def _check_real(name: str, value: float, lo: float, hi: float, *, upper_open: bool) -> float:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        value = float(value)
-        ok = lo <= value < hi if upper_open else lo <= value <= hi
-    if not ok:
-        bracket = ")" if upper_open else "]"
-        raise ConfigError(f"{name} must be a real number in [{lo}, {hi}{bracket}, got {value!r}")
-    return value

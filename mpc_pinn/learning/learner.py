@@ -518,15 +518,15 @@ class OnlineLearner(Learner):
                 "learner: the live network predicted worse than the frozen one it started "
                 "from; falling back to the frozen one (further fallbacks are only counted)"
             )
-        self._candidate = None
-        self._restore(self._start)
-        self._anchor = self._start
-        self._go_live(self._frozen)
-        self._monitor.reset()
+        self._restart()
 
     def _reset(self) -> None:
-        """Start again from the frozen network (``reset_at_s``); the replay buffer stays."""
+        """Start again from the frozen network (``reset_at_s``)."""
         self.stats["resets"] += 1
+        self._restart()
+
+    def _restart(self) -> None:
+        """Fly the frozen network and train from it afresh (the replay buffer stays)."""
         self._candidate = None
         self._restore(self._start)
         self._anchor = self._start

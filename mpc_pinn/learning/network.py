@@ -104,6 +104,16 @@ def output_mask(structure: Structure) -> torch.Tensor:
     return mask
 
 
+def parse_structure(value: str, owner: str) -> Structure:
+    """``value`` as a :class:`Structure`, else a ConfigError naming ``owner`` and the value."""
+    try:
+        return Structure(value)
+    except ValueError:
+        raise ConfigError(
+            f"{owner} structure must be one of {[s.value for s in Structure]}, got {value!r}"
+        ) from None
+
+
 class PINN(nn.Module):
     """Physics-informed next-state predictor.
 
@@ -129,12 +139,7 @@ class PINN(nn.Module):
         activation: str = Activation.RELU,
     ) -> None:
         super().__init__()
-        try:
-            self.structure = Structure(structure)
-        except ValueError:
-            raise ConfigError(
-                f"PINN structure must be one of {[s.value for s in Structure]}, got {structure!r}"
-            ) from None
+        self.structure = parse_structure(structure, "PINN")
         try:
             self.activation = Activation(activation)
         except ValueError:

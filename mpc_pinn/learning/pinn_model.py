@@ -60,7 +60,14 @@ from torch.func import functional_call, jacrev, vmap
 from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.learning.config import Jacobian
-from mpc_pinn.learning.network import PINN, Activation, Structure, output_map, output_mask
+from mpc_pinn.learning.network import (
+    PINN,
+    Activation,
+    Structure,
+    output_map,
+    output_mask,
+    parse_structure,
+)
 from mpc_pinn.vehicle.dynamics_torch import TorchDynamics
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX, VEL
@@ -135,13 +142,7 @@ class Correction(nn.Module):
         params: CrazyflieParams = CRAZYFLIE,
     ) -> None:
         super().__init__()
-        try:
-            self.structure = Structure(structure)
-        except ValueError:
-            raise ConfigError(
-                f"Correction structure must be one of {[s.value for s in Structure]}, "
-                f"got {structure!r}"
-            ) from None
+        self.structure = parse_structure(structure, "Correction")
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError(f"Correction dt must be > 0 s, got {dt!r}")
         if not (isinstance(substeps, int) and substeps >= 1):
