@@ -251,3 +251,8 @@ def test_a_fresh_grid_in_a_folder_without_rows_rewrites_grid_json(tmp_path: Path
     sweep(tasks, out, workers=0)
     ids = [t["task_id"] for t in json.loads((out / "grid.json").read_text())["tasks"]]
     assert ids == [tasks[0].task_id]
+
+
+def test_variant_labels_spell_values_as_set_takes_them() -> None:
+    tasks = expand_grid(["square_wind"], ["dob"], [0], {"estimator_model": [False, True]})
+    assert [t.variant for t in tasks] == ["dob estimator_model=false", "dob estimator_model=true"]
