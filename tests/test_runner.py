@@ -183,6 +183,14 @@ def test_cli_bench_writes_split_step_times(tmp_path: Path) -> None:
     assert qb["qps"] == 144 and qb["max_first_input_difference_n"] < 2e-5
 
 
+def test_bench_qp_backends_take_the_scenarios_motor_states() -> None:
+    from mpc_pinn.experiments.bench import bench_qp_backends
+
+    # square_real's MPC has motor states (17 of them): the QPs recorded and the solver match.
+    qb = bench_qp_backends(load_scenario("square_real").with_overrides(duration_s=2.5))
+    assert qb["qps"] == 120 and qb["max_first_input_difference_n"] < 1e-4
+
+
 def test_cli_compare_writes_summary_report_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     argv = ["compare", "square_wind", "--controllers", "nominal,dob,pinn-online", "--out", str(out)]

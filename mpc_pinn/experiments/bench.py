@@ -19,12 +19,12 @@ import casadi as ca
 import numpy as np
 
 from mpc_pinn.control.mpc import MPCController, MPCSettings
+from mpc_pinn.control.prediction import MotorStateModel
 from mpc_pinn.control.qp import LTVQP
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import summarize
 from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import run
-from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
 ProgressFn = Callable[[str], None]
@@ -100,17 +100,24 @@ def bench_controllers(
     return out
 
 
-def _record_qps(scenario: Scenario, settings: MPCSettings) -> list[np.ndarray]:
+def _record_qps(scenario: Scenario, settings: MPCSettings) -> tuple[list[np.ndarray], LTVQP]:
+    """The QP parameters of every step the nominal MPC solved, and a fresh QP of its shape."""
     store: list[np.ndarray] = []
+    fresh: list[LTVQP] = []
 
     class Recorder(MPCController):
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
             solve = self.qp.solve
             self.qp.solve = lambda p: (store.append(p.copy()), solve(p))[1]
+            # The same shape (motor states, if the scenario's model has them), set up anew.
+            c, model = self.config, self.model
+            pattern = model.jacobian_pattern if isinstance(model, MotorStateModel) else None
+            fresh.append(LTVQP(self.params, c.horizon, c.weights, c.floor_z, c.osqp,
+                               nx=model.nx, pattern=pattern))  # fmt: skip
 
     run(scenario, partial(Recorder, settings=settings))
-    return store
+    return store, fresh[0]
 
 
 def bench_qp_backends(
@@ -128,9 +135,7 @@ def bench_qp_backends(
     """
     sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
     settings = resolve_settings("nominal", sc, overrides)
-    params = _record_qps(sc, settings)
-    c = settings.mpc
-    direct = LTVQP(CRAZYFLIE, c.horizon, c.weights, c.floor_z, c.osqp)
+    params, direct = _record_qps(sc, settings)
     s = direct.settings
     rows, colind = direct.p_pattern
     a_rows, a_colind = direct.a_pattern
