@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -107,6 +108,7 @@ def test_absurd_and_nan_samples_are_refused_counted_and_logged_once(
 
 
 def test_learning_removes_the_steady_wind_error(windy: Dataset) -> None:
+    torch.manual_seed(0)  # the hidden layers' initial weights, whatever ran before
     net = PINN("residual")
     learner = OnlineLearner(net, LearnerConfig(iterations=100, batch_samples=25))
     before = np.abs(learner.predict(windy.x[-1], windy.u[-1]) - windy.y[-1])[7:9].max()
@@ -154,6 +156,7 @@ def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -
     # steps) no function of (x, u) can know: whatever a candidate learns is noise. A gate on
     # interleaved samples accepts such fits; one on later data keeps the frozen model, while
     # without a gate the learner makes the model worse on the later half of the flight.
+    torch.manual_seed(seed)  # the hidden layers' initial weights, whatever ran before
     frozen = PINN("residual")
     x, u, _ = windy.tensors()
     with torch.no_grad():
@@ -168,7 +171,7 @@ def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -
     for gate in (True, False):
         cfg = LearnerConfig(iterations=40, batch_samples=20, lr=5e-3, monitor=False,
                             target_window=8, gate=gate)  # fmt: skip
-        learner = OnlineLearner(PINN("residual"), cfg)
+        learner = OnlineLearner(copy.deepcopy(frozen), cfg)
         for i in range(half):
             learner.push(windy.x[i], windy.u[i], y[i])
         with torch.no_grad():
@@ -396,3 +399,29 @@ def test_the_reset_arm_starts_again_from_the_frozen_network(windy: Dataset) -> N
     assert [i for i, net in handed if net is start] == [144]
     probe = learner.plasticity(windy.x[:64], windy.u[:64])
     assert 1.0 <= probe["effective_rank"] <= 64 and 0.0 <= probe["dead_unit_fraction"] <= 1.0
+
+
+@pytest.mark.parametrize("mode", ["emulated", "process"])
+def test_a_reset_reaches_the_controller_in_every_mode(windy: Dataset, mode: str) -> None:
+    # A reset before any update (0.5 s) and one later (3 s): the emulated learner hands the
+    # frozen network out each time; a process learner that falls behind (here it is sent the
+    # whole flight at once) merges what arrived and sends only the newest live network.
+    cfg = LearnerConfig(**FAST, mode=mode, latency_steps=1, reset_at_s=(0.5, 3.0))
+    start = PINN("residual")
+    learner = make_learner(start, cfg)
+    try:
+        handed = []
+        for i in range(len(windy)):
+            learner.push(windy.x[i], windy.u[i], windy.y[i])
+            if (net := learner.poll()) is not None:
+                handed.append(net)
+        learner.summary()  # waits until the worker has seen every sample
+        while (net := learner.poll()) is not None:
+            handed.append(net)
+        s = learner.summary()
+    finally:
+        learner.close()
+    assert s["resets"] == 2 and s["delivered"] == len(handed)
+    frozen = [n for n in handed if all(torch.equal(a, b) for a, b in
+              zip(n.state_dict().values(), start.state_dict().values(), strict=True))]  # fmt: skip
+    assert len(frozen) == 2 if mode == "emulated" else len(handed) >= 1

@@ -410,8 +410,8 @@ class KalmanEstimator(Estimator):
                 f"model correction must be two 3-vectors, got shapes {accel.shape}, {alpha.shape}"
             )
         if not (np.all(np.isfinite(accel)) and np.all(np.isfinite(alpha))):
-            return  # a model that predicts NaN corrects nothing (the controller counts it)
-        self._next_c = (accel, alpha)
+            return  # a model that predicts NaN corrects nothing
+        self._next_c = (accel.copy(), alpha.copy())  # kept for re-propagation: not the caller's
 
     def update(self, t: float, measurements: list[Measurement]) -> np.ndarray:
         """The estimate at ``t`` (s) after applying ``measurements`` (module docstring)."""

@@ -94,7 +94,7 @@ class LearnerConfig:
         monitor_blocks: Blocks of fresh windows the monitor judges over.
         monitor_confidence: One-sided confidence with which the live network must be worse
             than the frozen one for the monitor to fall back.
-        reset_at_s: Times (s from the first sample, one sample per control period) at which
+        reset_at_s: Times (s, counting one control period per accepted sample) at which
             the learner starts again from the frozen network, weights, optimiser and CBP
             state (the continual-learning study's reset arm); empty: never.
         max_speed: Samples with |v| above this (m/s) are refused as absurd.
@@ -337,9 +337,11 @@ class HeadConfig:
     --set head.process_noise=1e-5,1e-4,1e-3 --set head.measurement_noise=0.05,0.25,1.0``).
 
     Attributes:
-        process_noise: Variance added to every scaled weight per window: how fast Θ may
-            wander.
-        measurement_noise: Variance of one scaled window measurement.
+        process_noise: Variance added to every scaled weight per filter step (one per
+            control step once the first window is full): how fast Θ may wander.
+        measurement_noise: Variance of one scaled window measurement. The windows slide by
+            one step, so successive measurements share samples and are not independent: both
+            noises are tuned values, not physical ones.
         prior_variance: Variance of every scaled weight when the filter starts from a network.
         window: Samples per measurement window (their mean targets telescope).
     """

@@ -3,7 +3,7 @@
 Every learner is a :class:`Learner`::
 
     learner.push(x, u, x_next) -> bool   # offer one measured sample (False: refused)
-    learner.poll() -> PINN | None        # a newly accepted network, handed out once
+    learner.poll() -> PINN | None        # a network newly gone live, handed out once
     learner.summary() -> dict            # counts and update times
     learner.close()                      # stop any worker; idempotent
 
@@ -101,7 +101,10 @@ class Learner(ABC):
 
     @abstractmethod
     def poll(self) -> PINN | None:
-        """A network accepted since the last poll (the newest, if several), or None."""
+        """A network that went live since the last poll (the newest, if several), or None.
+
+        Accepted by the gate, or the frozen one after a fallback or a reset.
+        """
 
     @abstractmethod
     def summary(self) -> dict[str, Any]:
@@ -285,6 +288,9 @@ class OnlineLearner(Learner):
         self._start = self._anchor = self._snapshot()
         self._candidate: _Candidate | None = None
         self._monitor = Monitor(c.gate_block, c.monitor_blocks, c.monitor_confidence)
+        #: Wall time (s) of the work that made the newest network to hand out: the update's,
+        #: or 0 for a reset (:class:`EmulatedLearner` delays the network by it).
+        self.publish_s = 0.0
         self._count = 0  # samples taken (stream index of the next one)
         self._resets = list(c.reset_at_s)
         self._trained_through = -1  # stream index of the last sample trained on
@@ -365,11 +371,13 @@ class OnlineLearner(Learner):
         """Test the live and candidate networks on the pending windows, then train on them.
 
         Returns True if a new network went live (accepted, or the monitor's fallback): it is
-        handed out by the next :meth:`poll`. An update that fails (an exception in training)
-        is counted as ``failed_updates``, logged the first time, and undone like a rejection.
+        handed out by the next :meth:`poll`, and :attr:`publish_s` is the wall time this update
+        took. An update that fails (an exception in training) is counted as
+        ``failed_updates``, logged the first time, and undone like a rejection.
         """
         batch, self._pending = self._pending, _Windows()
         fresh = self._fresh
+        tic = time.perf_counter()
         try:
             self._update(batch)
         except Exception as err:
@@ -379,6 +387,7 @@ class OnlineLearner(Learner):
                               "failures are only counted", type(err).__name__)  # fmt: skip
             self._restore(self._anchor)
             self._candidate = None
+        self.publish_s = time.perf_counter() - tic
         return self._fresh is not None and self._fresh is not fresh
 
     def push(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray) -> bool:
@@ -453,14 +462,12 @@ class OnlineLearner(Learner):
             self._go_live(copy.deepcopy(self._train))
             self._anchor = self._snapshot()
             self.stats["accepted"] += 1
-        elif self._candidate is None:
+        elif c.gate and self._candidate is None:
             self._candidate = _Candidate(
                 copy.deepcopy(self._train), self._snapshot(), self._trained_through,
                 Trial(c.gate_block, c.gate_min_blocks, c.gate_max_blocks, c.gate_confidence),
             )  # fmt: skip
             self.stats["proposed"] += 1
-        # The update's time is recorded before its result is published: a reader that sees a
-        # new network then finds this update's time at ``update_s[-1]``.
         self.stats["update_s"].append(time.perf_counter() - tic)
         if self._cbp is not None:
             self.stats["replaced_units"] = int(self._cbp.replaced_total)
@@ -521,9 +528,10 @@ class OnlineLearner(Learner):
         self._restart()
 
     def _reset(self) -> None:
-        """Start again from the frozen network (``reset_at_s``)."""
+        """Start again from the frozen network (``reset_at_s``), handed out at once."""
         self.stats["resets"] += 1
         self._restart()
+        self.publish_s = 0.0
 
     def _restart(self) -> None:
         """Fly the frozen network and train from it afresh (the replay buffer stays)."""
@@ -642,10 +650,11 @@ class OnlineLearner(Learner):
 class EmulatedLearner(Learner):
     """Trains inside ``push`` but hands networks out as late as a real-time background learner.
 
-    An accepted network is handed out ``latency_steps`` pushes after the push that completed
-    its batch, or, with ``latency_steps = 0``, ``ceil(update wall time / dt)`` pushes (at least
-    one): the latency a learner running beside the controller in real time would have, without
-    the simulator's faster-than-real-time clock inflating it (one push per control step).
+    A network that went live (accepted, a fallback, a reset) is handed out ``latency_steps``
+    pushes after the push that made it, or, with ``latency_steps = 0``, ``ceil(its update's
+    wall time / dt)`` pushes (at least one): the latency a learner running beside the
+    controller in real time would have, without the simulator's faster-than-real-time clock
+    inflating it (one push per control step).
 
     Args:
         net: The starting network.
@@ -666,7 +675,7 @@ class EmulatedLearner(Learner):
         taken = self._core.push(x, u, x_next)
         fresh = self._core.poll()
         if fresh is not None:
-            took = self._core.stats["update_s"][-1]
+            took = self._core.publish_s
             delay = self._latency or max(1, math.ceil(took / self._dt))
             self._scheduled.append((self._pushes + delay, fresh))
         return taken
@@ -702,7 +711,7 @@ def _serve(
     put: Callable[[tuple[Any, ...]], None],
     pack: Callable[[PINN], Any],
 ) -> None:
-    """The worker's loop: take samples, train, send each accepted network back.
+    """The worker's loop: take samples, train, send each network that went live back.
 
     Messages in: ``("samples", [(x, u, y), ...])``, ``("flush",)``, ``("stop",)``; out:
     ``("network", pack(net), summary)``, ``("flushed", None, summary)``, ``("stopped", None,
@@ -721,8 +730,11 @@ def _serve(
                 flush = True
             elif msg[0] == "stop":
                 stop = True
-        if core.ready and core.update():  # a failed update is counted and undone in update()
-            put(("network", pack(core.poll()), core.summary()))
+        if core.ready:
+            core.update()  # a failed update is counted and undone in update()
+        # Whatever went live since the last message: an accepted network, a fallback, a reset.
+        if (net := core.poll()) is not None:
+            put(("network", pack(net), core.summary()))
         if flush or stop:
             put(("stopped" if stop else "flushed", None, core.summary()))
         if stop:
