@@ -560,6 +560,33 @@ def _modelcheck(args: argparse.Namespace) -> int:
     return 0
 
 
+def _continual(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments import continual as study
+    from mpc_pinn.experiments.sweep import parse_sweep_sets
+
+    seeds = _seeds(args.seeds, (10, 11, 12))
+    stream_seeds = _seeds(args.stream_seeds, ()) or None
+    fixed, swept = parse_sweep_sets(args.set or [])
+    loop_arms = [] if args.no_loop else (args.arms.split(",") if args.arms else None)
+    stream_arms = [] if args.no_stream else (
+        args.stream_arms.split(",") if args.stream_arms else None
+    )  # fmt: skip
+    result, out = study.continual(
+        args.scenario, seeds, args.out,
+        tuple(study.LOOP_ARMS) if loop_arms is None else loop_arms,
+        tuple(study.STREAM_ARMS) if stream_arms is None else stream_arms,
+        args.duration, args.stream_min, args.minute_s, args.last_minutes, args.workers, fixed,
+        swept, stream_seeds, args.probe_every_s, args.stream_controller, _say(args), _note,
+        args.resume,
+    )  # fmt: skip
+    print("\n".join(study.tables(result)))
+    loop = result.get("loop", {})
+    bad = len(loop.get("failed", [])) + sum(bool(r["crashed"]) for r in loop.get("runs", []))
+    print(f"wrote {out / 'continual.json'}, CSV tables and figures in {out}"
+          + (f"; {bad} closed-loop run(s) failed or crashed" if bad else ""))  # fmt: skip
+    return 1 if bad else 0
+
+
 # ---------------------------------------------------------------------------------------------
 # Parser
 # ---------------------------------------------------------------------------------------------
@@ -764,6 +791,45 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--samples", type=int, default=200)
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(func=_modelcheck)
+
+    cont = sub.add_parser("continual", parents=[common],
+                          help="continual backprop against Adam, a frozen model and resets: "
+                          "closed loop and a long stream, per minute")  # fmt: skip
+    cont.add_argument("scenario", nargs="?", default="endurance",
+                      help="scenario file or name (default: endurance)")  # fmt: skip
+    cont.add_argument("--seeds", help="closed-loop (and stream) seeds: a-b, a,b,c (default: "
+                      "10-12; tune on others, e.g. 1-3)")  # fmt: skip
+    cont.add_argument("--stream-seeds", help="the stream's seeds, if not --seeds")
+    cont.add_argument("--arms", help="closed-loop arms, comma-separated (default: all of "
+                      "frozen, cbp, adam, reset, cbp-nogate, adam-nogate, pinn-online-dob, "
+                      "pinn-online-kf, dob, offset-free)")  # fmt: skip
+    cont.add_argument("--stream-arms", help="stream arms, comma-separated (default: all "
+                      "of frozen, cbp, adam, reset, cbp-nogate, adam-nogate, "
+                      "reset-nogate)")  # fmt: skip
+    cont.add_argument("--no-loop", action="store_true", help="skip the closed loop")
+    cont.add_argument("--no-stream", action="store_true", help="skip the stream")
+    cont.add_argument("--duration", type=float, help="flight duration (closed loop, and "
+                      "each flight of the stream), s")  # fmt: skip
+    cont.add_argument("--stream-min", type=float, default=30.0,
+                      help="stream length, minutes (default 30)")  # fmt: skip
+    cont.add_argument("--minute-s", type=float, default=60.0,
+                      help="length of a minute of the tables, s (default 60)")  # fmt: skip
+    cont.add_argument("--last-minutes", type=int, default=1,
+                      help="minutes at the end the comparisons are over (default 1)")  # fmt: skip
+    cont.add_argument("--probe-every-s", type=float, default=10.0, help="stream time "
+                      "between plasticity probes, s (default 10; 0: none)")  # fmt: skip
+    cont.add_argument("--stream-controller", default="dob",
+                      help="non-learning controller flying the stream (default: dob)")  # fmt: skip
+    cont.add_argument("--set", action="append", metavar="KEY=V1,V2",
+                      help="setting, repeatable: one value is fixed, several are swept (e.g. "
+                      "learner.replacement_rate=1e-5,1e-4,1e-3); applied to every arm that has "
+                      "the key (the stream takes learner.* only)")  # fmt: skip
+    cont.add_argument("--workers", type=int, help="worker processes (default: one per core; "
+                      "0: one after another here)")  # fmt: skip
+    cont.add_argument("--out", help="output folder (default: a fresh runs/continual-TIMESTAMP)")
+    cont.add_argument("--resume", action="store_true",
+                      help="finish an interrupted study in --out")  # fmt: skip
+    cont.set_defaults(func=_continual)
     return parser
 
 
