@@ -802,7 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     cont.add_argument("--stream-seeds", help="the stream's seeds, if not --seeds")
     cont.add_argument("--arms", help="closed-loop arms, comma-separated (default: all of "
                       "frozen, cbp, adam, reset, cbp-nogate, adam-nogate, pinn-online-dob, "
-                      "pinn-online-kf, dob, offset-free)")  # fmt: skip
+                      "pinn-online-kf, dob, offset-free, pinn-offline-dob)")  # fmt: skip
     cont.add_argument("--stream-arms", help="stream arms, comma-separated (default: all "
                       "of frozen, cbp, adam, reset, cbp-nogate, adam-nogate, "
                       "reset-nogate)")  # fmt: skip

@@ -24,7 +24,21 @@ The learner of the stream is the closed loop's (``pinn-online``'s resolved
 ``learner`` settings, :func:`~mpc_pinn.learning.config.loop_learner_config` by default) in
 ``sync`` mode. It learns from what the controller had: the estimated states and the estimated
 mean thrust over each step (the command through the controller's own motor model where it has
-motor states), as the PINN controllers' learners do.
+motor states), as the PINN controllers' learners do. Its ``units_replaced`` (and the summary's
+``replaced_units``) count the units CBP has replaced in the network being trained, as restored:
+a rejection, fallback or reset takes CBP's counter back with the weights.
+
+Tuning CBP's replacement rate ρ and maturity m: ``--set KEY=V1,V2`` makes a variant of every
+arm whose settings have the key, e.g. on the cheap stream, on tuning seeds::
+
+    mpc-pinn continual endurance --no-loop --seeds 1-3 --stream-min 10 --last-minutes 5 \
+        --stream-arms frozen,cbp --set learner.replacement_rate=1e-5,1e-4,1e-3 \
+        --set learner.maturity=50,100,500
+
+(``tuning`` in the result ranks the variants by the last minutes' prequential error), or in
+the closed loop with ``mpc-pinn sweep endurance --seeds 1-3 --controllers pinn-online --set
+learner.replacement_rate=... --set learner.maturity=...``. The CBP-vs-Adam verdicts compare
+the arms ``cbp`` and ``adam`` (and their gate-off pair) as labelled, so not swept variants.
 
 :func:`continual` runs both parts and writes ``continual.json``, CSV tables and figures;
 :func:`tables` gives the printed summary.
@@ -114,7 +128,8 @@ class LoopArm:
 
 #: The closed loop's arms by label. ``frozen``, ``cbp``, ``adam``, ``reset`` and the gate-off
 #: pair are the continual-learning comparison; the hybrids and the non-learning baselines
-#: ``dob`` and ``offset-free`` are there for the tracking comparison.
+#: ``dob``, ``offset-free`` and ``pinn-offline-dob`` (the frozen PINN with the observer, the
+#: learning hybrid without its learning) are there for the tracking comparison.
 LOOP_ARMS: dict[str, LoopArm] = {
     "frozen": LoopArm("pinn-offline", _RECORD),
     "cbp": LoopArm("pinn-online", _RECORD),
@@ -126,6 +141,7 @@ LOOP_ARMS: dict[str, LoopArm] = {
     "pinn-online-kf": LoopArm("pinn-online-kf", _RECORD),
     "dob": LoopArm("dob"),
     "offset-free": LoopArm("offset-free"),
+    "pinn-offline-dob": LoopArm("pinn-offline-dob", _RECORD),
 }
 
 
@@ -520,12 +536,16 @@ def _acceptance(counts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return total
 
 
-def _loop_arm(v: _LoopVariant, runs: Sequence[dict[str, Any]], last: int) -> dict[str, Any]:
-    """One variant over its seeds."""
+def _loop_arm(v: _LoopVariant, every: Sequence[dict[str, Any]], last: int) -> dict[str, Any]:
+    """One variant over its seeds: means and ratios over the runs that did not crash.
+
+    The learner's counts are summed over every run, a crashed one's up to its crash.
+    """
+    runs = [r for r in every if not r["crashed"]]
     out: dict[str, Any] = {
         "arm": v.label, "base_arm": v.arm, "controller": v.controller, "settings": v.swept,
-        "learns": _learns(v.controller), "runs": len(runs),
-        "crashed": sum(bool(r["crashed"]) for r in runs),
+        "learns": _learns(v.controller), "runs": len(every),
+        "crashed": len(every) - len(runs),
         "pos_rmse_mean_m": _mean([r["pos_rmse_m"] for r in runs]),
         "tracking_per_min_m": _mean_lists([r["tracking_per_min_m"] for r in runs]),
         "tracking_last_mean_m": _mean([r["tracking_last_m"] for r in runs]),
@@ -539,8 +559,8 @@ def _loop_arm(v: _LoopVariant, runs: Sequence[dict[str, Any]], last: int) -> dic
         if runs and f"{prefix}ratio_last" in runs[0]:
             out[f"{prefix}ratio_last"] = _ratio_ci([r[f"{prefix}ratio_last"] for r in runs])
             out[f"{prefix}ratio_per_min"] = _geo_lists([r[f"{prefix}ratio_per_min"] for r in runs])
-    if runs and "learner" in runs[0]:
-        out["learner"] = _acceptance([r["learner"] for r in runs])
+    if every and "learner" in every[0]:
+        out["learner"] = _acceptance([r["learner"] for r in every])
     return out
 
 
@@ -901,6 +921,12 @@ def _arm_job(
     return out
 
 
+def _timed(fn: Callable[..., Any], args: tuple[Any, ...]) -> tuple[Any, float]:
+    """``fn(*args)`` and its wall time (s), measured where it runs."""
+    tic = time.perf_counter()
+    return fn(*args), time.perf_counter() - tic
+
+
 @contextmanager
 def _worker_env() -> Iterator[None]:
     """One BLAS / torch thread in the worker processes started inside the block."""
@@ -921,7 +947,7 @@ def _run_jobs(
     workers: int | None,
     done: Callable[[str, Any, float], None],
 ) -> dict[str, Any]:
-    """Run ``(name, function, args)`` jobs; ``done(name, result, wall s)`` as each finishes.
+    """Run ``(name, function, args)`` jobs; ``done(name, result, its wall s)`` as each ends.
 
     ``workers``: processes (spawned; default one per core); 0 runs them here one after another.
     A job that raises stops the rest and is raised as an MpcPinnError naming the job.
@@ -929,28 +955,23 @@ def _run_jobs(
     results: dict[str, Any] = {}
     if workers == 0:
         for name, fn, args in jobs:
-            tic = time.perf_counter()
-            results[name] = fn(*args)
-            done(name, results[name], time.perf_counter() - tic)
+            results[name], wall = _timed(fn, args)
+            done(name, results[name], wall)
         return results
     n = workers or os.cpu_count() or 1
     ctx = multiprocessing.get_context("spawn")
     with _worker_env(), concurrent.futures.ProcessPoolExecutor(n, mp_context=ctx) as pool:
-        started = {}
-        futures = {}
-        for name, fn, args in jobs:
-            futures[pool.submit(fn, *args)] = name
-            started[name] = time.perf_counter()
+        futures = {pool.submit(_timed, fn, args): name for name, fn, args in jobs}
         try:
             for fut in concurrent.futures.as_completed(futures):
                 name = futures[fut]
                 try:
-                    results[name] = fut.result()
+                    results[name], wall = fut.result()
                 except MpcPinnError:
                     raise
                 except Exception as err:
                     raise MpcPinnError(f"{name} failed: {type(err).__name__}: {err}") from err
-                done(name, results[name], time.perf_counter() - started[name])
+                done(name, results[name], wall)
         except BaseException:
             for fut in futures:
                 fut.cancel()
@@ -1536,13 +1557,15 @@ def tables(result: Mapping[str, Any]) -> list[str]:
             )
         lines += [
             "",
-            "tracking RMSE per minute, cm, mean over seeds (minute 1 from the metric start)",
+            "tracking RMSE per minute, cm, mean over seeds (minute 1 from the metric start); "
+            "dob, offset-free, frozen and pinn-offline-dob do not learn",
             "| arm | " + " | ".join(f"min {i + 1}" for i in range(m)) + " | flight |",
             "|" + "---|" * (m + 2),
         ]
         for a in loop["arms"]:
-            cells = " | ".join(_cm(v) for v in a["tracking_per_min_m"])
-            crash = f" ({a['crashed']} crashed)" if a["crashed"] else ""
+            cells = " | ".join(_cm(v) for v in a["tracking_per_min_m"] or [float("nan")] * m)
+            crash = (f" ({a['crashed']} of {a['runs']} crashed, not in the means)"
+                     if a["crashed"] else "")  # fmt: skip
             lines.append(f"| {a['arm']}{crash} | {cells} | {_cm(a['pos_rmse_mean_m'])} |")
         lines += ["", "learner: accepted/proposed, rejected, expired, fallbacks, resets, "
                   "updates, units replaced (summed over seeds)"]  # fmt: skip
