@@ -8,7 +8,14 @@ import torch
 from scipy import stats
 
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.learning.gate import Monitor, PairedBlocks, Trial, Verdict, mean_bounds
+from mpc_pinn.learning.gate import (
+    Monitor,
+    PairedBlocks,
+    Trial,
+    Verdict,
+    look_points,
+    mean_bounds,
+)
 from mpc_pinn.learning.losses import (
     PrecomputedDerivativeLoss,
     WindowedDerivativeLoss,
@@ -17,11 +24,24 @@ from mpc_pinn.learning.losses import (
 from mpc_pinn.learning.network import PINN
 
 
-def test_blocks_are_means_of_consecutive_windows_and_bounds_are_t_intervals() -> None:
-    blocks = PairedBlocks(3)
-    blocks.add(np.arange(4.0))
-    blocks.add(np.arange(4.0, 9.0))
-    assert np.allclose(blocks.means(), [1.0, 4.0, 7.0])  # 9 windows, the last block complete
+def starts(block: int, n: int, span: int = 6) -> np.ndarray:
+    """First samples of the n windows of one sample at the start of block ``block``."""
+    return block * span + np.arange(n)
+
+
+def test_blocks_hold_only_windows_inside_a_span_and_bounds_are_t_intervals() -> None:
+    # Spans of 5 samples, windows of 2 (states s..s+2): windows 0-2 of each span are inside it.
+    blocks = PairedBlocks(span=5, window=2)
+    first = np.arange(15)
+    blocks.add(first.astype(float), first)
+    assert blocks.per_block == 3 and np.allclose(blocks.means(), [1.0, 6.0, 11.0])
+    gap = PairedBlocks(span=5, window=2)
+    keep = first != 6  # the stream skipped a window of the second block: that block is dropped
+    gap.add(first[keep].astype(float), first[keep])
+    assert np.allclose(gap.means(), [1.0, 11.0])
+    assert np.allclose(gap.pop(1), [1.0]) and np.allclose(gap.means(), [11.0])
+    with pytest.raises(ConfigError, match="span > window"):
+        PairedBlocks(span=4, window=4)
     means = np.array([0.3, -0.1, 0.5, 0.2])
     lo, hi = mean_bounds(means, 0.9)
     ref = stats.t.interval(0.8, 3, loc=means.mean(), scale=stats.sem(means))
@@ -29,43 +49,75 @@ def test_blocks_are_means_of_consecutive_windows_and_bounds_are_t_intervals() ->
     assert mean_bounds(np.array([1.0]), 0.9) == (-np.inf, np.inf)
 
 
+def test_looks_and_their_confidence() -> None:
+    assert look_points(4, 12) == [4, 8, 12] and look_points(3, 10) == [3, 6, 9, 10]
+    assert look_points(4, 4) == [4]
+    trial = Trial(span=6, window=1, min_blocks=4, max_blocks=12, confidence=0.9)
+    assert trial.look_confidence == pytest.approx(1 - 0.1 / 3)
+
+
 @pytest.mark.parametrize(
-    ("shift", "verdict"), [(-0.5, Verdict.ACCEPT), (0.5, Verdict.REJECT), (0.0, Verdict.EXPIRE)]
+    ("shift", "verdict", "blocks"),
+    [(-0.5, Verdict.ACCEPT, 4), (0.5, Verdict.REJECT, 4), (0.0, Verdict.EXPIRE, 12)],
 )
-def test_a_trial_decides_only_beyond_the_noise(shift: float, verdict: Verdict) -> None:
+def test_a_trial_decides_only_beyond_the_noise(shift: float, verdict: Verdict, blocks: int) -> None:
     rng = np.random.default_rng(0)
-    trial = Trial(block=5, min_blocks=4, max_blocks=12, confidence=0.9)
+    trial = Trial(span=6, window=1, min_blocks=4, max_blocks=12, confidence=0.9)
     got, n = None, 0
     while got is None:  # one block per batch: windows with sd 1, block means shift ± 0.3
-        n += 1
         noise = rng.normal(0.0, 1.0, 5)
-        trial.add(noise - noise.mean() + shift + 0.3 * (-1) ** n)
+        trial.add(noise - noise.mean() + shift + 0.3 * (-1) ** n, starts(n, 5))
+        n += 1
         got = trial.verdict()
-    assert got is verdict
-    assert n == (12 if verdict is Verdict.EXPIRE else 4)
+    assert got is verdict and n == blocks
+    assert trial.summary()["blocks"] == blocks
 
 
-def test_a_trial_waits_for_its_minimum_and_rejects_nan() -> None:
-    trial = Trial(block=2, min_blocks=3, max_blocks=5, confidence=0.9)
-    trial.add(np.full(4, -1.0))
+def test_the_trials_error_rate_holds_over_its_looks() -> None:
+    """A candidate no better than the live one passes at most 1 − confidence of the time.
+
+    Block means iid N(0, 1); the same test at the full confidence on every look passes about
+    twice as often, which is what spending the error over the looks prevents.
+    """
+    rng = np.random.default_rng(3)
+    passed = naive = 0
+    trials = 4000
+    for _ in range(trials):
+        d = rng.normal(0.0, 1.0, 12)
+        trial = Trial(span=2, window=1, min_blocks=4, max_blocks=12, confidence=0.9)
+        trial.add(d, 2 * np.arange(12))
+        passed += trial.verdict() is Verdict.ACCEPT
+        naive += any(mean_bounds(d[:n], 0.9)[1] < 0 for n in (4, 8, 12))
+    assert 0.04 < passed / trials <= 0.1 < 0.15 < naive / trials
+
+
+def test_a_trial_handles_several_looks_in_one_batch_and_rejects_nan() -> None:
+    trial = Trial(span=3, window=1, min_blocks=3, max_blocks=5, confidence=0.9)
+    trial.add(np.full(4, -1.0), np.array([0, 1, 3, 4]))
     assert trial.verdict() is None  # two blocks only
-    trial.add(np.array([np.nan, -1.0]))
+    trial.add(np.array([np.nan, -1.0]), np.array([6, 7]))
     assert trial.verdict() is Verdict.REJECT
+    # Ten blocks at once: looks at 3 and 5 blocks, and the first one already decides.
+    many = Trial(span=3, window=1, min_blocks=3, max_blocks=5, confidence=0.9)
+    first = np.array([3 * b + i for b in range(10) for i in (0, 1)])
+    many.add(-1.0 - 0.1 * (first % 2), first)
+    assert many.verdict() is Verdict.ACCEPT and many.summary()["blocks"] == 3
     with pytest.raises(ConfigError, match="min_blocks"):
-        Trial(block=2, min_blocks=1, max_blocks=5, confidence=0.9)
+        Trial(span=2, window=1, min_blocks=1, max_blocks=5, confidence=0.9)
     with pytest.raises(ConfigError, match="confidence"):
-        Trial(block=2, min_blocks=2, max_blocks=5, confidence=0.4)
+        Trial(span=2, window=1, min_blocks=2, max_blocks=5, confidence=0.4)
 
 
-def test_the_monitor_trips_only_on_a_consistent_loss_and_on_nan() -> None:
+def test_the_monitor_judges_disjoint_groups_and_trips_on_a_consistent_loss_and_nan() -> None:
     rng = np.random.default_rng(1)
-    mon = Monitor(block=5, blocks=4, confidence=0.95)
-    assert not any(mon.add(rng.normal(0.0, 1.0, 5)) for _ in range(40))  # no difference
+    mon = Monitor(span=6, window=1, blocks=4, confidence=0.95)
+    trips = sum(mon.add(rng.normal(0.0, 1.0, 5), starts(b, 5)) for b in range(2000))
+    assert trips <= 500 * 0.05 * 2  # 500 disjoint tests of no difference at 5%
     mon.reset()
-    tripped = [mon.add(rng.normal(1.0, 0.5, 5)) for _ in range(4)]
-    assert tripped == [False, False, False, True]  # worse, once its window is full
+    tripped = [mon.add(rng.normal(1.0, 0.5, 5), starts(b, 5)) for b in range(8)]
+    assert tripped == [False, False, False, True] * 2  # worse: at the end of each group
     mon.reset()
-    assert mon.add(np.array([0.0, np.inf]))
+    assert mon.add(np.array([0.0, np.inf]), np.array([0, 1]))
 
 
 @pytest.mark.parametrize("structure", ["residual", "full"])

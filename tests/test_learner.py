@@ -43,7 +43,9 @@ def test_windows_come_from_consecutive_samples_and_are_tested_before_training(
 ) -> None:
     tested = []
     real_add = Trial.add
-    monkeypatch.setattr(Trial, "add", lambda self, d: (tested.append(len(d)), real_add(self, d)))
+    monkeypatch.setattr(
+        Trial, "add", lambda self, d, f: (tested.append((len(d), f.min())), real_add(self, d, f))
+    )
     learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, target_window=4))
     stream(learner, windy, 250)
     # 250 samples make 247 windows of 4 (one per sample from the 4th on): 4 updates of 50.
@@ -51,7 +53,7 @@ def test_windows_come_from_consecutive_samples_and_are_tested_before_training(
     assert len(learner._pending) == 47
     # The first candidate was trained on windows 0-49, i.e. samples 0-52. The next batch's
     # windows start at samples 50-99: it is tested on the 47 that start after sample 52.
-    assert tested[0] == 47
+    assert tested[0] == (47, 53)
     s = learner.summary()
     assert s["proposed"] >= 1 and s["accepted"] + s["rejected"] + s["expired"] >= 1
     assert s["update_s_p50"] > 0
@@ -170,7 +172,8 @@ def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -
     ratio = {}
     for gate in (True, False):
         cfg = LearnerConfig(iterations=40, batch_samples=20, lr=5e-3, monitor=False,
-                            target_window=8, gate=gate)  # fmt: skip
+                            target_window=8, gate=gate, gate_min_blocks=2,
+                            gate_max_blocks=4)  # fmt: skip
         learner = OnlineLearner(copy.deepcopy(frozen), cfg)
         for i in range(half):
             learner.push(windy.x[i], windy.u[i], y[i])
@@ -180,7 +183,7 @@ def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -
         ratio[gate] = float(errors[0] / errors[1])
         if gate:
             s = learner.summary()
-            assert s["proposed"] >= 2 and s["accepted"] == 0 and s["rejected"] >= 1
+            assert s["proposed"] >= 2 and s["accepted"] == 0, s
     assert ratio[True] == 1.0 < 1.01 < ratio[False]
 
 

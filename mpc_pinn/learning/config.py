@@ -83,15 +83,19 @@ class LearnerConfig:
             state-estimation noise weighs k times less than in a one-step target (1: one-step).
         gate: Test each candidate on fresh data before it goes live (False: every update goes
             live at once).
-        gate_block: Windows per block of the paired tests (gate and monitor).
-        gate_min_blocks: Blocks of fresh windows a candidate is tested on before a verdict.
-        gate_max_blocks: Blocks after which an undecided candidate expires (dropped, without
-            undoing the training).
-        gate_confidence: One-sided confidence with which a candidate must be better than the
-            live network to go live (worse, to be rejected and its training undone).
+        gate_block: Consecutive samples per block of the paired tests (gate and monitor);
+            only the windows wholly inside a block are tested, so blocks share no sample
+            (> ``target_window``; ``gate_block − target_window`` windows per block).
+        gate_min_blocks: Blocks of fresh data before the gate's first look, and between its
+            looks (:class:`~mpc_pinn.learning.gate.Trial`).
+        gate_max_blocks: Blocks at the gate's last look, after which an undecided candidate
+            expires (dropped, without undoing the training).
+        gate_confidence: One-sided confidence, over all looks, with which a candidate must be
+            better than the live network to go live (worse, to be rejected and its training
+            undone).
         monitor: Watch the live network against the frozen one the learner started from, and
             fall back to the frozen one when the live one predicts worse.
-        monitor_blocks: Blocks of fresh windows the monitor judges over.
+        monitor_blocks: Blocks of fresh data per test of the monitor (disjoint groups).
         monitor_confidence: One-sided confidence with which the live network must be worse
             than the frozen one for the monitor to fall back.
         reset_at_s: Times (s, counting one control period per accepted sample) at which
@@ -126,13 +130,13 @@ class LearnerConfig:
     disturbance: Disturbance = field(default_factory=Disturbance)
     target_window: int = 1
     gate: bool = True
-    gate_block: int = 5
+    gate_block: int = 16
     gate_min_blocks: int = 4
     gate_max_blocks: int = 12
     gate_confidence: float = 0.9
     monitor: bool = True
     monitor_blocks: int = 8
-    monitor_confidence: float = 0.95
+    monitor_confidence: float = 0.99
     reset_at_s: tuple[float, ...] = ()
     max_speed: float = 20.0
     max_step_change: float = 1.0
@@ -167,6 +171,12 @@ class LearnerConfig:
             raise ConfigError(
                 "LearnerConfig needs 2 <= gate_min_blocks <= gate_max_blocks, got "
                 f"{self.gate_min_blocks}, {self.gate_max_blocks}"
+            )
+        if self.gate_block <= self.target_window:
+            raise ConfigError(
+                f"LearnerConfig.gate_block ({self.gate_block} samples) must exceed "
+                f"target_window ({self.target_window}): a block holds gate_block − "
+                "target_window windows"
             )
         if self.monitor_blocks < 2:
             raise ConfigError(

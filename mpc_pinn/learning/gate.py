@@ -3,22 +3,26 @@
 Both compare two networks on the same fresh windows of data, through the per-window loss
 differences d = loss(a) − loss(b). Measurement noise in the targets mostly cancels in d (both
 networks predict the same noisy target), and what is left is judged by a one-sided t-interval
-over *block means* of d: consecutive windows share their disturbance and their estimation
-errors, so single windows are not independent, while blocks of several windows are much closer
-to it. A network is declared better or worse only when the interval excludes zero.
+over *block means* of d. A block is a span of consecutive samples, and only the windows that
+lie wholly inside one span (their target's end state included) are tested: two blocks share no
+sample, so overlapping windows do not make neighbouring block means look like independent
+evidence. A network is declared better or worse only when the interval excludes zero.
 
-* :class:`PairedBlocks` accumulates d in time order into blocks and gives the interval.
-* :class:`Trial` is the gate: a candidate is *accepted* when it is better than the live
+* :class:`PairedBlocks` accumulates d into blocks and gives the block means.
+* :class:`Trial` is the gate, a group-sequential test: it looks at the data every
+  ``min_blocks`` blocks up to ``max_blocks``, at a per-look confidence that spends the error
+  rate over the looks (Bonferroni), so looking several times does not make a noise-fitted
+  candidate more likely to pass. A candidate is *accepted* when it is better than the live
   network by more than the noise explains, *rejected* when it is worse by more than that, and
-  *expires* undecided after ``max_blocks`` blocks.
+  *expires* undecided at the last look.
 * :class:`Monitor` watches the live network against a reference (the frozen network the
-  learner started from) over a rolling window of blocks, and trips when the live one is worse.
+  learner started from) over consecutive, disjoint groups of blocks, and trips when the live
+  one is worse.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from enum import StrEnum
 
 import numpy as np
@@ -50,29 +54,48 @@ def mean_bounds(means: np.ndarray, confidence: float) -> tuple[float, float]:
 
 
 class PairedBlocks:
-    """Paired differences in time order, grouped into blocks of ``block`` windows.
+    """Paired differences grouped into blocks of ``span`` consecutive samples.
+
+    A window of ``window`` samples starting at sample s uses the states s … s + window (its
+    target ends at the next state), so it belongs to block s // span when all of them lie in
+    that span: each block holds ``span − window`` windows, and blocks share no sample. Only
+    complete blocks count; a block the stream skipped part of (a refused sample, or windows
+    the caller left out) is dropped.
 
     Args:
-        block: Windows per block (>= 1).
-        capacity: Newest blocks kept (None: all).
+        span: Samples per block (> window).
+        window: Samples per window (>= 1).
     """
 
-    def __init__(self, block: int, capacity: int | None = None) -> None:
-        if block < 1:
-            raise ConfigError(f"PairedBlocks block must be >= 1 window, got {block}")
-        self.block = block
-        self._means: deque[float] = deque(maxlen=capacity)
+    def __init__(self, span: int, window: int = 1) -> None:
+        if window < 1 or span <= window:
+            raise ConfigError(
+                f"a block needs span > window >= 1 samples, got span {span}, window {window}"
+            )
+        self.span, self.window = span, window
+        self.per_block = span - window
+        self._means: list[float] = []
+        self._block = -1  # block id of the partial one
         self._partial: list[float] = []
 
     def __len__(self) -> int:
         """Complete blocks held."""
         return len(self._means)
 
-    def add(self, diffs: np.ndarray) -> None:
-        """Append per-window differences (in time order); complete blocks become block means."""
-        for d in np.asarray(diffs, dtype=float).ravel():
+    def add(self, diffs: np.ndarray, first: np.ndarray) -> None:
+        """Per-window differences with each window's first sample index, in time order."""
+        diffs = np.asarray(diffs, dtype=float).ravel()
+        first = np.asarray(first, dtype=int).ravel()
+        if diffs.shape != first.shape:
+            raise ValueError(f"{diffs.size} differences for {first.size} window starts")
+        for d, s in zip(diffs, first, strict=True):
+            if s % self.span + self.window > self.span - 1:
+                continue  # the window reaches into the next block
+            block = s // self.span
+            if block != self._block:
+                self._block, self._partial = block, []
             self._partial.append(float(d))
-            if len(self._partial) == self.block:
+            if len(self._partial) == self.per_block:
                 self._means.append(float(np.mean(self._partial)))
                 self._partial = []
 
@@ -80,59 +103,82 @@ class PairedBlocks:
         """The block means, oldest first."""
         return np.asarray(self._means)
 
+    def pop(self, n: int) -> np.ndarray:
+        """Remove and return the oldest ``n`` block means."""
+        out, self._means = np.asarray(self._means[:n]), self._means[n:]
+        return out
+
     def clear(self) -> None:
         """Forget everything."""
         self._means.clear()
-        self._partial = []
+        self._block, self._partial = -1, []
+
+
+def look_points(min_blocks: int, max_blocks: int) -> list[int]:
+    """Block counts at which a :class:`Trial` looks: every ``min_blocks``, and ``max_blocks``."""
+    points = list(range(min_blocks, max_blocks + 1, min_blocks))
+    return points if points[-1] == max_blocks else [*points, max_blocks]
 
 
 class Trial:
     """The acceptance test of one candidate against the live network on fresh data.
 
-    Feed it d = loss(candidate) − loss(live) per fresh window with :meth:`add`; :meth:`verdict`
-    says ``ACCEPT`` once the upper ``confidence`` bound of the mean block difference is below
-    zero, ``REJECT`` once the lower bound is above zero (both after at least ``min_blocks``
-    blocks), ``EXPIRE`` at ``max_blocks`` blocks without either, else None (keep testing).
+    Feed it d = loss(candidate) − loss(live) per fresh window with :meth:`add`. At each look
+    (:func:`look_points`: after ``min_blocks``, ``2 min_blocks``, … blocks and at
+    ``max_blocks``) :meth:`verdict` says ``ACCEPT`` if the upper one-sided bound of the mean
+    block difference over the blocks so far is below zero, ``REJECT`` if the lower bound is
+    above zero, and ``EXPIRE`` at the last look without either; else None (keep testing). Each
+    look uses the confidence 1 − (1 − ``confidence``) / looks, so that over all looks a candidate
+    no better than the live network passes with probability at most 1 − ``confidence``
+    (likewise for rejecting one no worse) when the block means are independent.
 
     Args:
-        block: Windows per block.
-        min_blocks: Blocks before any verdict (>= 2: the interval needs a spread).
-        max_blocks: Blocks after which an undecided trial expires.
-        confidence: One-sided confidence of the bounds, in (0.5, 1).
+        span: Samples per block (:class:`PairedBlocks`).
+        window: Samples per window.
+        min_blocks: Blocks before the first look, and between looks (>= 2: the interval needs
+            a spread).
+        max_blocks: Blocks at the last look.
+        confidence: One-sided confidence over all looks, in (0.5, 1).
     """
 
-    def __init__(self, block: int, min_blocks: int, max_blocks: int, confidence: float) -> None:
+    def __init__(
+        self, span: int, window: int, min_blocks: int, max_blocks: int, confidence: float
+    ) -> None:
         if min_blocks < 2 or max_blocks < min_blocks:
             raise ConfigError(
                 f"a trial needs 2 <= min_blocks <= max_blocks, got {min_blocks}, {max_blocks}"
             )
         check_confidence("gate confidence", confidence)
-        self.blocks = PairedBlocks(block)
-        self.min_blocks, self.max_blocks, self.confidence = min_blocks, max_blocks, confidence
+        self.blocks = PairedBlocks(span, window)
+        self.looks = look_points(min_blocks, max_blocks)
+        self.look_confidence = 1.0 - (1.0 - confidence) / len(self.looks)
+        self._next = 0  # index of the next look
         self.bounds = (-math.inf, math.inf)
+        self._n = 0  # blocks of the last look
 
-    def add(self, diffs: np.ndarray) -> None:
-        """Per-window loss differences, candidate minus live, in time order."""
-        self.blocks.add(diffs)
+    def add(self, diffs: np.ndarray, first: np.ndarray) -> None:
+        """Per-window loss differences, candidate minus live, with the windows' first samples."""
+        self.blocks.add(diffs, first)
 
     def verdict(self) -> Verdict | None:
         """The decision so far (None: not yet)."""
-        n = len(self.blocks)
-        if n < self.min_blocks:
-            return None
         means = self.blocks.means()
-        if not np.all(np.isfinite(means)):
-            return Verdict.REJECT  # a candidate that predicts NaN is worse than any
-        self.bounds = mean_bounds(means, self.confidence)
-        if self.bounds[1] < 0.0:
-            return Verdict.ACCEPT
-        if self.bounds[0] > 0.0:
-            return Verdict.REJECT
-        return Verdict.EXPIRE if n >= self.max_blocks else None
+        while self._next < len(self.looks) and len(means) >= self.looks[self._next]:
+            self._n = self.looks[self._next]
+            self._next += 1
+            upto = means[: self._n]
+            if not np.all(np.isfinite(upto)):
+                return Verdict.REJECT  # a candidate that predicts NaN is worse than any
+            self.bounds = mean_bounds(upto, self.look_confidence)
+            if self.bounds[1] < 0.0:
+                return Verdict.ACCEPT
+            if self.bounds[0] > 0.0:
+                return Verdict.REJECT
+        return Verdict.EXPIRE if self._next == len(self.looks) else None
 
     def summary(self) -> dict[str, float]:
-        """Blocks seen, mean difference and its bounds (normalised loss units)."""
-        means = self.blocks.means()
+        """Blocks of the last look, their mean difference and its bounds (normalised loss)."""
+        means = self.blocks.means()[: self._n]
         return {
             "blocks": float(len(means)),
             "mean_diff": float(np.mean(means)) if len(means) else math.nan,
@@ -142,38 +188,42 @@ class Trial:
 
 
 class Monitor:
-    """Trips when the live network predicts worse than a reference over the recent blocks.
+    """Trips when the live network predicts worse than a reference over recent blocks.
 
-    Feed it d = loss(live) − loss(reference) per fresh window; it keeps the newest ``blocks``
-    block means and trips once it holds all of them and their lower ``confidence`` bound is
-    above zero, or at once on a non-finite difference (the live network predicted NaN or inf).
+    Feed it d = loss(live) − loss(reference) per fresh window; each time it holds ``blocks``
+    new block means it tests them and starts a new group (groups are disjoint, so a long flight
+    is judged on fresh evidence each time rather than on a rolling window whose looks repeat the
+    same blocks). It trips when a group's lower ``confidence`` bound is above zero, or at once on
+    a non-finite difference (the live network predicted NaN or inf).
 
     Args:
-        block: Windows per block.
-        blocks: Block means in the rolling window (>= 2).
+        span: Samples per block.
+        window: Samples per window.
+        blocks: Block means per test (>= 2).
         confidence: One-sided confidence, in (0.5, 1).
     """
 
-    def __init__(self, block: int, blocks: int, confidence: float) -> None:
+    def __init__(self, span: int, window: int, blocks: int, confidence: float) -> None:
         if blocks < 2:
             raise ConfigError(f"the monitor needs >= 2 blocks, got {blocks}")
         check_confidence("monitor confidence", confidence)
-        self.window = PairedBlocks(block, capacity=blocks)
+        self.group = PairedBlocks(span, window)
         self.blocks, self.confidence = blocks, confidence
 
-    def add(self, diffs: np.ndarray) -> bool:
+    def add(self, diffs: np.ndarray, first: np.ndarray) -> bool:
         """Per-window differences, live minus reference; True if the monitor trips now."""
         diffs = np.asarray(diffs, dtype=float)
         if not np.all(np.isfinite(diffs)):
             return True
-        self.window.add(diffs)
-        if len(self.window) < self.blocks:
-            return False
-        return mean_bounds(self.window.means(), self.confidence)[0] > 0.0
+        self.group.add(diffs, first)
+        tripped = False
+        while len(self.group) >= self.blocks:
+            tripped |= mean_bounds(self.group.pop(self.blocks), self.confidence)[0] > 0.0
+        return tripped
 
     def reset(self) -> None:
         """Start watching afresh (after the live network changed)."""
-        self.window.clear()
+        self.group.clear()
 
 
 def check_confidence(name: str, value: float) -> None:

@@ -287,7 +287,7 @@ class OnlineLearner(Learner):
         self._pending = _Windows()
         self._start = self._anchor = self._snapshot()
         self._candidate: _Candidate | None = None
-        self._monitor = Monitor(c.gate_block, c.monitor_blocks, c.monitor_confidence)
+        self._monitor = Monitor(c.gate_block, self._k, c.monitor_blocks, c.monitor_confidence)
         #: Wall time (s) of the work that made the newest network to hand out: the update's,
         #: or 0 for a reset (:class:`EmulatedLearner` delays the network by it).
         self.publish_s = 0.0
@@ -465,7 +465,8 @@ class OnlineLearner(Learner):
         elif c.gate and self._candidate is None:
             self._candidate = _Candidate(
                 copy.deepcopy(self._train), self._snapshot(), self._trained_through,
-                Trial(c.gate_block, c.gate_min_blocks, c.gate_max_blocks, c.gate_confidence),
+                Trial(c.gate_block, self._k, c.gate_min_blocks, c.gate_max_blocks,
+                      c.gate_confidence),
             )  # fmt: skip
             self.stats["proposed"] += 1
         self.stats["update_s"].append(time.perf_counter() - tic)
@@ -488,10 +489,10 @@ class OnlineLearner(Learner):
                 later = first > cand.trained_through
                 if later.any():
                     ahead = scorer(cand.net)[0].squeeze(-1).double().numpy()
-                    cand.trial.add((ahead - live)[later])
+                    cand.trial.add((ahead - live)[later], first[later])
             if c.monitor and self._live is not self._frozen:
                 frozen = scorer(self._frozen)[0].squeeze(-1).double().numpy()
-                if self._monitor.add(live - frozen):
+                if self._monitor.add(live - frozen, first):
                     self._fall_back()
                     return True
         if cand is None:
