@@ -376,3 +376,117 @@ def test_worst_case_of_the_grid_briefly() -> None:
         assert r["rmse_cm"] < 2.0, r  # measured 0.6 to 0.8 cm
     with pytest.raises(ConfigError, match="--set"):
         lag_check(["pid"], ["square_calm"], (0.0,), (1.0,), 1.0, overrides={"nope": 1})
+
+
+def near_hover_points(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Augmented states and commands like the flown ones (the shipped PINN's last hidden layer
+    is all off far from them): near (0.2, 0.1, 1) m, slow, thrusts within 0.02 N of hover."""
+    rng = np.random.default_rng(seed)
+    zs, _ = random_points(rng, n)
+    zs[:, 0:3] = [0.2, 0.1, 1.0] + 0.1 * rng.normal(size=(n, 3))
+    zs[:, 7:13] *= 0.2
+    zs[:, 13:] = CRAZYFLIE.hover_thrust + rng.uniform(-0.02, 0.02, (n, 4))
+    return zs, CRAZYFLIE.hover_thrust + rng.uniform(-0.02, 0.02, (n, 4))
+
+
+def context_pinn(seed: int = 0):
+    """A residual PINN with live units (the shipped one's normalisation, random weights, a
+    nonzero output layer) and it widened with motor context, its context weights nonzero."""
+    import torch
+
+    from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
+    from mpc_pinn.learning.network import PINN
+
+    shipped, _ = load_checkpoint(shipped_checkpoint("residual"))
+    torch.manual_seed(seed)
+    net = PINN("residual")
+    net.set_normalization(shipped.in_mean, shipped.in_std, shipped.out_mean, shipped.out_std)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        net.linears[-1].weight.normal_(0.0, 0.3, generator=gen)
+        wide = net.with_context()
+        w = wide.linears[0].weight
+        w[:, 17:] = 0.5 * torch.randn(w.shape[0], 4, generator=gen)
+    wide.linears.double()  # float64 layers: central differences without float32 rounding
+    return net, wide
+
+
+def test_a_network_widened_with_motor_context_predicts_as_before_until_it_learns(
+    tmp_path,
+) -> None:
+    import torch
+
+    from mpc_pinn.learning.checkpoint import load_checkpoint, save_checkpoint
+    from mpc_pinn.learning.network import PINN
+
+    net, learned = context_pinn()
+    wide = net.with_context()
+    assert wide.context == 4 and wide.n_inputs_u == 8 and wide.linears[0].in_features == 21
+    zs, us = near_hover_points(5, 7)
+    x, u = torch.as_tensor(zs[:, :13]), torch.as_tensor(us)
+    f = torch.as_tensor(zs[:, 13:])
+    with torch.no_grad():
+        assert torch.equal(wide(x, torch.cat((u, f), -1)), net(x, u))  # zero context weights
+        change = learned.network(x, torch.cat((u, f), -1)) - net.network(x, u)
+        assert change.abs().max() > 1e-2  # m/s², rad/s²: context weights move the correction
+    save_checkpoint(wide, tmp_path / "ctx.pt")
+    back, _ = load_checkpoint(tmp_path / "ctx.pt")
+    assert back.context == 4
+    with torch.no_grad():
+        assert torch.equal(back(x, torch.cat((u, f), -1)), wide(x, torch.cat((u, f), -1)))
+    with pytest.raises(ConfigError, match="already has 4 context"):
+        wide.with_context()
+    with pytest.raises(ConfigError, match="context must be 0 or 4"):
+        PINN("residual", context=3)
+
+
+@pytest.mark.parametrize("backend", ["exact_relu", "torch_func"])
+def test_the_motor_context_chains_into_the_motor_state_jacobian(backend: str) -> None:
+    from mpc_pinn.learning.pinn_model import PINNModel
+
+    _, wide = context_pinn()
+    pinn = PINNModel(wide, jit=False, jacobian="network", jacobian_backend=backend)
+    assert pinn.nu == 8
+    model = MotorStateModel(pinn, LAG)
+    zs, us = near_hover_points(6, 5)
+    a, b, c = model.linearize(zs, us)
+    assert a.shape == (5, 17, 17) and b.shape == (5, 17, 4)
+    h = 1e-8  # N: small enough not to cross a ReLU kink at these points
+    for k in range(5):
+        f = zs[k, 13:]
+        np.testing.assert_array_equal(
+            model.step(zs[k], us[k])[:13], pinn.step(zs[k, :13], np.r_[LAG.mean(f, us[k]), f])
+        )
+        np.testing.assert_allclose(
+            a[k] @ zs[k] + b[k] @ us[k] + c[k], model.step(zs[k], us[k]), rtol=0, atol=1e-10
+        )
+        # The motor columns of A and the command columns of B: central differences of the
+        # whole step, so the context's own path (f as an input, not only through f̄) counts.
+        fd_f = np.stack(
+            [(model.step(zs[k] + h * e, us[k]) - model.step(zs[k] - h * e, us[k])) / (2 * h)
+             for e in np.eye(17)[13:]], axis=1)  # fmt: skip
+        fd_u = np.stack(
+            [(model.step(zs[k], us[k] + h * e) - model.step(zs[k], us[k] - h * e)) / (2 * h)
+             for e in np.eye(4)], axis=1)  # fmt: skip
+        np.testing.assert_allclose(a[k][:, 13:], fd_f, rtol=0, atol=1e-6 * np.abs(fd_f).max())
+        np.testing.assert_allclose(b[k], fd_u, rtol=0, atol=1e-6 * np.abs(fd_u).max())
+    # Without the context's own term the motor columns would be (1 − β) B₁ only: they differ.
+    _, b_x, _ = pinn.linearize(zs[:, :13].copy(), model.base_input(zs[:, 13:], us))
+    assert np.abs(a[:, :13, 13:] - (1 - LAG.beta) * b_x[:, :, :4]).max() > 1e-3
+
+
+def test_pinn_online_with_motor_context_learns_from_the_motor_estimate() -> None:
+    from mpc_pinn.experiments.registry import controller_factory, resolve_settings
+
+    sc = load_scenario("square_real").with_overrides(duration_s=3.0)
+    settings = resolve_settings(
+        "pinn-online", sc, {"pinn.motor_context": True, "learner.mode": "sync"}
+    )
+    log = run(sc, controller_factory("pinn-online", settings))
+    s = summarize(log)
+    assert not log.crashed and s["learner_samples"] == log.n_steps and s["learner_refused"] == 0
+    assert s["learner_updates"] >= 5 and "learner_failed_updates" not in s
+    calm = load_scenario("square_calm").with_overrides(duration_s=2.5)
+    bad = resolve_settings("pinn-online", calm, {"pinn.motor_context": True})
+    with pytest.raises(ConfigError, match="motor_context needs a model with motor states"):
+        run(calm, controller_factory("pinn-online", bad))

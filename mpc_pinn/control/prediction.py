@@ -165,6 +165,10 @@ class MotorStateModel:
 
     With τ = 0 (α = β = 1) it predicts the base model's x⁺ from the command alone.
 
+    A base model that takes context (``nu`` 8: a PINN with motor context) is given
+    (f̄, f), the mean thrust and the motor thrusts at the period's start, and its B = [B₁ B₂]
+    is chained the same way: A_z's thrust block (1 − β) B₁ + B₂, B_z = β B₁.
+
     Args:
         base: A 13-state model (``nx`` 13): :class:`NominalModel`, a PINN model, ...
         lag: The motor lag over one control period of the base model's ``dt``.
@@ -186,6 +190,13 @@ class MotorStateModel:
         self.base = base
         self.lag = lag
         self.dt = base.dt
+        base_nu = getattr(base, "nu", NU)
+        if base_nu not in (NU, 2 * NU):
+            raise ConfigError(
+                f"MotorStateModel: a base model takes the {NU} thrusts, or them and the {NU} "
+                f"motor thrusts at the period's start; {type(base).__name__} takes {base_nu}"
+            )
+        self._context = base_nu == 2 * NU
         dist = np.zeros((NX_MOTOR, 3))
         dist[:NX] = base.disturbance_matrix
         dist.setflags(write=False)
@@ -214,7 +225,7 @@ class MotorStateModel:
         u = np.asarray(u, dtype=float)
         f = z[NX:]
         out = np.empty(NX_MOTOR)
-        out[:NX] = self.base.step(z[:NX], self.lag.mean(f, u))
+        out[:NX] = self.base.step(z[:NX], self.base_input(f, u))
         out[NX:] = self.lag.end(f, u)
         return out
 
@@ -224,19 +235,30 @@ class MotorStateModel:
         """A (N,17,17), B (N,17,4), c (N,17) at zs (N,17), us (N,4); see the class docstring."""
         n = zs.shape[0]
         beta = self.lag.beta
-        f_mean = self.lag.mean(zs[:, NX:], us)
-        a_x, b_x, c_x = self.base.linearize(np.ascontiguousarray(zs[:, :NX]), f_mean)
+        inputs = self.base_input(zs[:, NX:], us)
+        a_x, b_x, c_x = self.base.linearize(np.ascontiguousarray(zs[:, :NX]), inputs)
+        b_mean = b_x[:, :, :NU]
         a = np.zeros((n, NX_MOTOR, NX_MOTOR))
         a[:, :NX, :NX] = a_x
-        a[:, :NX, NX:] = (1.0 - beta) * b_x
+        a[:, :NX, NX:] = (1.0 - beta) * b_mean
+        if self._context:
+            a[:, :NX, NX:] += b_x[:, :, NU:]
         a[:, NX:, NX:] = self._keep_end
         b = np.empty((n, NX_MOTOR, NU))
-        b[:, :NX] = beta * b_x
+        b[:, :NX] = beta * b_mean
         b[:, NX:] = self._gain_end
         c = np.zeros((n, NX_MOTOR))
         # The base's c_x = x⁺ − A x − B f̄ at the points; f⁺ is linear in (f, u): no constant.
         c[:, :NX] = c_x
         return a, b, c
+
+    def base_input(self, f: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The base model's input for motor thrusts ``f`` and commands ``u`` (..., 4), N.
+
+        The period's mean thrust, then (a base with motor context) ``f`` itself.
+        """
+        mean = self.lag.mean(f, u)
+        return np.concatenate((mean, f), axis=-1) if self._context else mean
 
 
 def with_motor_states(model: PredictionModel, lag: MotorLag | None) -> PredictionModel:

@@ -1,7 +1,8 @@
 """Versioned PINN checkpoints: architecture, normalisation and weights, checked on load.
 
 The hidden activation is stored under ``activation``; checkpoints written before networks had
-a choice of activation have no such key and load as ReLU (what they were trained with).
+a choice of activation have no such key and load as ReLU (what they were trained with); likewise
+``context`` (the inputs after the thrusts), 0 when absent.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ def save_checkpoint(net: PINN, path: str | Path, info: dict[str, Any] | None = N
             "hidden": net.hidden,
             "layers": net.n_layers,
             "activation": str(net.activation),
+            "context": net.context,
             "dt": net.dt,
             "substeps": net.substeps,
             "params": {
@@ -90,6 +92,7 @@ def load_checkpoint(path: str | Path) -> tuple[PINN, dict[str, Any]]:
             blob["substeps"],
             params,
             blob.get("activation", Activation.RELU),
+            blob.get("context", 0),
         )
     except (KeyError, TypeError, ValueError) as err:  # ConfigError is a ValueError
         raise CheckpointError(f"{path}: bad architecture fields ({err})") from err

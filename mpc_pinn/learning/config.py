@@ -240,13 +240,23 @@ class PINNConfig:
             ``velocity`` by default, chosen by ``mpc-pinn ablation``, see the README).
         jacobian_backend: How the network is linearised: ``auto`` (the exact ReLU Jacobian for
             a ReLU PINN, ``torch.func`` otherwise), ``exact_relu`` or ``torch_func``.
+        motor_context: Let the network see the model's motor thrusts at the start of each
+            period beside the period's mean thrust (the checkpoint widened with zero weights
+            on them, :meth:`~mpc_pinn.learning.network.PINN.with_context`), so that learning
+            can represent a motor constant that is off; needs a model with motor states
+            (``[model] motor_tau_s`` > 0).
     """
 
     checkpoint: str = ""
     jacobian: str = Jacobian.VELOCITY
     jacobian_backend: str = "auto"
+    motor_context: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.motor_context, bool):
+            raise ConfigError(
+                f"PINNConfig.motor_context must be true or false, got {self.motor_context!r}"
+            )
         backends = ("auto", "exact_relu", "torch_func")
         if self.jacobian_backend not in backends:
             raise ConfigError(

@@ -59,6 +59,7 @@ from mpc_pinn.learning.losses import (
     sample_collocation,
 )
 from mpc_pinn.learning.network import PINN, Structure
+from mpc_pinn.vehicle.state import NU
 
 log = logging.getLogger(__name__)
 
@@ -167,15 +168,18 @@ class Reservoir:
         capacity: Windows kept.
         rng: Source of the replacement draws.
         k: Samples per window.
+        nu: Input columns per sample (the thrusts, then any context).
     """
 
-    def __init__(self, capacity: int, rng: np.random.Generator, k: int = 1) -> None:
+    def __init__(
+        self, capacity: int, rng: np.random.Generator, k: int = 1, nu: int = NU
+    ) -> None:
         self.capacity = capacity
         self.rng = rng
         self.seen = 0
         f64 = torch.float64
         self.x = torch.empty(0, k, 13, dtype=f64)
-        self.u = torch.empty(0, k, 4, dtype=f64)
+        self.u = torch.empty(0, k, nu, dtype=f64)
         self.target = torch.empty(0, 13, dtype=f64)
         self.nominal = torch.empty(0, k, 13, dtype=f64)
 
@@ -280,7 +284,8 @@ class OnlineLearner(Learner):
             else None
         )  # fmt: skip
         self._k = c.target_window
-        self._replay = Reservoir(c.replay_capacity, self._rng, self._k)
+        self._nu = NU + getattr(net, "context", 0)  # input columns: thrusts, then context
+        self._replay = Reservoir(c.replay_capacity, self._rng, self._k, self._nu)
         if replay_seed is not None:
             self._seed_replay(*(np.asarray(a, dtype=float) for a in replay_seed))
         self._recent: deque[tuple[np.ndarray, ...]] = deque(maxlen=self._k)
@@ -322,7 +327,7 @@ class OnlineLearner(Learner):
         nominal = None
         if net.structure is Structure.RESIDUAL:
             # One sample's nominal step is far cheaper through CasADi than through torch.
-            nominal = torch.as_tensor(self._nominal.step(x, u))
+            nominal = torch.as_tensor(self._nominal.step(x, u[:NU]))
         x_t = torch.as_tensor(x, dtype=torch.float64)
         u_t = torch.as_tensor(u, dtype=torch.float64)
         with torch.inference_mode():
@@ -353,7 +358,7 @@ class OnlineLearner(Learner):
         if self._resets and self._count * dt >= self._resets[0]:
             self._resets.pop(0)
             self._reset()
-        nominal = (self._nominal.step(x, u) - x) / dt
+        nominal = (self._nominal.step(x, u[:NU]) - x) / dt
         self._recent.append((x, u, (x_next - x) / dt, nominal, self._count))
         self._count += 1
         if len(self._recent) == self._k:
@@ -437,7 +442,7 @@ class OnlineLearner(Learner):
 
     # ------------------------------------------------------------------------------------------
     def _refusal(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> str:
-        if x.shape != (13,) or y.shape != (13,) or u.shape != (4,):
+        if x.shape != (13,) or y.shape != (13,) or u.shape != (self._nu,):
             return f"bad shapes {x.shape}, {u.shape}, {y.shape}"
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
             return "non-finite values"

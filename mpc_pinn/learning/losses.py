@@ -51,11 +51,13 @@ def sample_collocation(
     anchors: tuple[torch.Tensor, torch.Tensor] | None = None,
     anchor_fraction: float = 0.5,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``n`` collocation points (x (n, 13), u (n, 4)), float64.
+    """``n`` collocation points (x (n, 13), u (n, w)), float64.
 
-    A fraction ``anchor_fraction`` are flown states and thrusts (``anchors``) perturbed by a
+    A fraction ``anchor_fraction`` are flown states and inputs (``anchors``) perturbed by a
     tenth of the envelope; the rest are uniform over the envelope (tilt uniform in angle about a
-    random horizontal axis, then a yaw).
+    random horizontal axis, then a yaw). ``w`` is the anchors' input width (4 without them):
+    the thrusts, then any context of a network that takes motor thrusts (its uniform points'
+    motors are steady, at their thrust).
     """
     f64 = torch.float64
     n_anchor = 0 if anchors is None else round(n * anchor_fraction)
@@ -79,6 +81,9 @@ def sample_collocation(
     rate = e.max_rate * (2 * torch.rand(m, 3, generator=gen, dtype=f64) - 1)
     x = torch.cat((pos, quat, vel, rate), dim=-1)
     u = params.hover_thrust + e.thrust_dev * (2 * torch.rand(m, 4, generator=gen, dtype=f64) - 1)
+    width = 4 if anchors is None else anchors[1].shape[-1]
+    if width > 4:
+        u = torch.cat((u, u[:, : width - 4]), dim=-1)
     if n_anchor:
         assert anchors is not None
         ax_, au_ = anchors
@@ -89,7 +94,7 @@ def sample_collocation(
         )
         xa = xa + scale * torch.randn(n_anchor, 13, generator=gen, dtype=f64)
         xa[:, 3:7] = xa[:, 3:7] / torch.linalg.vector_norm(xa[:, 3:7], dim=-1, keepdim=True)
-        ua = au_[idx] + 0.1 * e.thrust_dev * torch.randn(n_anchor, 4, generator=gen, dtype=f64)
+        ua = au_[idx] + 0.1 * e.thrust_dev * torch.randn(n_anchor, width, generator=gen, dtype=f64)
         x, u = torch.cat((x, xa)), torch.cat((u, ua))
     return x, torch.clamp(u, 0.0, params.max_thrust)
 

@@ -1,5 +1,10 @@
 """The PINN: 17 inputs (state, thrusts) -> 13 outputs (a state derivative), an MLP.
 
+A PINN may take ``context`` more inputs after the thrusts (:meth:`PINN.with_context`): the
+model's motor thrusts at the start of the period, which, with the period's mean thrust, tell
+the correction how fast the thrust is moving (so it can represent a motor constant that is off
+instead of fitting it into other inputs). The physics uses the four thrusts only.
+
 The hidden activation is ReLU by default (its exact Jacobian is the MPC's fast path,
 :mod:`~mpc_pinn.learning.pinn_model`), or SiLU or tanh (:class:`Activation`).
 
@@ -126,6 +131,8 @@ class PINN(nn.Module):
             nominal mean derivative used as the physics target).
         params: Vehicle parameters of the nominal model.
         activation: The hidden layers' activation, ``"relu"``, ``"silu"`` or ``"tanh"``.
+        context: Context inputs after the four thrusts (0, or 4: the motor thrusts at the
+            period's start, N); the nominal model ignores them.
     """
 
     def __init__(
@@ -137,8 +144,12 @@ class PINN(nn.Module):
         substeps: int = 5,
         params: CrazyflieParams = CRAZYFLIE,
         activation: str = Activation.RELU,
+        context: int = 0,
     ) -> None:
         super().__init__()
+        if context not in (0, NU):
+            raise ConfigError(f"PINN context must be 0 or {NU} inputs, got {context!r}")
+        self.context = context
         self.structure = parse_structure(structure, "PINN")
         try:
             self.activation = Activation(activation)
@@ -153,12 +164,13 @@ class PINN(nn.Module):
             raise ConfigError(f"PINN dt must be > 0 s, got {dt!r}")
         self.hidden, self.n_layers, self.dt, self.substeps = hidden, layers, dt, substeps
         self.params = params
-        widths = [NX + NU] + [hidden] * (layers - 1) + [NX]
+        n_in = NX + NU + context
+        widths = [n_in] + [hidden] * (layers - 1) + [NX]
         self.linears = nn.ModuleList(
             nn.Linear(a, b, dtype=torch.float32) for a, b in itertools.pairwise(widths)
         )
-        self.register_buffer("in_mean", torch.zeros(NX + NU, dtype=torch.float64))
-        self.register_buffer("in_std", torch.ones(NX + NU, dtype=torch.float64))
+        self.register_buffer("in_mean", torch.zeros(n_in, dtype=torch.float64))
+        self.register_buffer("in_std", torch.ones(n_in, dtype=torch.float64))
         self.register_buffer("out_mean", torch.zeros(NX, dtype=torch.float64))
         self.register_buffer("out_std", torch.ones(NX, dtype=torch.float64))
         if self.structure is Structure.RESIDUAL:
@@ -168,6 +180,32 @@ class PINN(nn.Module):
         self.register_buffer("out_mask", output_mask(self.structure))
         self.nominal = TorchDynamics(params)
         self.register_buffer("accel_matrix", accel_matrix(dt, substeps))
+
+    @property
+    def n_inputs_u(self) -> int:
+        """Columns of the ``u`` this network takes: the 4 thrusts, then its context."""
+        return NU + self.context
+
+    def with_context(self, context: int = NU) -> PINN:
+        """A copy taking ``context`` more inputs, with zero weights on them: it predicts the same.
+
+        The context's normalisation is the thrusts' (it holds thrusts too), so once learning
+        gives its weights a value they act on a scale like the thrusts'.
+        """
+        if self.context:
+            raise ConfigError(f"this PINN already has {self.context} context inputs")
+        wide = PINN(self.structure, self.hidden, self.n_layers, self.dt, self.substeps,
+                    self.params, self.activation, context)  # fmt: skip
+        state = self.state_dict()
+        n = NX + NU
+        with torch.no_grad():
+            w0 = torch.zeros(self.hidden, n + context, dtype=state["linears.0.weight"].dtype)
+            w0[:, :n] = state["linears.0.weight"]
+            state["linears.0.weight"] = w0
+            for key in ("in_mean", "in_std"):
+                state[key] = torch.cat((state[key], state[key][NX:n][:context]))
+        wide.load_state_dict(state)
+        return wide
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -182,7 +220,7 @@ class PINN(nn.Module):
         out_mean: torch.Tensor,
         out_std: torch.Tensor,
     ) -> None:
-        """Set input (17) and output (13) statistics; std entries are floored at 1e-6."""
+        """Set input (17 + context) and output (13) statistics; std entries floored at 1e-6."""
         with torch.no_grad():
             self.in_mean.copy_(in_mean)
             self.in_std.copy_(torch.clamp(in_std, min=1e-6))
@@ -240,8 +278,8 @@ class PINN(nn.Module):
         return (self.out_std * self.out_mask)[:, None] * g_t, (self.out_mean * self.out_mask) @ g_t
 
     def nominal_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The nominal model's next state F̄(x, u) (plant substeps)."""
-        return self.nominal.plant(x, u, self.dt, self.substeps)
+        """The nominal model's next state F̄(x, u) (plant substeps; the thrusts, no context)."""
+        return self.nominal.plant(x, u[..., :NU], self.dt, self.substeps)
 
     def nominal_derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The nominal model's mean derivative over the step, (F̄(x, u) − x) / T."""

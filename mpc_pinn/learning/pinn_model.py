@@ -274,8 +274,10 @@ class PINNModel:
             net.params, net.dt, "plant", net.substeps, horizon, jit
         )
         self._g = net.output_map().numpy()
-        # Which of the 17 inputs' (x, u) columns of the network's Jacobian the MPC sees.
-        self._columns = np.zeros(NX + NU, dtype=bool)
+        #: Columns of ``u`` the model takes: the 4 thrusts, then the network's context.
+        self.nu = NU + getattr(net, "context", 0)
+        # Which of the inputs' (x, u) columns of the network's Jacobian the MPC sees.
+        self._columns = np.zeros(NX + self.nu, dtype=bool)
         if self.jacobian is Jacobian.NETWORK:
             self._columns[:] = True
         elif self.jacobian is Jacobian.VELOCITY:
@@ -303,6 +305,11 @@ class PINNModel:
                 ``exact_relu`` was asked for and ``net`` is not a ReLU :class:`PINN`.
         """
         self._structure = _structure(net)
+        if NU + getattr(net, "context", 0) != self.nu:
+            raise ConfigError(
+                f"PINNModel takes {self.nu} input columns (thrusts and context); the new "
+                f"network takes {NU + getattr(net, 'context', 0)}"
+            )
         relu_pinn = isinstance(net, PINN) and net.activation is Activation.RELU
         if self._requested is JacobianBackend.EXACT_RELU and not relu_pinn:
             what = (
@@ -367,7 +374,7 @@ class PINNModel:
         if not _torch_func_ready:
             # The first torch.func call in a process sets torch.func up (seconds): pay it at
             # the swap, not in a control step.
-            z = torch.zeros(1, NX + NU, dtype=torch.float64)
+            z = torch.zeros(1, NX + self.nu, dtype=torch.float64)
             z[0, 3], z[0, NX:] = 1.0, net.params.hover_thrust
             self._jac_fn(z)
             _torch_func_ready = True
@@ -378,9 +385,13 @@ class PINNModel:
         return self.nominal.disturbance_matrix
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state (13,) from ``x`` (13,) and thrusts ``u`` (4,, N); as :meth:`PINN.forward`."""
-        out = self._output_of(x[None], np.asarray(u, dtype=float)[None])
-        base = self.nominal.step(x, u) if self._structure is Structure.RESIDUAL else x
+        """Next state (13,) from ``x`` (13,) and ``u`` (:attr:`nu`,); as :meth:`PINN.forward`.
+
+        ``u`` is the thrusts (N), then the network's context, if any.
+        """
+        u = np.asarray(u, dtype=float)
+        out = self._output_of(x[None], u[None])
+        base = self.nominal.step(x, u[:NU]) if self._structure is Structure.RESIDUAL else x
         nxt = base + self._g @ out[0]
         nxt[3:7] /= np.linalg.norm(nxt[3:7])
         return nxt
@@ -422,7 +433,7 @@ class PINNModel:
         return out, jac
 
     def network_jacobian(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Network output (N, 13) and its Jacobian w.r.t. (x, u), (N, 13, 17), by the back-end."""
+        """Network output (N, 13) and its Jacobian w.r.t. (x, u), (N, 13, 13 + nu)."""
         out, jac_rows = self._chain(xs, us)
         jac = np.zeros((len(xs), NX, jac_rows.shape[-1]))
         jac[:, self._rows] = jac_rows
@@ -431,14 +442,20 @@ class PINNModel:
     def linearize(
         self, xs: np.ndarray, us: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Affine models along the horizon (see ``PredictionModel.linearize``)."""
+        """Affine models along the horizon (see ``PredictionModel.linearize``).
+
+        ``us`` (N, :attr:`nu`) and B (N, 13, :attr:`nu`): the thrusts' columns, then the
+        context's (a motor-state model chains them into its own, ``MotorStateModel``).
+        """
         # The network's effect on the next state, G out (N, 13), and its Jacobian (N, 13, 17).
         out, jac_rows = self._chain(xs, us)
         g_out, gj = out @ self._g.T, self._g[:, self._rows] @ jac_rows
         gj = gj * self._columns  # the columns left out: the correction enters as c only
         gx, gu = gj[:, :, :NX], gj[:, :, NX:]
         if self._structure is Structure.RESIDUAL:
-            a_nom, b_nom, c_nom = self.nominal.linearize(xs, us)
+            a_nom, b_nom, c_nom = self.nominal.linearize(xs, np.ascontiguousarray(us[:, :NU]))
+            if self.nu > NU:
+                b_nom = np.concatenate((b_nom, np.zeros((len(xs), NX, self.nu - NU))), axis=2)
             # Written so that a zero network leaves (A, B, c) bit-identical to the nominal ones.
             c = c_nom + (g_out - np.einsum("nik,nk->ni", gj, np.concatenate((xs, us), 1)))
             return a_nom + gx, b_nom + gu, c

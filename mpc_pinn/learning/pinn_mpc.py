@@ -57,7 +57,7 @@ from mpc_pinn.learning.learner import Learner, make_learner, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NX, OMEGA, VEL
+from mpc_pinn.vehicle.state import NU, NX, OMEGA, VEL
 from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
@@ -92,7 +92,7 @@ class _PINNMixin:
         self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
     ) -> None:
         settings = self.checked_settings(settings)  # type: ignore[attr-defined]
-        model = self._setup_pinn(settings, dt)
+        model = self._setup_pinn(settings, dt, params)
         super().__init__(trajectory, params, dt, settings, model)  # type: ignore[call-arg]
         self._frozen_pinn: PINNModel | None = None
         if self.settings.record_prediction_error:
@@ -106,7 +106,7 @@ class _PINNMixin:
         if self.learn:
             self.learner = make_learner(self.pinn.net, self.settings.learner)
 
-    def _setup_pinn(self, settings: PINNSettings, dt: float) -> PINNModel:
+    def _setup_pinn(self, settings: PINNSettings, dt: float, params: CrazyflieParams) -> PINNModel:
         """The PINN model of ``settings`` (the learner comes once the MPC is built)."""
         mpc = settings.mpc
         set_torch_threads(settings.learner.torch_threads if self.learn else 1)
@@ -126,6 +126,14 @@ class _PINNMixin:
                 f"{mpc.integrator!r} and mpc.model_substeps = {mpc.model_substeps} cannot change "
                 "it"
             )
+        if settings.pinn.motor_context:
+            if not params.motor_tau_s > 0:
+                raise ConfigError(
+                    f"controller {self.name!r}: pinn.motor_context needs a model with motor "
+                    f"states, but its motor constant is {params.motor_tau_s!r} s (set [model] "
+                    "motor_tau_s)"
+                )
+            net = net.with_context()
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
@@ -152,7 +160,8 @@ class _PINNMixin:
         state, as acceleration and angular acceleration, for the estimator to predict with.
         """
         thrust = u if self.motor is None else self.motor.mean_last(u)
-        change = self.pinn.step(x, thrust) - self.pinn.nominal.step(x, thrust)
+        inputs = self._network_input(thrust)
+        change = self.pinn.step(x, inputs) - self.pinn.nominal.step(x, thrust)
         accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
         return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
 
@@ -179,7 +188,7 @@ class _PINNMixin:
         a diagnostic for studies, never used by the controller.
         """
         assert self._frozen_pinn is not None
-        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+        thrust = self._network_input(self.effective_thrust(transition))  # type: ignore[attr-defined]
         info = self._info  # type: ignore[attr-defined]
         for prefix, x, x_next in (
             ("", transition.x, transition.x_next),
@@ -200,7 +209,18 @@ class _PINNMixin:
         if self.motor is None:
             return transition
         thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
-        return dataclasses.replace(transition, u=thrust)
+        return dataclasses.replace(transition, u=self._network_input(thrust))
+
+    def _network_input(self, thrust: np.ndarray) -> np.ndarray:
+        """The network's ``u`` for the step just flown, from its mean thrust (N).
+
+        The thrust, then, for a network with motor context, the motor estimate at the step's
+        start.
+        """
+        if self.pinn.nu == NU:
+            return thrust
+        assert self.motor is not None  # motor_context needs motor states (_setup_pinn)
+        return np.concatenate((thrust, self.motor.thrust_at_step))
 
     def summary(self) -> dict[str, Any]:
         """MPC counts plus the learner's updates, acceptances, rejections, update times."""
@@ -313,7 +333,7 @@ class PINNOnlineKFController(PINNController):
         with torch.no_grad():
             _, hidden = self._net.network(x, u, return_hidden=True)
         phi = np.append(hidden[-1].double().numpy(), 1.0)
-        change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u)
+        change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u[:NU])
         y = np.concatenate((change[VEL], change[OMEGA])) / self.dt
         if self.head.update(phi, y):
             theta = self.head.theta
