@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 from mpc_pinn.control.mpc import MPCSettings, ObserverConfig
 from mpc_pinn.errors import ConfigError
@@ -215,17 +216,27 @@ class LearnerConfig:
 LOOP_TARGET_WINDOW = 8
 
 
+#: The closed loop's gate: blocks of 10 samples (2 windows of 8 each), looks after 2, 4 and 6
+#: blocks, 70% one-sided confidence over the three looks. Learning in changing wind gains more
+#: from a candidate going live soon than it loses to one that is no better going live.
+LOOP_GATE: dict[str, Any] = {
+    "gate_block": 10, "gate_min_blocks": 2, "gate_max_blocks": 6, "gate_confidence": 0.7,
+}  # fmt: skip
+
+
 def loop_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
     """The closed loop's learning: 10 windows per update, 20 iterations, emulated latency.
 
     The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds (README): more frequent,
     smaller updates than the paper's 100 / 200 follow the wind better. Windows of
-    :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. ``lr``
-    is Adam's learning rate (the paper's 2e-3 by default).
+    :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. The gate
+    (:data:`LOOP_GATE`) was chosen on tuning seeds 1-3 of the realistic and windy scenarios
+    (``mpc-pinn sweep ... --set learner.gate_block=10,12 --set learner.gate_confidence=0.7,0.8``,
+    README). ``lr`` is Adam's learning rate (the paper's 2e-3 by default).
     """
     return LearnerConfig(
         batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode=Mode.EMULATED,
-        target_window=LOOP_TARGET_WINDOW,
+        target_window=LOOP_TARGET_WINDOW, **LOOP_GATE,
     )  # fmt: skip
 
 
