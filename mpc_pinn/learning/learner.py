@@ -171,9 +171,7 @@ class Reservoir:
         nu: Input columns per sample (the thrusts, then any context).
     """
 
-    def __init__(
-        self, capacity: int, rng: np.random.Generator, k: int = 1, nu: int = NU
-    ) -> None:
+    def __init__(self, capacity: int, rng: np.random.Generator, k: int = 1, nu: int = NU) -> None:
         self.capacity = capacity
         self.rng = rng
         self.seen = 0
