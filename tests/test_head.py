@@ -14,7 +14,7 @@ def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
     m, n = 6, 9
     truth = rng.normal(0.0, 1.0, (m, n))
     scale = np.array([0.2, 0.2, 0.2, 1.0, 1.0, 1.0])
-    head = KalmanHead(np.zeros((m, n)), scale, 1e-4, 0.05, 1.0, window=4)
+    head = KalmanHead(np.zeros((m, n)), scale, 1e-3, 0.05, 1.0, window=4)
 
     def feed(theta: np.ndarray, steps: int) -> None:
         for _ in range(steps):
@@ -23,11 +23,31 @@ def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
 
     feed(truth, 2000)
     assert np.abs(head.theta - truth).max() < 0.15 * np.abs(truth).max()
-    assert head.updates == 2000 - 3  # one per full window
+    assert head.updates == 2000 // 4  # one per window of 4 samples; windows do not overlap
     changed = truth.copy()
     changed[:, -1] += 2.0  # the bias jumps (a gust)
     feed(changed, 600)
     assert np.abs(head.theta[:, -1] - changed[:, -1]).max() < 0.3
+
+
+def test_the_heads_covariance_is_calibrated() -> None:
+    """Its P is the spread of its error: each sample is used once, as the filter assumes.
+
+    Static weights, negligible process noise, r the true variance of a window mean: the
+    errors over repeated runs divided by sqrt(P) have unit spread (sliding windows, each sample
+    counted k times, measured 1.6 here).
+    """
+    rng = np.random.default_rng(1)
+    m, n, k, sd = 6, 5, 4, 0.3
+    truth = rng.normal(0.0, 1.0, (m, n))
+    z = []
+    for _ in range(40):
+        head = KalmanHead(np.zeros((m, n)), np.ones(m), 1e-12, sd**2 / k, 1.0, window=k)
+        for _ in range(200):
+            phi = np.append(rng.uniform(0.0, 2.0, n - 1), 1.0)
+            head.update(phi, truth @ phi + rng.normal(0.0, sd, m))
+        z.append((head.theta - truth) / np.sqrt(np.diag(head._p))[None, :])
+    assert 0.8 < float(np.std(z)) < 1.25
 
 
 def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:
@@ -36,6 +56,9 @@ def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:
     assert head.skipped == 1
     assert not head.update(np.ones(3), np.zeros(2))  # the window was cleared: one sample
     assert head.update(np.ones(3), np.zeros(2))
+    assert not head.update(np.ones(3), np.zeros(2))  # a new window: one sample
+    assert not head.update(np.ones(3), np.zeros(2), usable=False)  # the learner refused it
+    assert head.skipped == 2 and not head.update(np.ones(3), np.zeros(2))
     head.rebase(np.full((2, 3), 5.0))
     np.testing.assert_array_equal(head.theta, np.full((2, 3), 5.0))
     with pytest.raises(ConfigError, match="measurement_noise"):

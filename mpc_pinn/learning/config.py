@@ -368,11 +368,10 @@ class HeadConfig:
     --set head.process_noise=1e-5,1e-4,1e-3 --set head.measurement_noise=0.05,0.25,1.0``).
 
     Attributes:
-        process_noise: Variance added to every scaled weight per filter step (one per
-            control step once the first window is full): how fast Θ may wander.
-        measurement_noise: Variance of one scaled window measurement. The windows slide by
-            one step, so successive measurements share samples and are not independent: both
-            noises are tuned values, not physical ones.
+        process_noise: Variance added to every scaled weight per control step: how fast Θ
+            may wander.
+        measurement_noise: Variance of one scaled window measurement (the windows do not
+            overlap: each sample is used once).
         prior_variance: Variance of every scaled weight when the filter starts from a network.
         window: Samples per measurement window (their mean targets telescope).
     """

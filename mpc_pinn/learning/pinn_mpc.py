@@ -137,6 +137,7 @@ class _PINNMixin:
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
+        self._sample_taken = True  # whether the learner took the last step (not absurd)
         self.pinn = PINNModel(
             net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal,
             settings.pinn.jacobian_backend,
@@ -178,7 +179,7 @@ class _PINNMixin:
             return
         sample = self._learning_sample(transition)  # before the observer moves
         super().observe(transition)  # type: ignore[misc]
-        self.learner.push(sample.x, sample.u, sample.x_next)
+        self._sample_taken = self.learner.push(sample.x, sample.u, sample.x_next)
 
     def _record_prediction_error(self, transition: Transition) -> None:
         """Velocity errors of the network in use and of the frozen one on the step just flown.
@@ -335,7 +336,7 @@ class PINNOnlineKFController(PINNController):
         phi = np.append(hidden[-1].double().numpy(), 1.0)
         change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u[:NU])
         y = np.concatenate((change[VEL], change[OMEGA])) / self.dt
-        if self.head.update(phi, y):
+        if self.head.update(phi, y, usable=self._sample_taken):
             theta = self.head.theta
             rows = list(RESIDUAL_ROWS)
             last = self._net.linears[-1]
