@@ -152,6 +152,48 @@ def test_the_gate_rejects_worse_weights_keeps_the_live_ones_and_rolls_back(
             assert all(map(torch.equal, state[key], cbp_before[key]))
 
 
+def test_a_rejection_after_an_acceptance_rolls_back_to_the_accepted_state(windy: Dataset) -> None:
+    """Weights, Adam's counts and moments, CBP's state: all back to the accepted candidate's.
+
+    A sound learning rate until a candidate is accepted, then one that wrecks every update.
+    """
+    torch.manual_seed(0)
+    cfg = LearnerConfig(iterations=40, batch_samples=25, lr=5e-3)
+    learner = OnlineLearner(PINN("residual"), cfg)
+    i = 0
+    while learner.stats["accepted"] == 0 and i < len(windy):
+        learner.push(windy.x[i], windy.u[i], windy.y[i])
+        i += 1
+    assert learner.stats["accepted"] == 1, "no acceptance to roll back to"
+    anchor = learner._anchor
+    live = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    restored = []
+    real_restore = learner._restore
+
+    def restore(snap):
+        real_restore(snap)
+        weights = {k: v.clone() for k, v in learner._train.state_dict().items()}
+        restored.append((snap, weights, learner._opt.snapshot(), learner._cbp.snapshot()))
+
+    learner._restore = restore
+    for group in learner._opt.param_groups:
+        group["lr"] = 5.0
+    for j in range(i, len(windy)):
+        learner.push(windy.x[j], windy.u[j], windy.y[j])
+    s = learner.summary()
+    assert s["rejected"] >= 1 and s["accepted"] == 1 and restored
+    for snap, weights, opt, cbp in restored:
+        assert snap is anchor  # the accepted candidate's snapshot, not the start's
+        assert all(torch.equal(weights[k], v) for k, v in snap.weights.items())
+        for got, want in zip(opt.buffers, anchor.optimizer.buffers, strict=True):
+            assert all(map(torch.equal, got, want))  # step counts and both moments
+        assert all(map(torch.equal, cbp.age, anchor.cbp.age)) and cbp.t == anchor.cbp.t
+        assert all(map(torch.equal, cbp.utility, anchor.cbp.utility))
+    for k, v in learner.net.state_dict().items():  # the accepted network still flies
+        assert torch.equal(v, live[k])
+    assert any(not torch.equal(live[k], v) for k, v in learner._start.weights.items())
+
+
 @pytest.mark.parametrize("seed", [3, 4])
 def test_the_gate_holds_under_time_correlated_noise(windy: Dataset, seed: int) -> None:
     # Targets from the frozen model itself plus a time-correlated disturbance (AR(1), 10
