@@ -23,7 +23,7 @@ def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
 
     feed(truth, 2000)
     assert np.abs(head.theta - truth).max() < 0.15 * np.abs(truth).max()
-    assert head.updates == 2000 // 4  # one per window of 4 samples; windows do not overlap
+    assert head.updates == 2000 - 3  # one per step once the window is full
     changed = truth.copy()
     changed[:, -1] += 2.0  # the bias jumps (a gust)
     feed(changed, 600)
@@ -31,11 +31,11 @@ def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
 
 
 def test_the_heads_covariance_is_calibrated() -> None:
-    """Its P is the spread of its error: each sample is used once, as the filter assumes.
+    """Its P is about the spread of its error, though each sample is in k measurements.
 
-    Static weights, negligible process noise, r the true variance of a window mean: the
-    errors over repeated runs divided by sqrt(P) have unit spread (sliding windows, each sample
-    counted k times, measured 1.6 here).
+    Static weights, negligible process noise, r the true variance of a window mean: the errors
+    over repeated runs divided by sqrt(P) have about unit spread (0.81 measured; with each
+    sliding measurement counted at variance r instead of k r, 1.59: P k times too small).
     """
     rng = np.random.default_rng(1)
     m, n, k, sd = 6, 5, 4, 0.3
@@ -47,7 +47,7 @@ def test_the_heads_covariance_is_calibrated() -> None:
             phi = np.append(rng.uniform(0.0, 2.0, n - 1), 1.0)
             head.update(phi, truth @ phi + rng.normal(0.0, sd, m))
         z.append((head.theta - truth) / np.sqrt(np.diag(head._p))[None, :])
-    assert 0.8 < float(np.std(z)) < 1.25
+    assert 0.7 < float(np.std(z)) < 1.1
 
 
 def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:
@@ -56,7 +56,7 @@ def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:
     assert head.skipped == 1
     assert not head.update(np.ones(3), np.zeros(2))  # the window was cleared: one sample
     assert head.update(np.ones(3), np.zeros(2))
-    assert not head.update(np.ones(3), np.zeros(2))  # a new window: one sample
+    assert head.update(np.ones(3), np.zeros(2))  # the window slides
     assert not head.update(np.ones(3), np.zeros(2), usable=False)  # the learner refused it
     assert head.skipped == 2 and not head.update(np.ones(3), np.zeros(2))
     head.rebase(np.full((2, 3), 5.0))

@@ -365,19 +365,23 @@ class HeadConfig:
     Weights and outputs are scaled by the network's output statistics (velocity rows by
     their sd, in m/s²; body-rate rows in rad/s²). The noises were chosen on tuning seeds of
     ``square_real`` (``mpc-pinn sweep square_real --seeds 1-3 --controllers pinn-online-kf
-    --set head.process_noise=1e-5,1e-4,1e-3 --set head.measurement_noise=0.05,0.25,1.0``).
+    --set head.process_noise=1e-5,1e-4,1e-3 --set head.measurement_noise=...``), when each
+    step's measurement counted with variance r: the 0.05 chosen then is 0.05 / 8 in the
+    present units (one window's variance, counted 8 times), the same filter. Counting each
+    window once instead (disjoint windows, an update every 8 steps) tracked worse on those
+    seeds (README).
 
     Attributes:
         process_noise: Variance added to every scaled weight per control step: how fast Θ
             may wander.
-        measurement_noise: Variance of one scaled window measurement (the windows do not
-            overlap: each sample is used once).
+        measurement_noise: Variance of one scaled window measurement (the filter counts each
+            step's sliding-window measurement with ``window`` times it).
         prior_variance: Variance of every scaled weight when the filter starts from a network.
         window: Samples per measurement window (their mean targets telescope).
     """
 
     process_noise: float = 1e-5
-    measurement_noise: float = 0.05
+    measurement_noise: float = 0.00625
     prior_variance: float = 1e-2
     window: int = 8
 

@@ -8,14 +8,15 @@ Robotics 2022). The residual network's correction is linear in its output layer:
     y = Θ φ̃,   φ̃ = (φ(x, u), 1),   y = (a, α) ∈ R⁶
 
 with φ the last hidden layer's activation and y the velocity and body-rate rows of the
-correction (m/s², rad/s²). Every k steps give one measurement of y: the mean over those k
-steps of (measured next state − nominal next state) / T on those rows against the mean of φ̃
-(the targets telescope, as the learner's do, so state-estimation noise enters k times
-weaker). The windows do not overlap, so each sample is used once and successive measurements
-are independent as far as the noise is (sliding windows would count every sample k times and
-shrink P k times too fast). Θ is a random walk (process noise q per control step on every
-weight, k q per measurement) seen through that measurement with noise r; one covariance P
-serves the six outputs, which share the regressor. Outputs are scaled by the network's output
+correction (m/s², rad/s²). Each step gives a measurement of y over the window of the last k
+steps: the mean over it of (measured next state − nominal next state) / T on those rows,
+against the mean of φ̃ (the targets telescope, as the learner's do, so state-estimation noise
+enters k times weaker). The window slides by one step, so each sample takes part in k
+measurements: the filter counts each measurement with k times the variance r of one window
+measurement, so that k steps bring the information of one window and P does not shrink k
+times too fast (a test measures the calibration); the filter still moves at every step. Θ is a
+random walk (process noise q per step on every weight); one covariance P serves the six
+outputs, which share the regressor. Outputs are scaled by the network's output
 statistics, so one q and one r fit all six.
 """
 
@@ -35,7 +36,8 @@ class KalmanHead:
         theta: Initial weights (m, n), bias in the last column.
         scale: Output scale (m,): the filter works on y / scale.
         process_noise: q, variance added to every (scaled) weight per control step.
-        measurement_noise: r, variance of a (scaled) window measurement.
+        measurement_noise: r, variance of one (scaled) window measurement (each step's
+            measurement counts with k r: see the module docstring).
         prior_variance: Initial variance of every (scaled) weight.
         window: Samples per measurement window k.
     """
@@ -80,8 +82,8 @@ class KalmanHead:
     def update(self, features: np.ndarray, y: np.ndarray, usable: bool = True) -> bool:
         """One sample: regressor φ̃ (n,) and measured output y (m,); True if Θ moved.
 
-        The sample joins the window; once it holds k samples, their means are one measurement
-        and the window starts empty. A non-finite sample, or one the caller marks not
+        The sample joins the window; once it holds k samples, their means are a measurement
+        (with variance k r). A non-finite sample, or one the caller marks not
         ``usable`` (the learner refused it as absurd), clears the window (counted in
         ``skipped``).
         """
@@ -95,11 +97,10 @@ class KalmanHead:
             return False
         phi = np.mean([f for f, _ in self._recent], axis=0)
         z = np.mean([v for _, v in self._recent], axis=0)
-        self._recent.clear()
         p = self._p
-        p += self.window * self.q * np.eye(len(phi))
+        p += self.q * np.eye(len(phi))
         p_phi = p @ phi
-        gain = p_phi / (phi @ p_phi + self.r)
+        gain = p_phi / (phi @ p_phi + self.window * self.r)
         self._theta += np.outer(z - self._theta @ phi, gain)
         self._p = p - np.outer(gain, p_phi)
         self._p = 0.5 * (self._p + self._p.T)  # keep it symmetric against rounding
