@@ -14,7 +14,7 @@ from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.experiments.flights import fly
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.learning.dataset import Dataset
-from mpc_pinn.learning.gate import Trial
+from mpc_pinn.learning.gate import PairedBlocks, Trial
 from mpc_pinn.learning.learner import (
     EmulatedLearner,
     OnlineLearner,
@@ -57,6 +57,21 @@ def test_windows_come_from_consecutive_samples_and_are_tested_before_training(
     s = learner.summary()
     assert s["proposed"] >= 1 and s["accepted"] + s["rejected"] + s["expired"] >= 1
     assert s["update_s_p50"] > 0
+
+
+def test_a_refused_sample_leaves_a_gap_no_block_spans(windy: Dataset) -> None:
+    """One-step windows never go missing, so only the stream index marks the gap."""
+    learner = OnlineLearner(PINN("residual"), LearnerConfig(**FAST, gate_block=5))
+    x = windy.x.copy()
+    x[7, 7] = 100.0  # m/s: absurd
+    for i in range(12):
+        learner.add(x[i], windy.u[i], windy.y[i])
+    assert learner.stats["refused"] == 1
+    first = np.asarray(learner._pending.first)
+    assert 7 not in first and first.max() == 11  # sample 8 keeps its index
+    blocks = PairedBlocks(span=5, window=1)
+    blocks.add(first.astype(float), first)
+    assert np.allclose(blocks.means(), [1.5])  # samples 0-3; the block of 5-8 lacks sample 7
 
 
 def test_a_window_target_is_the_mean_of_its_steps_and_telescopes(windy: Dataset) -> None:

@@ -488,5 +488,52 @@ def test_pinn_online_with_motor_context_learns_from_the_motor_estimate() -> None
     assert s["learner_updates"] >= 5 and "learner_failed_updates" not in s
     calm = load_scenario("square_calm").with_overrides(duration_s=2.5)
     bad = resolve_settings("pinn-online", calm, {"pinn.motor_context": True})
-    with pytest.raises(ConfigError, match="motor_context needs a model with motor states"):
+    with pytest.raises(ConfigError, match=r"motor context .* needs a model with motor states"):
         run(calm, controller_factory("pinn-online", bad))
+
+
+def test_the_motor_context_is_the_estimate_at_the_start_of_the_step_it_belongs_to() -> None:
+    from mpc_pinn.learning.config import PINNOnlineSettings
+    from mpc_pinn.learning.pinn_mpc import PINNOnlineController
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.samples: list[tuple[np.ndarray, ...]] = []
+
+        def push(self, x, u, x_next) -> bool:
+            self.samples.append((x, u, x_next))
+            return True
+
+        def poll(self):
+            return None
+
+        def summary(self) -> dict:
+            return {}
+
+        def close(self) -> None:
+            pass
+
+    params = CrazyflieParams(motor_tau_s=0.05)
+    settings = PINNOnlineSettings(
+        learner=dataclasses.replace(PINNOnlineSettings().learner, mode="sync"),
+        pinn=dataclasses.replace(PINNOnlineSettings().pinn, motor_context=True),
+    )
+    ctl = PINNOnlineController(Hover(), params, DT, settings)
+    ctl.learner.close()
+    ctl.learner = Recorder()
+    assert ctl.pinn.nu == 8 and ctl.model.base is ctl.pinn
+    x = make_state(pos=[0.1, 0.0, 1.0], vel=[0.0, 0.2, 0.0])
+    ctl.reset(0.0, x)
+    ctl.motor.set(params.hover_input() + np.array([0.01, -0.01, 0.005, 0.0]))
+    starts = []
+    for k in range(3):
+        starts.append(ctl.motor.thrust.copy())  # what the MPC's model state holds now
+        np.testing.assert_array_equal(ctl.model_state(x)[13:], starts[-1])
+        u = ctl.step(k * DT, x)
+        x_next = ctl.pinn.step(x, np.r_[LAG.mean(starts[-1], u), starts[-1]])
+        ctl.observe(Transition(k * DT, x, u, x_next, np.zeros(3)))
+        got_u = ctl.learner.samples[-1][1]
+        np.testing.assert_array_equal(got_u[4:], starts[-1])  # the context: f at the start
+        np.testing.assert_allclose(got_u[:4], LAG.mean(starts[-1], u), rtol=1e-15)
+        x = x_next
+    assert np.abs(starts[2] - starts[0]).max() > 1e-4  # the motors moved: a real check

@@ -248,7 +248,8 @@ class MotorStateModel:
         b[:, :NX] = beta * b_mean
         b[:, NX:] = self._gain_end
         c = np.zeros((n, NX_MOTOR))
-        # The base's c_x = x⁺ − A x − B f̄ at the points; f⁺ is linear in (f, u): no constant.
+        # The base's c_x = x⁺ − A x − B (its input) at the points; f⁺ is linear in (f, u): no
+        # constant.
         c[:, :NX] = c_x
         return a, b, c
 

@@ -7,9 +7,10 @@ before anything is built, so this module imports no torch (a test holds it to th
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from types import MappingProxyType
 
 from mpc_pinn.control.mpc import MPCSettings, ObserverConfig
 from mpc_pinn.errors import ConfigError
@@ -99,7 +100,7 @@ class LearnerConfig:
         monitor_blocks: Blocks of fresh data per test of the monitor (disjoint groups).
         monitor_confidence: One-sided confidence with which the live network must be worse
             than the frozen one for the monitor to fall back.
-        reset_at_s: Times (s, counting one control period per accepted sample) at which
+        reset_at_s: Times (s, counting one control period per sample offered) at which
             the learner starts again from the frozen network, weights, optimiser and CBP
             state (the continual-learning study's reset arm); empty: never.
         max_speed: Samples with |v| above this (m/s) are refused as absurd.
@@ -216,12 +217,13 @@ class LearnerConfig:
 LOOP_TARGET_WINDOW = 8
 
 
-#: The closed loop's gate: blocks of 10 samples (2 windows of 8 each), looks after 2, 4 and 6
-#: blocks, 70% one-sided confidence over the three looks. Learning in changing wind gains more
-#: from a candidate going live soon than it loses to one that is no better going live.
-LOOP_GATE: dict[str, Any] = {
+#: The closed loop's gate and monitor (values in the README's tuning table). The monitor
+#: tests groups of 24 blocks (5 s) at 99.9%: about 12 tests a minute, so a live network as good
+#: as the frozen one falls back spuriously about once in 80 minutes.
+LOOP_GATE: Mapping[str, int | float] = MappingProxyType({
     "gate_block": 10, "gate_min_blocks": 2, "gate_max_blocks": 6, "gate_confidence": 0.7,
-}  # fmt: skip
+    "monitor_blocks": 24, "monitor_confidence": 0.999,
+})  # fmt: skip
 
 
 def loop_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
@@ -255,7 +257,8 @@ class PINNConfig:
             period beside the period's mean thrust (the checkpoint widened with zero weights
             on them, :meth:`~mpc_pinn.learning.network.PINN.with_context`), so that learning
             can represent a motor constant that is off; needs a model with motor states
-            (``[model] motor_tau_s`` > 0).
+            (``[model] motor_tau_s`` > 0). With the default ``velocity`` Jacobian the MPC sees
+            the context's effect in the affine term only, like the thrusts'.
     """
 
     checkpoint: str = ""

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from mpc_pinn.control.prediction import NominalModel
-from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.learning.adam import UnitAdam, UnitAdamSnapshot
 from mpc_pinn.learning.cbp import CbpSnapshot, ContinualBackprop, dead_unit_fraction
 from mpc_pinn.learning.config import LearnerConfig, Mode
@@ -142,7 +142,7 @@ class _Windows:
 
     def __init__(self) -> None:
         self.x: list[np.ndarray] = []  # (k, 13) states
-        self.u: list[np.ndarray] = []  # (k, 4) thrusts
+        self.u: list[np.ndarray] = []  # (k, nu): thrusts, then any context
         self.target: list[np.ndarray] = []  # (13,) mean derivative target (y − x) / T
         self.nominal: list[np.ndarray] = []  # (k, 13) nominal mean derivatives
         self.first: list[int] = []  # stream index of the window's first sample
@@ -151,11 +151,33 @@ class _Windows:
         return len(self.x)
 
     def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """As float64 tensors: x (W, k, 13), u (W, k, 4), target (W, 13), nominal (W, k, 13)."""
+        """As float64 tensors: x (W, k, 13), u (W, k, nu), target (W, 13), nominal (W, k, 13)."""
         return tuple(
             torch.as_tensor(np.asarray(a), dtype=torch.float64)
             for a in (self.x, self.u, self.target, self.nominal)
         )
+
+
+def sample_refusal(
+    x: np.ndarray, u: np.ndarray, y: np.ndarray, nu: int, config: LearnerConfig
+) -> str:
+    """Why a sample (x (13,), u (nu,), next state y (13,)) is absurd, or "" if it is not.
+
+    One check for every learner and for ``pinn-online-kf``'s filter, which skips what the
+    learner refuses: shapes, finiteness, speed over ``config.max_speed`` (m/s), a position step
+    over ``config.max_step_change`` (m), a next quaternion off unit norm.
+    """
+    if x.shape != (13,) or y.shape != (13,) or u.shape != (nu,):
+        return f"bad shapes {x.shape}, {u.shape}, {y.shape}"
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+        return "non-finite values"
+    if max(np.abs(x[7:10]).max(), np.abs(y[7:10]).max()) > config.max_speed:
+        return f"speed over {config.max_speed} m/s"
+    if np.abs(y[0:3] - x[0:3]).max() > config.max_step_change:
+        return f"position jumped by more than {config.max_step_change} m in one step"
+    if abs(np.linalg.norm(y[3:7]) - 1.0) > 1e-3:
+        return "next quaternion not of unit norm"
+    return ""
 
 
 class Reservoir:
@@ -320,7 +342,7 @@ class OnlineLearner(Learner):
         return len(self._pending) >= self.config.batch_samples
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state of one sample from the live network; x (13,), u (4,)."""
+        """Next state of one sample from the live network; x (13,), u (nu,)."""
         net = self._live
         nominal = None
         if net.structure is Structure.RESIDUAL:
@@ -336,13 +358,15 @@ class OnlineLearner(Learner):
         """Take one sample without training; False if it was refused as NaN or absurd.
 
         Samples are taken as consecutive control steps: each completes the window of the last
-        ``target_window`` ones. A refused sample breaks the stream (no window spans it). The
-        first refusal is logged, later ones only counted (:meth:`summary`).
+        ``target_window`` ones. A refused sample (:func:`sample_refusal`) breaks the stream: no
+        window spans it, and it takes a stream index, so no block of the gate spans it either.
+        The first refusal is logged, later ones only counted (:meth:`summary`).
         """
         x, u, x_next = (np.asarray(a, dtype=float) for a in (x, u, x_next))
-        reason = self._refusal(x, u, x_next)
+        reason = sample_refusal(x, u, x_next, self._nu, self.config)
         if reason:
             self.stats["refused"] += 1
+            self._count += 1  # the stream index counts it: no block spans the gap
             self._recent.clear()
             if self.stats["refused"] == 1:
                 log.warning(
@@ -408,7 +432,7 @@ class OnlineLearner(Learner):
         return fresh
 
     def plasticity(self, x: np.ndarray, u: np.ndarray) -> dict[str, float]:
-        """Plasticity of the live network on a probe batch x (n, 13), u (n, 4).
+        """Plasticity of the live network on a probe batch x (n, 13), u (n, nu).
 
         Dead-unit fraction (units zero on every probe sample), the effective rank of the last
         hidden layer's features (Roy & Vetterli: exp of the entropy of the normalised singular
@@ -439,20 +463,6 @@ class OnlineLearner(Learner):
         }
 
     # ------------------------------------------------------------------------------------------
-    def _refusal(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> str:
-        if x.shape != (13,) or y.shape != (13,) or u.shape != (self._nu,):
-            return f"bad shapes {x.shape}, {u.shape}, {y.shape}"
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
-            return "non-finite values"
-        c = self.config
-        if max(np.abs(x[7:10]).max(), np.abs(y[7:10]).max()) > c.max_speed:
-            return f"speed over {c.max_speed} m/s"
-        if np.abs(y[0:3] - x[0:3]).max() > c.max_step_change:
-            return f"position jumped by more than {c.max_step_change} m in one step"
-        if abs(np.linalg.norm(y[3:7]) - 1.0) > 1e-3:
-            return "next quaternion not of unit norm"
-        return ""
-
     def _update(self, batch: _Windows) -> None:
         """Test on the batch (gate and monitor), train on it, propose a candidate."""
         c = self.config
@@ -636,6 +646,11 @@ class OnlineLearner(Learner):
     def _seed_replay(self, x: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
         """Offer a contiguous stream of samples to the reservoir as windows."""
         k, n = self._k, len(x)
+        if u.ndim != 2 or u.shape[1] != self._nu:
+            raise ConfigError(
+                f"replay_seed inputs must be (n, {self._nu}) (thrusts, then the network's "
+                f"context), got {u.shape}"
+            )
         if n < k:
             return
         xt, ut, yt = (torch.as_tensor(a, dtype=torch.float64) for a in (x, u, y))

@@ -108,7 +108,7 @@ class CollocationPool:
     Args:
         net: Network whose nominal model gives the targets.
         x: States, (n, 13).
-        u: Thrusts, (n, 4).
+        u: Inputs, (n, nu): thrusts (N), then any context.
     """
 
     def __init__(self, net: PINN, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -165,7 +165,7 @@ class PrecomputedDerivativeLoss:
     Args:
         net: The network (its normalisation buffers and structure; not its weights).
         x: States, (..., n, 13).
-        u: Thrusts, (..., n, 4).
+        u: Inputs, (..., n, nu): thrusts (N), then any context.
         target: Derivative targets, (..., n, 13).
         nominal_derivative: The nominal derivatives (``residual``), (..., n, 13).
     """
@@ -215,9 +215,9 @@ class WindowedDerivativeLoss:
 
     Args:
         net: The network (its normalisation buffers and structure; not its weights).
-        windows: (x (..., W, k, 13), u (..., W, k, 4), target (..., W, 13), nominal
+        windows: (x (..., W, k, 13), u (..., W, k, nu), target (..., W, 13), nominal
             derivatives (..., W, k, 13)), or None.
-        points: (x (..., P, 13), u (..., P, 4), target (..., P, 13), nominal derivatives
+        points: (x (..., P, 13), u (..., P, nu), target (..., P, 13), nominal derivatives
             (..., P, 13)), or None.
     """
 

@@ -53,7 +53,7 @@ from mpc_pinn.learning.config import (
     PINNSettings,
 )
 from mpc_pinn.learning.head import KalmanHead
-from mpc_pinn.learning.learner import Learner, make_learner, set_torch_threads
+from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
 from mpc_pinn.learning.pinn_model import PINNModel
 from mpc_pinn.vehicle.params import CrazyflieParams
@@ -92,8 +92,14 @@ class _PINNMixin:
         self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
     ) -> None:
         settings = self.checked_settings(settings)  # type: ignore[attr-defined]
-        model = self._setup_pinn(settings, dt, params)
+        model = self._setup_pinn(settings, dt)
         super().__init__(trajectory, params, dt, settings, model)  # type: ignore[call-arg]
+        if self.pinn.nu > NU and self.motor is None:
+            raise ConfigError(
+                f"controller {self.name!r}: a network with motor context (pinn.motor_context, "
+                f"or a checkpoint with context inputs) needs a model with motor states, but "
+                f"its motor constant is {params.motor_tau_s!r} s (set [model] motor_tau_s)"
+            )
         self._frozen_pinn: PINNModel | None = None
         if self.settings.record_prediction_error:
             self._frozen_pinn = PINNModel(
@@ -106,7 +112,7 @@ class _PINNMixin:
         if self.learn:
             self.learner = make_learner(self.pinn.net, self.settings.learner)
 
-    def _setup_pinn(self, settings: PINNSettings, dt: float, params: CrazyflieParams) -> PINNModel:
+    def _setup_pinn(self, settings: PINNSettings, dt: float) -> PINNModel:
         """The PINN model of ``settings`` (the learner comes once the MPC is built)."""
         mpc = settings.mpc
         set_torch_threads(settings.learner.torch_threads if self.learn else 1)
@@ -126,18 +132,11 @@ class _PINNMixin:
                 f"{mpc.integrator!r} and mpc.model_substeps = {mpc.model_substeps} cannot change "
                 "it"
             )
-        if settings.pinn.motor_context:
-            if not params.motor_tau_s > 0:
-                raise ConfigError(
-                    f"controller {self.name!r}: pinn.motor_context needs a model with motor "
-                    f"states, but its motor constant is {params.motor_tau_s!r} s (set [model] "
-                    "motor_tau_s)"
-                )
+        if settings.pinn.motor_context and not net.context:
             net = net.with_context()
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
-        self._sample_taken = True  # whether the learner took the last step (not absurd)
         self.pinn = PINNModel(
             net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal,
             settings.pinn.jacobian_backend,
@@ -179,7 +178,7 @@ class _PINNMixin:
             return
         sample = self._learning_sample(transition)  # before the observer moves
         super().observe(transition)  # type: ignore[misc]
-        self._sample_taken = self.learner.push(sample.x, sample.u, sample.x_next)
+        self.learner.push(sample.x, sample.u, sample.x_next)
 
     def _record_prediction_error(self, transition: Transition) -> None:
         """Velocity errors of the network in use and of the frozen one on the step just flown.
@@ -220,7 +219,7 @@ class _PINNMixin:
         """
         if self.pinn.nu == NU:
             return thrust
-        assert self.motor is not None  # motor_context needs motor states (_setup_pinn)
+        assert self.motor is not None  # __init__ refuses context without motor states
         return np.concatenate((thrust, self.motor.thrust_at_step))
 
     def summary(self) -> dict[str, Any]:
@@ -336,7 +335,9 @@ class PINNOnlineKFController(PINNController):
         phi = np.append(hidden[-1].double().numpy(), 1.0)
         change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u[:NU])
         y = np.concatenate((change[VEL], change[OMEGA])) / self.dt
-        if self.head.update(phi, y, usable=self._sample_taken):
+        absurd = sample_refusal(sample.x, sample.u, sample.x_next, self.pinn.nu,
+                                self.settings.learner)  # fmt: skip
+        if self.head.update(phi, y, usable=not absurd):
             theta = self.head.theta
             rows = list(RESIDUAL_ROWS)
             last = self._net.linears[-1]
