@@ -68,6 +68,19 @@ def casadi_augmented(lag: MotorLag) -> ca.Function:
     return ca.Function("aug", [z, u], [z_next, ca.jacobian(z_next, z), ca.jacobian(z_next, u)])
 
 
+def central_differences(
+    model: MotorStateModel, z: np.ndarray, u: np.ndarray, h: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Central differences of ``model.step`` in the motor states (17, 4) and commands (17, 4)."""
+    fd_f = np.stack(
+        [(model.step(z + h * e, u) - model.step(z - h * e, u)) / (2 * h)
+         for e in np.eye(17)[13:]], axis=1)  # fmt: skip
+    fd_u = np.stack(
+        [(model.step(z, u + h * e) - model.step(z, u - h * e)) / (2 * h)
+         for e in np.eye(4)], axis=1)  # fmt: skip
+    return fd_f, fd_u
+
+
 def test_motor_state_model_linearisation_is_the_exact_jacobian(base) -> None:
     model = MotorStateModel(base, LAG)
     assert isinstance(model, PredictionModel) and model.nx == 17 and base.nx == 13
@@ -86,12 +99,7 @@ def test_motor_state_model_linearisation_is_the_exact_jacobian(base) -> None:
         )
     # Central differences of the wrapper's own step in the motor and command directions.
     h, k = 1e-7, 5
-    fd_f = np.stack(
-        [(model.step(zs[k] + h * e, us[k]) - model.step(zs[k] - h * e, us[k])) / (2 * h)
-         for e in np.eye(17)[13:]], axis=1)  # fmt: skip
-    fd_u = np.stack(
-        [(model.step(zs[k], us[k] + h * e) - model.step(zs[k], us[k] - h * e)) / (2 * h)
-         for e in np.eye(4)], axis=1)  # fmt: skip
+    fd_f, fd_u = central_differences(model, zs[k], us[k], h)
     # Rounding eps/h: 2.3e-10 and 5.8e-10 relative measured; 1e-8 leaves some 20 times that.
     np.testing.assert_allclose(a[k][:, 13:], fd_f, rtol=0, atol=1e-8 * np.abs(fd_f).max())
     np.testing.assert_allclose(b[k], fd_u, rtol=0, atol=1e-8 * np.abs(fd_u).max())
@@ -272,32 +280,35 @@ def test_motor_estimate_runs_the_commands_through_the_nominal_lag() -> None:
     )
 
 
+class RecordingLearner:
+    """Stands in for a controller's learner: keeps every sample pushed, hands out nothing."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[np.ndarray, ...]] = []
+
+    def push(self, x, u, x_next) -> bool:
+        self.samples.append((x, u, x_next))
+        return True
+
+    def poll(self):
+        return None
+
+    def summary(self) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
 def test_the_learner_gets_the_effective_thrust_with_motor_states() -> None:
     from mpc_pinn.learning.config import PINNOnlineDOBSettings
     from mpc_pinn.learning.pinn_mpc import PINNOnlineDOBController
-
-    class Recorder:
-        def __init__(self) -> None:
-            self.samples: list[tuple[np.ndarray, ...]] = []
-
-        def push(self, x, u, x_next) -> bool:
-            self.samples.append((x, u, x_next))
-            return True
-
-        def poll(self):
-            return None
-
-        def summary(self) -> dict:
-            return {}
-
-        def close(self) -> None:
-            pass
 
     params = CrazyflieParams(motor_tau_s=0.05)
     sync = dataclasses.replace(PINNOnlineDOBSettings().learner, mode="sync")
     ctl = PINNOnlineDOBController(Hover(), params, DT, PINNOnlineDOBSettings(learner=sync))
     ctl.learner.close()
-    ctl.learner = Recorder()
+    ctl.learner = RecordingLearner()
     assert isinstance(ctl.model, MotorStateModel) and ctl.model.base is ctl.pinn
     x = make_state(pos=[0.1, 0.0, 1.0], vel=[0.0, 0.2, 0.0])
     ctl.reset(0.0, x)
@@ -462,12 +473,7 @@ def test_the_motor_context_chains_into_the_motor_state_jacobian(backend: str) ->
         )
         # The motor columns of A and the command columns of B: central differences of the
         # whole step, so the context's own path (f as an input, not only through f̄) counts.
-        fd_f = np.stack(
-            [(model.step(zs[k] + h * e, us[k]) - model.step(zs[k] - h * e, us[k])) / (2 * h)
-             for e in np.eye(17)[13:]], axis=1)  # fmt: skip
-        fd_u = np.stack(
-            [(model.step(zs[k], us[k] + h * e) - model.step(zs[k], us[k] - h * e)) / (2 * h)
-             for e in np.eye(4)], axis=1)  # fmt: skip
+        fd_f, fd_u = central_differences(model, zs[k], us[k], h)
         np.testing.assert_allclose(a[k][:, 13:], fd_f, rtol=0, atol=1e-6 * np.abs(fd_f).max())
         np.testing.assert_allclose(b[k], fd_u, rtol=0, atol=1e-6 * np.abs(fd_u).max())
     # Without the context's own term the motor columns would be (1 − β) B₁ only: they differ.
@@ -496,23 +502,6 @@ def test_the_motor_context_is_the_estimate_at_the_start_of_the_step_it_belongs_t
     from mpc_pinn.learning.config import PINNOnlineSettings
     from mpc_pinn.learning.pinn_mpc import PINNOnlineController
 
-    class Recorder:
-        def __init__(self) -> None:
-            self.samples: list[tuple[np.ndarray, ...]] = []
-
-        def push(self, x, u, x_next) -> bool:
-            self.samples.append((x, u, x_next))
-            return True
-
-        def poll(self):
-            return None
-
-        def summary(self) -> dict:
-            return {}
-
-        def close(self) -> None:
-            pass
-
     params = CrazyflieParams(motor_tau_s=0.05)
     settings = PINNOnlineSettings(
         learner=dataclasses.replace(PINNOnlineSettings().learner, mode="sync"),
@@ -520,7 +509,7 @@ def test_the_motor_context_is_the_estimate_at_the_start_of_the_step_it_belongs_t
     )
     ctl = PINNOnlineController(Hover(), params, DT, settings)
     ctl.learner.close()
-    ctl.learner = Recorder()
+    ctl.learner = RecordingLearner()
     assert ctl.pinn.nu == 8 and ctl.model.base is ctl.pinn
     x = make_state(pos=[0.1, 0.0, 1.0], vel=[0.0, 0.2, 0.0])
     ctl.reset(0.0, x)
