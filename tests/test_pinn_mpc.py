@@ -249,3 +249,6 @@ def test_prediction_errors_are_recorded_for_the_live_and_the_frozen_network() ->
     assert live[0] == frozen[0]
     late = slice(len(live) // 2, None)
     assert np.sqrt(np.mean(live[late] ** 2)) < 0.7 * np.sqrt(np.mean(frozen[late] ** 2))
+    s = log.controller_summary
+    for key in ("live_vel_err_mps", "frozen_vel_err_mps", "true_live_vel_err_mps"):
+        assert s[f"{key}_rms"] == pytest.approx(np.sqrt(np.mean(log.info[key] ** 2)), rel=1e-9)

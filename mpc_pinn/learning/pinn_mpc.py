@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import logging
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -108,6 +109,9 @@ class _PINNMixin:
             )  # fmt: skip
             for key in _PREDICTION_ERRORS:
                 self._info[key] = float("nan")  # type: ignore[attr-defined]
+        # Sums of squares and counts of the recorded errors over the flight (the summary's RMS).
+        self._error_sums = dict.fromkeys(_PREDICTION_ERRORS, 0.0)
+        self._error_counts = dict.fromkeys(_PREDICTION_ERRORS, 0)
         # The learner last, so that a settings error above leaves no worker running.
         if self.learn:
             self.learner = make_learner(self.pinn.net, self.settings.learner)
@@ -197,8 +201,12 @@ class _PINNMixin:
             if x is None or x_next is None:
                 continue
             for name, model in (("live", self.pinn), ("frozen", self._frozen_pinn)):
-                err = model.step(x, thrust)[VEL] - x_next[VEL]
-                info[f"{prefix}{name}_vel_err_mps"] = float(np.linalg.norm(err))
+                err = float(np.linalg.norm(model.step(x, thrust)[VEL] - x_next[VEL]))
+                key = f"{prefix}{name}_vel_err_mps"
+                info[key] = err
+                if math.isfinite(err):
+                    self._error_sums[key] += err * err
+                    self._error_counts[key] += 1
 
     def _learning_sample(self, transition: Transition) -> Transition:
         """What the learner is given of a step: the measured step with the thrust that acted.
@@ -223,8 +231,16 @@ class _PINNMixin:
         return np.concatenate((thrust, self.motor.thrust_at_step))
 
     def summary(self) -> dict[str, Any]:
-        """MPC counts plus the learner's updates, acceptances, rejections, update times."""
+        """MPC counts plus the learner's updates, acceptances, rejections, update times.
+
+        With ``record_prediction_error``, also the flight's RMS of each recorded velocity
+        error (``<key>_rms``, m/s; NaN if none was recorded).
+        """
         out = super().summary()  # type: ignore[misc]
+        if self._frozen_pinn is not None:
+            for key, total in self._error_sums.items():
+                n = self._error_counts[key]
+                out[f"{key}_rms"] = math.sqrt(total / n) if n else float("nan")
         if self.learner is None:
             return out
         try:
