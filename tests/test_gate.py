@@ -96,7 +96,7 @@ def test_a_trial_handles_several_looks_in_one_batch_and_rejects_nan() -> None:
     trial.add(np.full(4, -1.0), np.array([0, 1, 3, 4]))
     assert trial.verdict() is None  # two blocks only
     trial.add(np.array([np.nan, -1.0]), np.array([6, 7]))
-    assert trial.verdict() is Verdict.REJECT
+    assert trial.verdict() is Verdict.REJECT and np.isnan(trial.summary()["lower"])
     # Ten blocks at once: looks at 3 and 5 blocks, and the first one already decides.
     many = Trial(span=3, window=1, min_blocks=3, max_blocks=5, confidence=0.9)
     first = np.array([3 * b + i for b in range(10) for i in (0, 1)])

@@ -173,7 +173,8 @@ def test_a_rejection_after_an_acceptance_rolls_back_to_the_accepted_state(windy:
     A sound learning rate until a candidate is accepted, then one that wrecks every update.
     """
     torch.manual_seed(0)
-    cfg = LearnerConfig(iterations=40, batch_samples=25, lr=5e-3)
+    # No monitor: a fallback would restore the start's snapshot, not the accepted one.
+    cfg = LearnerConfig(iterations=40, batch_samples=25, lr=5e-3, monitor=False)
     learner = OnlineLearner(PINN("residual"), cfg)
     i = 0
     while learner.stats["accepted"] == 0 and i < len(windy):

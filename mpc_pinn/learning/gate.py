@@ -168,6 +168,7 @@ class Trial:
             self._next += 1
             upto = means[: self._n]
             if not np.all(np.isfinite(upto)):
+                self.bounds = (math.nan, math.nan)
                 return Verdict.REJECT  # a candidate that predicts NaN is worse than any
             self.bounds = mean_bounds(upto, self.look_confidence)
             if self.bounds[1] < 0.0:
