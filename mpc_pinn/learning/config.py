@@ -226,7 +226,15 @@ LOOP_GATE: Mapping[str, int | float] = MappingProxyType({
 })  # fmt: skip
 
 
-def loop_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
+#: Adam's learning rate of the closed loop's learning (``pinn-online``, ``pinn-online-adam``),
+#: chosen on tuning seeds 1-9 of square_real and lemniscate_real (``mpc-pinn sweep
+#: square_real lemniscate_real --seeds 1-9 --controllers pinn-online --set
+#: learner.lr=0.0005,0.001,0.002 --set learner.iterations=10,20``, README): a quarter of the
+#: paper's 2e-3; smaller steps track better under sensor noise.
+LOOP_LR = 5e-4
+
+
+def loop_learner_config(cbp: bool = True, lr: float = LOOP_LR) -> LearnerConfig:
     """The closed loop's learning: 10 windows per update, 20 iterations, emulated latency.
 
     The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds (README): more frequent,
@@ -234,7 +242,7 @@ def loop_learner_config(cbp: bool = True, lr: float = 2e-3) -> LearnerConfig:
     :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. The gate
     (:data:`LOOP_GATE`) was chosen on tuning seeds 1-3 of the realistic and windy scenarios
     (``mpc-pinn sweep ... --set learner.gate_block=10,12 --set learner.gate_confidence=0.7,0.8``,
-    README). ``lr`` is Adam's learning rate (the paper's 2e-3 by default).
+    README). ``lr`` is Adam's learning rate (:data:`LOOP_LR` by default).
     """
     return LearnerConfig(
         batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode=Mode.EMULATED,
