@@ -91,6 +91,30 @@ def test_the_trials_error_rate_holds_over_its_looks() -> None:
     assert 0.04 < passed / trials <= 0.1 < 0.15 < naive / trials
 
 
+def pass_rate(rho: float, trials: int = 4000) -> float:
+    """How often the loop's gate (looks at 2, 4, 6 blocks, 0.7 over them) accepts a candidate
+    no better than the live network, with block means AR(1)-correlated by ``rho``."""
+    rng = np.random.default_rng(5)
+    passed = 0
+    for _ in range(trials):
+        e = rng.normal(0.0, 1.0, 6)
+        d = np.empty(6)
+        d[0] = e[0]
+        for i in range(1, 6):
+            d[i] = rho * d[i - 1] + np.sqrt(1 - rho * rho) * e[i]
+        trial = Trial(span=2, window=1, min_blocks=2, max_blocks=6, confidence=0.7)
+        trial.add(d, 2 * np.arange(6))
+        passed += trial.verdict() is Verdict.ACCEPT
+    return passed / trials
+
+
+def test_correlated_blocks_push_the_loop_gates_error_rate_to_its_nominal_and_past() -> None:
+    """Independent blocks: below the nominal 30% (19% measured); correlated 0.3 and 0.5 from
+    block to block, as wind and estimation errors carry over: 28% and 33%."""
+    independent, some, more = pass_rate(0.0), pass_rate(0.3), pass_rate(0.5)
+    assert independent < 0.22 < some < 0.3 < more < 0.36
+
+
 def test_a_trial_handles_several_looks_in_one_batch_and_rejects_nan() -> None:
     trial = Trial(span=3, window=1, min_blocks=3, max_blocks=5, confidence=0.9)
     trial.add(np.full(4, -1.0), np.array([0, 1, 3, 4]))

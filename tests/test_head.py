@@ -30,24 +30,31 @@ def test_the_head_converges_to_the_true_weights_and_follows_a_change() -> None:
     assert np.abs(head.theta[:, -1] - changed[:, -1]).max() < 0.3
 
 
-def test_the_heads_covariance_is_calibrated() -> None:
-    """Its P is about the spread of its error, though each sample is in k measurements.
-
-    Static weights, negligible process noise, r the true variance of a window mean: the errors
-    over repeated runs divided by sqrt(P) have about unit spread (0.81 measured; with each
-    sliding measurement counted at variance r instead of k r, 1.59: P k times too small).
-    """
+def error_spread(r: float, k: int = 4, sd: float = 0.3, runs: int = 40) -> float:
+    """Spread of (Θ − truth) / sqrt(P) over repeated runs: static weights, negligible q."""
     rng = np.random.default_rng(1)
-    m, n, k, sd = 6, 5, 4, 0.3
+    m, n = 6, 5
     truth = rng.normal(0.0, 1.0, (m, n))
     z = []
-    for _ in range(40):
-        head = KalmanHead(np.zeros((m, n)), np.ones(m), 1e-12, sd**2 / k, 1.0, window=k)
+    for _ in range(runs):
+        head = KalmanHead(np.zeros((m, n)), np.ones(m), 1e-12, r, 1.0, window=k)
         for _ in range(200):
             phi = np.append(rng.uniform(0.0, 2.0, n - 1), 1.0)
             head.update(phi, truth @ phi + rng.normal(0.0, sd, m))
         z.append((head.theta - truth) / np.sqrt(np.diag(head._p))[None, :])
-    assert 0.7 < float(np.std(z)) < 1.1
+    return float(np.std(z))
+
+
+def test_the_heads_covariance_is_calibrated() -> None:
+    """Its P is about the spread of its error, though each sample is in k measurements.
+
+    With r the true variance of a window mean the errors over sqrt(P) have about unit spread;
+    with each sliding measurement counted at one window's variance (r / k here, since the
+    filter multiplies by k) P is too small and the spread far above 1.
+    """
+    k, sd = 4, 0.3
+    calibrated, overconfident = error_spread(sd**2 / k), error_spread(sd**2 / k / k)
+    assert 0.7 < calibrated < 1.1 and overconfident > 1.4
 
 
 def test_the_head_skips_bad_samples_and_restarts_from_a_new_layer() -> None:

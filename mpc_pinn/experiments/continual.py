@@ -77,7 +77,7 @@ from mpc_pinn.experiments.registry import (
 from mpc_pinn.experiments.runner import check_scenario, run
 from mpc_pinn.experiments.stats import bootstrap_mean_ci, paired
 from mpc_pinn.experiments.studies import DETERMINISTIC
-from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, sweep
+from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.tables import apply_overrides, has_key
 from mpc_pinn.world.scenario import Scenario, load_scenario
@@ -300,10 +300,6 @@ def stream_regime_changes(durations: Sequence[float], events: Sequence[float]) -
 # ---------------------------------------------------------------------------------------------
 
 
-def _spelled(value: Any) -> str:
-    return str(value).lower() if isinstance(value, bool) else str(value)
-
-
 def _grid(keys: Sequence[str], swept: Mapping[str, Sequence[Any]]) -> list[dict[str, Any]]:
     """Every combination of the swept ``keys``' values (one empty one without keys)."""
     keys = sorted(keys)
@@ -312,7 +308,7 @@ def _grid(keys: Sequence[str], swept: Mapping[str, Sequence[Any]]) -> list[dict[
 
 
 def _label(arm: str, values: Mapping[str, Any]) -> str:
-    return " ".join([arm, *(f"{k}={_spelled(v)}" for k, v in sorted(values.items()))])
+    return " ".join([arm, *(f"{k}={spelled(v)}" for k, v in sorted(values.items()))])
 
 
 def check_arms(names: Sequence[str], known: Mapping[str, Any], option: str) -> list[str]:

@@ -52,7 +52,7 @@ IN_FLIGHT_PER_WORKER = 2
 SweepProgress = Callable[[int, int, dict[str, Any]], None]
 
 
-def _spelled(value: Any) -> str:
+def spelled(value: Any) -> str:
     """A setting's value as ``--set`` takes it (booleans as true / false)."""
     return str(value).lower() if isinstance(value, bool) else str(value)
 
@@ -94,7 +94,7 @@ class Task:
         if self.label:
             return self.label
         values = dict(self.overrides)
-        return " ".join([self.controller, *(f"{k}={_spelled(values[k])}" for k in self.swept)])
+        return " ".join([self.controller, *(f"{k}={spelled(values[k])}" for k in self.swept)])
 
     @property
     def settings_json(self) -> str:

@@ -217,9 +217,10 @@ class LearnerConfig:
 LOOP_TARGET_WINDOW = 8
 
 
-#: The closed loop's gate and monitor (values in the README's tuning table). The monitor
-#: tests groups of 24 blocks (5 s) at 99.9%: about 12 tests a minute, so a live network as good
-#: as the frozen one falls back spuriously about once in 80 minutes.
+#: The closed loop's gate and monitor. The gate's values were chosen on tuning seeds (the
+#: README's "Choosing the gate"). The monitor's were set, not tuned: groups of 24 blocks (5 s)
+#: at 99.9%, about 12 tests a minute, so a live network as good as the frozen one falls back
+#: spuriously about once in 80 minutes.
 LOOP_GATE: Mapping[str, int | float] = MappingProxyType({
     "gate_block": 10, "gate_min_blocks": 2, "gate_max_blocks": 6, "gate_confidence": 0.7,
     "monitor_blocks": 24, "monitor_confidence": 0.999,
@@ -240,9 +241,8 @@ def loop_learner_config(cbp: bool = True, lr: float = LOOP_LR) -> LearnerConfig:
     The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds (README): more frequent,
     smaller updates than the paper's 100 / 200 follow the wind better. Windows of
     :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. The gate
-    (:data:`LOOP_GATE`) was chosen on tuning seeds 1-3 of the realistic and windy scenarios
-    (``mpc-pinn sweep ... --set learner.gate_block=10,12 --set learner.gate_confidence=0.7,0.8``,
-    README). ``lr`` is Adam's learning rate (:data:`LOOP_LR` by default).
+    and monitor are :data:`LOOP_GATE`. ``lr`` is Adam's learning rate (:data:`LOOP_LR` by
+    default).
     """
     return LearnerConfig(
         batch_samples=10, iterations=20, lr=lr, cbp=cbp, mode=Mode.EMULATED,

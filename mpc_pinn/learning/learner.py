@@ -304,7 +304,7 @@ class OnlineLearner(Learner):
             else None
         )  # fmt: skip
         self._k = c.target_window
-        self._nu = NU + getattr(net, "context", 0)  # input columns: thrusts, then context
+        self._nu = net.n_inputs_u  # input columns: thrusts, then context
         self._replay = Reservoir(c.replay_capacity, self._rng, self._k, self._nu)
         if replay_seed is not None:
             self._seed_replay(*(np.asarray(a, dtype=float) for a in replay_seed))

@@ -16,6 +16,7 @@ import torch
 from mpc_pinn.learning.config import Disturbance
 from mpc_pinn.learning.network import PINN, Structure
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
+from mpc_pinn.vehicle.state import NU
 
 Vec3 = tuple[float, float, float]
 
@@ -80,10 +81,10 @@ def sample_collocation(
     vel = e.max_speed * (2 * torch.rand(m, 3, generator=gen, dtype=f64) - 1)
     rate = e.max_rate * (2 * torch.rand(m, 3, generator=gen, dtype=f64) - 1)
     x = torch.cat((pos, quat, vel, rate), dim=-1)
-    u = params.hover_thrust + e.thrust_dev * (2 * torch.rand(m, 4, generator=gen, dtype=f64) - 1)
-    width = 4 if anchors is None else anchors[1].shape[-1]
-    if width > 4:
-        u = torch.cat((u, u[:, : width - 4]), dim=-1)
+    u = params.hover_thrust + e.thrust_dev * (2 * torch.rand(m, NU, generator=gen, dtype=f64) - 1)
+    width = NU if anchors is None else anchors[1].shape[-1]
+    if width > NU:
+        u = torch.cat((u, u[:, : width - NU]), dim=-1)
     if n_anchor:
         assert anchors is not None
         ax_, au_ = anchors

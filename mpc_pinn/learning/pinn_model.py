@@ -275,7 +275,7 @@ class PINNModel:
         )
         self._g = net.output_map().numpy()
         #: Columns of ``u`` the model takes: the 4 thrusts, then the network's context.
-        self.nu = NU + getattr(net, "context", 0)
+        self.nu = _input_width(net)
         # Which of the inputs' (x, u) columns of the network's Jacobian the MPC sees.
         self._columns = np.zeros(NX + self.nu, dtype=bool)
         if self.jacobian is Jacobian.NETWORK:
@@ -305,10 +305,10 @@ class PINNModel:
                 ``exact_relu`` was asked for and ``net`` is not a ReLU :class:`PINN`.
         """
         self._structure = _structure(net)
-        if NU + getattr(net, "context", 0) != self.nu:
+        if _input_width(net) != self.nu:
             raise ConfigError(
                 f"PINNModel takes {self.nu} input columns (thrusts and context); the new "
-                f"network takes {NU + getattr(net, 'context', 0)}"
+                f"network takes {_input_width(net)}"
             )
         relu_pinn = isinstance(net, PINN) and net.activation is Activation.RELU
         if self._requested is JacobianBackend.EXACT_RELU and not relu_pinn:
@@ -492,6 +492,11 @@ def _structure(net: object) -> Structure:
             f"PINNModel network structure must be one of {[s.value for s in Structure]}, got "
             f"{net.structure!r}"
         ) from None
+
+
+def _input_width(net: object) -> int:
+    """Columns of ``u`` a network takes: the 4 thrusts, then a PINN's context (none for others)."""
+    return net.n_inputs_u if isinstance(net, PINN) else NU
 
 
 def _inputs(xs: np.ndarray, us: np.ndarray) -> torch.Tensor:
