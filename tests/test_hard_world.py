@@ -13,7 +13,8 @@ from mpc_pinn.control.controller import Transition
 from mpc_pinn.control.offset_free import OffsetFreeController
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.log import ESTIMATE_KEY
+from mpc_pinn.experiments.metrics import control_period_ms, summarize
 from mpc_pinn.experiments.registry import CONTROLLERS, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario, estimator_config, run
 from mpc_pinn.world.catalog import shipped_scenarios
@@ -86,6 +87,11 @@ def test_the_controller_sees_estimates_and_the_log_keeps_truth_measurement_estim
     err = np.linalg.norm(log.x[:, 0:3] - log.x_ref[:, 0:3], axis=1)[log.t >= 2.0 - 1e-9]
     assert s["pos_rmse_m"] == pytest.approx(np.sqrt(np.mean(err**2)))
     assert 0 < s["est_pos_rmse_m"] < 3e-3
+    # The estimate each step flew on is timed, and a control period costs it plus the step.
+    est = log.info[ESTIMATE_KEY]
+    assert est.shape == (n,) and np.all(est > 0)
+    np.testing.assert_allclose(control_period_ms(log), 1e3 * log.step_time_s + est)
+    assert s["control_ms_p50"] > s["step_ms_p50"] and s["estimate_ms_p50"] > 0
 
 
 def test_ideal_scenarios_keep_perfect_sensing() -> None:

@@ -178,6 +178,8 @@ def test_cli_bench_writes_split_step_times(tmp_path: Path) -> None:
     assert 0 < nominal["lin_ms"]["p50"] < nominal["step_ms"]["p50"]
     assert 0 < nominal["qp_ms"]["p50"] < nominal["step_ms"]["p50"]
     assert "lin_ms" not in b["controllers"]["pid"]
+    for e in b["controllers"].values():  # the control period: the estimate plus the step
+        assert e["control_ms"]["p50"] > e["step_ms"]["p50"] and e["estimate_ms"]["p50"] > 0
     qb = b["qp_backends"]
     # 1.19e-6 N measured (both to OSQP's 1e-4 tolerances, warm-started differently).
     assert qb["qps"] == 144 and qb["max_first_input_difference_n"] < 2e-5

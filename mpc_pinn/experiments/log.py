@@ -20,6 +20,11 @@ _ARRAYS = (
 )  # fmt: skip
 
 
+#: ``Log.info`` key of the runner's own per-step number: the wall time (ms) of the state
+#: estimate step k flew on (sensor read and estimator update).
+ESTIMATE_KEY = "estimate_ms"
+
+
 @dataclass
 class Log:
     """Record of a run of ``n`` control steps (``n + 1`` states).
@@ -43,7 +48,8 @@ class Log:
         applied_thrust: Mean thrust the motors produced per step, N, (n, 4).
         step_time_s: Wall time of each ``controller.step`` call, s, (n,).
         clipped: Motors clipped by the simulator per step, (n,).
-        info: Per-step numbers the controller reported, name -> (n,).
+        info: Per-step numbers the controller reported, name -> (n,), and the runner's
+            :data:`ESTIMATE_KEY`.
         crashed: Whether the run ended in a crash.
         crash_reason: Why it crashed.
         wall_time_s: Wall time of the whole closed loop, s.

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_pinn.experiments.log import Log
+from mpc_pinn.experiments.log import ESTIMATE_KEY, Log
 
 
 def position_error(log: Log) -> np.ndarray:
@@ -48,16 +48,25 @@ def summarize(log: Log) -> dict[str, Any]:
         "deadline_misses": int(np.count_nonzero(log.step_time_s > log.dt)),
         "motor_clips": int(log.clipped.sum()),
     }
-    for key, name in (("lin_ms", "lin_ms"), ("qp_ms", "qp_ms")):
+    for key in ("lin_ms", "qp_ms", ESTIMATE_KEY):
         if key in log.info:
-            out[f"{name}_p50"] = _pct(log.info[key], 50)
-            out[f"{name}_p99"] = _pct(log.info[key], 99)
+            out[f"{key}_p50"] = _pct(log.info[key], 50)
+            out[f"{key}_p99"] = _pct(log.info[key], 99)
+    if ESTIMATE_KEY in log.info:  # a control period's cost on the controller side
+        control_ms = control_period_ms(log)
+        out["control_ms_p50"] = _pct(control_ms, 50)
+        out["control_ms_p99"] = _pct(control_ms, 99)
     if "qp_iter" in log.info:
         out["qp_iter_p50"] = _pct(log.info["qp_iter"], 50)
         out["qp_iter_max"] = float(log.info["qp_iter"].max()) if log.n_steps else float("nan")
     out.setdefault("fallbacks", 0)
     out.update(log.controller_summary)
     return out
+
+
+def control_period_ms(log: Log) -> np.ndarray:
+    """Per step (ms): the state estimate the step flew on plus the controller's step."""
+    return log.step_time_s * 1e3 + log.info[ESTIMATE_KEY]
 
 
 def _rms(values: np.ndarray) -> float:

@@ -12,7 +12,7 @@ import numpy as np
 from mpc_pinn.control.controller import Controller, Transition
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
 from mpc_pinn.errors import ConfigError, InputError
-from mpc_pinn.experiments.log import Log, LogBuilder
+from mpc_pinn.experiments.log import ESTIMATE_KEY, Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
@@ -70,7 +70,7 @@ def run(
         scenario=scenario, controller=controller.name, controller_config=controller.settings
     )
     x0 = initial_state(scenario, params)
-    info_keys = tuple(controller.step_info())
+    info_keys = (*controller.step_info(), ESTIMATE_KEY)
     rec = LogBuilder(n, info_keys)
     rec.t[:] = t_grid
     rec.x_ref[:] = x_ref_all
@@ -95,7 +95,7 @@ def run(
         x = sim.reset(scenario.seed, x0)
         sensor.reset(np.random.default_rng(sensor_seed(scenario.seed)), 0.0, x)
         estimator.reset(0.0, x)
-        x_hat = _estimate(estimator, sensor, 0.0, rec, 0)
+        x_hat = _timed_estimate(estimator, sensor, 0.0, rec, 0)
         rec.x[0] = x
         controller.reset(0.0, x_hat)
         wall0 = time.perf_counter()
@@ -117,7 +117,7 @@ def run(
             x_next, info = sim.step(u)
             for i, x_sub in enumerate(info.states):
                 sensor.sample(t + (i + 1) * h, x_sub)
-            x_hat_next = _estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
+            x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
             try:
                 controller.observe(
                     Transition(
@@ -200,14 +200,21 @@ def sensor_seed(seed: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed).spawn(4)[3]
 
 
-def _estimate(
+def _timed_estimate(
     estimator: Estimator, sensor: Sensor, t: float, rec: LogBuilder, k: int
 ) -> np.ndarray:
-    """The estimate at ``t`` from the measurements available then; logs both at index ``k``."""
+    """The estimate at ``t`` from the measurements available then; logs both at index ``k``.
+
+    The estimator's wall time (ms) goes to ``info[ESTIMATE_KEY][k]``: the controller side's
+    cost of a control period is that of its estimate plus its step.
+    """
+    tic = time.perf_counter()
     measurements = sensor.read(t)
     if measurements:
         rec.y[k] = measurements[-1].as_vector()
     x_hat = check_state(estimator.update(t, measurements), "state estimate")
+    if k < rec.step_time_s.size:  # the estimate after the last step flies no step
+        rec.info[ESTIMATE_KEY][k] = 1e3 * (time.perf_counter() - tic)
     rec.x_est[k] = x_hat
     return x_hat
 
