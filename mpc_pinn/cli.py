@@ -380,7 +380,7 @@ def _bench(args: argparse.Namespace) -> int:
                                     **result})  # fmt: skip
     cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7), ("QP p50", 8),
             ("p99", 7), ("iter", 6), ("est p50", 9), ("+est p50", 10), ("p99", 7),
-            ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
+            ("obs p50", 9), ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
     width = max(18, *(len(n) + 2 for n in rows))
     print(f"{'controller':<{width}}" + "".join(f"{h:>{w}}" for h, w in cols) + "   (times in ms)")
     for name, e in rows.items():
@@ -396,11 +396,13 @@ def _bench(args: argparse.Namespace) -> int:
             line += " " * 37
         est, period = e["estimate_ms"], e["control_ms"]
         line += f"{est['p50']:>9.3f}{period['p50']:>10.2f}{period['p99']:>7.2f}"
+        line += f"{e['observe_ms']['p50']:>9.3f}"
         line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}{e['realtime_factor']:>7.1f}"
         print(line + ("  CRASHED" if e.get("crashed") else ""))
     print(
         "est: the state estimate a step flew on (sensor read, estimator update); +est: that "
-        "estimate plus the step, the controller side's cost of a control period"
+        "estimate plus the step; obs: the controller's observe after the step (observers, "
+        "Kalman head, and an emulated learner's training); misses: steps alone over a period"
     )
     if args.motor_tau_ms is not None:
         print(

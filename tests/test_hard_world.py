@@ -4,6 +4,7 @@ estimates only, the log keeps truth, measurement and estimate, and every shipped
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -13,7 +14,8 @@ from mpc_pinn.control.controller import Transition
 from mpc_pinn.control.offset_free import OffsetFreeController
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.log import ESTIMATE_KEY
+from mpc_pinn.experiments import runner as runner_module
+from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY
 from mpc_pinn.experiments.metrics import control_period_ms, summarize
 from mpc_pinn.experiments.registry import CONTROLLERS, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario, estimator_config, run
@@ -92,6 +94,51 @@ def test_the_controller_sees_estimates_and_the_log_keeps_truth_measurement_estim
     assert est.shape == (n,) and np.all(est > 0)
     np.testing.assert_allclose(control_period_ms(log), 1e3 * log.step_time_s + est)
     assert s["control_ms_p50"] > s["step_ms_p50"] and s["estimate_ms_p50"] > 0
+
+
+def test_each_step_is_filed_with_the_estimate_it_flew_on_and_its_own_observe(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A fake clock that only the estimator and observe move: the estimate at t = k dt takes
+    # k + 1 ms, the observe after step k 100 + k ms, so a value filed one index off shows.
+    clock = [0.0]
+    monkeypatch.setattr(runner_module, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
+    sc = scenario_from_dict(NOISY | {"duration_s": 0.5, "metric_start_s": 0.0})
+    dt = sc.sim.dt
+
+    class SlowEstimator:
+        def __init__(self, inner: Any) -> None:
+            self.inner = inner
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self.inner, name)
+
+        def update(self, t: float, measurements: Any) -> np.ndarray:
+            clock[0] += 1e-3 * (round(t / dt) + 1)
+            return self.inner.update(t, measurements)
+
+    class SlowObserver(PIDController):
+        def observe(self, transition: Transition) -> None:
+            clock[0] += 1e-3 * (100 + round(transition.t / dt))
+
+    make = runner_module.make_estimator
+    monkeypatch.setattr(
+        runner_module, "make_estimator", lambda *a, **kw: SlowEstimator(make(*a, **kw))
+    )
+    log = run(sc, SlowObserver)
+    k = np.arange(log.n_steps)
+    np.testing.assert_allclose(log.info[ESTIMATE_KEY], k + 1.0)
+    np.testing.assert_allclose(log.info[OBSERVE_KEY], 100.0 + k)
+    np.testing.assert_allclose(control_period_ms(log), k + 1.0)  # the steps take no time here
+
+
+def test_a_controller_may_not_report_the_runners_own_info_keys() -> None:
+    class Clash(PIDController):
+        def step_info(self) -> dict[str, float]:
+            return {OBSERVE_KEY: 0.0}
+
+    with pytest.raises(ValueError, match="observe_ms"):
+        run(load_scenario("square_wind").with_overrides(duration_s=0.2, metric_start_s=0.0), Clash)
 
 
 def test_ideal_scenarios_keep_perfect_sensing() -> None:

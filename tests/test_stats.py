@@ -220,9 +220,13 @@ def test_report_writes_markdown_and_figures(tmp_path: Path) -> None:
     diff = f"{100 * np.mean(DOB - BASE):+.2f} [{100 * t.low:+.2f}, {100 * t.high:+.2f}]"
     dob_row = next(ln for ln in lines if ln.startswith("| A | dob | 8 |"))
     assert diff in dob_row and f"{stats.gmean(DOB / BASE):.2f} [" in dob_row
-    assert "88% (7/8)" in dob_row and dob_row.endswith("| ** |")  # survives BH
+    assert "88% (7/8)" in dob_row and dob_row.endswith(r"| \*\* |")  # survives BH, escaped
     wide = next(ln for ln in lines if ln.startswith("| dob | "))  # the overview's row
-    assert wide.split(" | ")[1] == f"{x.mean():.2f} [{ci[0]:.2f}, {ci[1]:.2f}]<br>Δnominal {diff}**"
+    mark = r"\*\*"  # escaped: two bare ** in one cell would be emphasis
+    assert (
+        wide.split(" | ")[1]
+        == f"{x.mean():.2f} [{ci[0]:.2f}, {ci[1]:.2f}]<br>Δnominal {diff}{mark}"
+    )
     same_row = next(ln for ln in lines if ln.startswith("| A | same | 8 |"))
     assert same_row.endswith("|  |")
     assert "## Paired against nominal" in text and "## Paired against dob" in text

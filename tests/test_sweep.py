@@ -80,7 +80,8 @@ def test_dask_cluster_gives_the_rows_of_the_same_tasks_run_in_process(tmp_path: 
     dask = sweep(tasks, tmp_path / "dask", workers=2)
     # Every column but those that time the run on the wall clock.
     timed = wall_clock_columns(local.columns)
-    assert {"step_ms_p99", "qp_ms_p50", "task_wall_s"} <= set(timed)
+    assert {"step_ms_p99", "qp_ms_p50", "task_wall_s", "estimate_ms_p50", "control_ms_p99",
+            "observe_ms_p50"} <= set(timed)  # fmt: skip
     assert not {"pos_rmse_m", "sim_time_s", "qp_iter_max"} & set(timed)
     a = local.drop(columns=timed).sort_values("task_id").reset_index(drop=True)
     b = dask.drop(columns=timed)[a.columns].sort_values("task_id").reset_index(drop=True)

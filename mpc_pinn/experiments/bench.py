@@ -22,7 +22,7 @@ from mpc_pinn.control.mpc import MPCController, MPCSettings
 from mpc_pinn.control.prediction import MotorStateModel
 from mpc_pinn.control.qp import LTVQP
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.log import ESTIMATE_KEY
+from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY
 from mpc_pinn.experiments.metrics import control_period_ms, summarize
 from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
 from mpc_pinn.experiments.runner import run
@@ -55,8 +55,8 @@ def bench_controllers(
     compensates the lag; 0: the scenario's plant, controllers without motor states.
 
     Returns:
-        Per controller: step, linearisation, QP and state-estimate times, and the control
-        period's (estimate plus step), in ms (p50, p99, max, mean), QP
+        Per controller: step, linearisation, QP, state-estimate and ``observe`` times, and
+        the control period's (estimate plus step), in ms (p50, p99, max, mean), QP
         iterations, fallbacks, deadline misses, tracking RMSE, the real-time factor, the
         learner's counts for the learning controllers, the ``motor_tau_s`` the controller was
         told, and the ``controller_config``.
@@ -93,7 +93,7 @@ def bench_controllers(
         for key in ("learner_updates", "learner_accepted", "learner_applied"):
             if key in s:
                 entry[key] = s[key]
-        for key in ("lin_ms", "qp_ms", ESTIMATE_KEY):
+        for key in ("lin_ms", "qp_ms", ESTIMATE_KEY, OBSERVE_KEY):
             if key in log.info:
                 entry[key] = _stats(log.info[key])
         entry["control_ms"] = _stats(control_period_ms(log))

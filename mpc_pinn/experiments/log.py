@@ -20,9 +20,11 @@ _ARRAYS = (
 )  # fmt: skip
 
 
-#: ``Log.info`` key of the runner's own per-step number: the wall time (ms) of the state
-#: estimate step k flew on (sensor read and estimator update).
+#: ``Log.info`` keys of the runner's own per-step numbers, wall times in ms: the state estimate
+#: step k flew on (sensor read and estimator update), and the controller's ``observe`` after
+#: step k (its observers' and Kalman head's updates, an emulated or sync learner's training).
 ESTIMATE_KEY = "estimate_ms"
+OBSERVE_KEY = "observe_ms"
 
 
 @dataclass
@@ -49,7 +51,7 @@ class Log:
         step_time_s: Wall time of each ``controller.step`` call, s, (n,).
         clipped: Motors clipped by the simulator per step, (n,).
         info: Per-step numbers the controller reported, name -> (n,), and the runner's
-            :data:`ESTIMATE_KEY`.
+            :data:`ESTIMATE_KEY` and :data:`OBSERVE_KEY`.
         crashed: Whether the run ended in a crash.
         crash_reason: Why it crashed.
         wall_time_s: Wall time of the whole closed loop, s.

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_pinn.experiments.log import ESTIMATE_KEY, Log
+from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log
 
 
 def position_error(log: Log) -> np.ndarray:
@@ -48,11 +48,11 @@ def summarize(log: Log) -> dict[str, Any]:
         "deadline_misses": int(np.count_nonzero(log.step_time_s > log.dt)),
         "motor_clips": int(log.clipped.sum()),
     }
-    for key in ("lin_ms", "qp_ms", ESTIMATE_KEY):
+    for key in ("lin_ms", "qp_ms", ESTIMATE_KEY, OBSERVE_KEY):
         if key in log.info:
             out[f"{key}_p50"] = _pct(log.info[key], 50)
             out[f"{key}_p99"] = _pct(log.info[key], 99)
-    if ESTIMATE_KEY in log.info:  # a control period's cost on the controller side
+    if ESTIMATE_KEY in log.info:  # a control period's estimate and step (observe apart)
         control_ms = control_period_ms(log)
         out["control_ms_p50"] = _pct(control_ms, 50)
         out["control_ms_p99"] = _pct(control_ms, 99)
@@ -65,7 +65,11 @@ def summarize(log: Log) -> dict[str, Any]:
 
 
 def control_period_ms(log: Log) -> np.ndarray:
-    """Per step (ms): the state estimate the step flew on plus the controller's step."""
+    """Per step (ms): the state estimate the step flew on plus the controller's step.
+
+    The controller's ``observe`` after the step is apart (``info[OBSERVE_KEY]``): with an
+    emulated learner it holds the training a parallel learner would do beside the loop.
+    """
     return log.step_time_s * 1e3 + log.info[ESTIMATE_KEY]
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from mpc_pinn.control.controller import Controller, Transition
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
 from mpc_pinn.errors import ConfigError, InputError
-from mpc_pinn.experiments.log import ESTIMATE_KEY, Log, LogBuilder
+from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
@@ -70,7 +70,13 @@ def run(
         scenario=scenario, controller=controller.name, controller_config=controller.settings
     )
     x0 = initial_state(scenario, params)
-    info_keys = (*controller.step_info(), ESTIMATE_KEY)
+    info_keys = tuple(controller.step_info())
+    if {ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys):
+        raise ValueError(
+            f"controller {controller.name!r} reports a step_info key the runner writes: "
+            f"{sorted({ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys))}"
+        )
+    info_keys = (*info_keys, ESTIMATE_KEY, OBSERVE_KEY)
     rec = LogBuilder(n, info_keys)
     rec.t[:] = t_grid
     rec.x_ref[:] = x_ref_all
@@ -118,6 +124,7 @@ def run(
             for i, x_sub in enumerate(info.states):
                 sensor.sample(t + (i + 1) * h, x_sub)
             x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
+            tic = time.perf_counter()
             try:
                 controller.observe(
                     Transition(
@@ -130,6 +137,7 @@ def run(
                     f"controller {controller.name!r} failed to observe: {type(err).__name__}: {err}"
                 )
                 log.exception("t = %.3f s: %s", t, crash_reason)
+            rec.info[OBSERVE_KEY][k] = 1e3 * (time.perf_counter() - tic)
             rec.u[k] = u
             rec.external_force[k] = info.external_force
             rec.wind_velocity[k] = info.wind_velocity

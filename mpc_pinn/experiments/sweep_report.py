@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -159,12 +160,21 @@ def overview(
                 r = d.get((v, sc))
                 if r is None or not np.isfinite(r.mean_diff):
                     continue
-                mark = "**" if r.significant and r.significant_fdr else "*" if r.significant else ""
+                mark = _mark(r)
                 diff = _diff(CM * r.mean_diff, CM * r.diff_ci_low, CM * r.diff_ci_high)
                 parts.append(f"Δ{b} {diff}{mark}")
             texts.append("<br>".join(parts))
         lines.append(f"| {v} | " + " | ".join(texts) + " |")
     return lines
+
+
+def _mark(r: Any) -> str:
+    """A paired row's mark, escaped: ``**`` (survives Benjamini-Hochberg), ``*`` or nothing.
+
+    Escaped because two bare ``**`` in one cell (the overview's several differences) are
+    markdown emphasis: they would embolden the text between them and vanish.
+    """
+    return r"\*\*" if r.significant and r.significant_fdr else r"\*" if r.significant else ""
 
 
 def group_table(groups: pd.DataFrame) -> list[str]:
@@ -206,7 +216,7 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
             f"{_diff(CM * r.mean_diff, CM * r.diff_ci_low, CM * r.diff_ci_high)} | "
             f"{_p(r.p_value)} | {_p(r.q_value)} | {ratio} "
             f"{_ci(r.ratio_ci_low, r.ratio_ci_high)} | {_win(r.win_rate, r.pairs)} | "
-            f"{'**' if r.significant and r.significant_fdr else '*' if r.significant else ''} |"
+            f"{_mark(r)} |"
         )
     sig = pairs.loc[pairs["significant"]]
     noise = pairs.loc[~pairs["significant"] & (pairs["pairs"] >= 2)]
