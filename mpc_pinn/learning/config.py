@@ -212,8 +212,9 @@ class LearnerConfig:
             ) from None
 
 
-#: Samples per data window of the closed loop's learning, chosen on tuning seeds of the
-#: realistic scenarios (``mpc-pinn sweep ... --set learner.target_window=1,4,8,16``, README).
+#: Samples per data window of the closed loop's learning: 8 against 4 on tuning seeds 1-3 of
+#: the realistic and wind scenarios (``--set learner.target_window=4,8``), with an earlier gate;
+#: not tuned again since.
 LOOP_TARGET_WINDOW = 8
 
 
@@ -238,7 +239,8 @@ LOOP_LR = 5e-4
 def loop_learner_config(cbp: bool = True, lr: float = LOOP_LR) -> LearnerConfig:
     """The closed loop's learning: 10 windows per update, 20 iterations, emulated latency.
 
-    The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds (README): more frequent,
+    The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds with the previous learner
+    (docs/previous_learner.md): more frequent,
     smaller updates than the paper's 100 / 200 follow the wind better. Windows of
     :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. The gate
     and monitor are :data:`LOOP_GATE`. ``lr`` is Adam's learning rate (:data:`LOOP_LR` by
@@ -258,7 +260,8 @@ class PINNConfig:
         checkpoint: PINN checkpoint file; empty: the shipped residual one (the nominal model
             plus a learned drag correction, so the controller starts as good as the nominal MPC).
         jacobian: How much of the network's Jacobian the linearisation uses (:class:`Jacobian`;
-            ``velocity`` by default, chosen by ``mpc-pinn ablation``, see the README).
+            ``velocity`` by default, chosen by ``mpc-pinn ablation``, see
+            docs/previous_learner.md).
         jacobian_backend: How the network is linearised: ``auto`` (the exact ReLU Jacobian for
             a ReLU PINN, ``torch.func`` otherwise), ``exact_relu`` or ``torch_func``.
         motor_context: Let the network see the model's motor thrusts at the start of each
