@@ -57,8 +57,8 @@ FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_PID = 0, 1, 2
 
 #: Observer gain L per step of every controller with the disturbance observer (``dob`` and the
 #: PINN hybrids alike), chosen by ``mpc-pinn ablation`` on tuning seeds for the noise-free
-#: scenarios (docs/previous_learner.md). Noisy measurements need a smaller gain: L·σ_v/dt of velocity noise σ_v
-#: passes into the estimate.
+#: scenarios (docs/previous_learner.md). Noisy measurements need a smaller gain: L·σ_v/dt of
+#: velocity noise σ_v passes into the estimate.
 DEFAULT_OBSERVER_GAIN = 0.9
 
 
