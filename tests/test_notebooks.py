@@ -1,25 +1,57 @@
-"""The tutorial notebooks run top to bottom (their code cells, in order, in one namespace)."""
+"""The tutorial notebooks run top to bottom through a real Jupyter kernel (nbclient).
+
+Each notebook is executed as a user would run it in Jupyter: in an IPython kernel, its cells in
+order, with the kernel's own matplotlib backend, in a scratch working directory. The
+environment variable ``MPC_PINN_FAST=1`` (set here) is the notebooks' fast setting for the test
+suite; without it they run their full setting.
+"""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import matplotlib
+import nbformat
 import pytest
+from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
+#: Seconds a cell may take in the fast setting before the run fails.
+CELL_TIMEOUT_S = 300
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path: Path) -> None:
-    matplotlib.use("Agg")
-    cells = json.loads(path.read_text())["cells"]
-    code = [("".join(c["source"])) for c in cells if c["cell_type"] == "code"]
+def test_notebook_runs_in_a_kernel(
+    path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MPC_PINN_FAST", "1")
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's inline backend, as in Jupyter
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(
+        nb,
+        timeout=CELL_TIMEOUT_S,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(tmp_path)}},
+    )
+    client.execute()  # raises CellExecutionError, naming the cell, if any cell fails
+    code = [c for c in nb.cells if c.cell_type == "code"]
     assert code, f"{path.name} has no code cells"
-    namespace: dict = {}
-    for i, source in enumerate(code):
-        exec(compile(source, f"{path.name}[cell {i}]", "exec"), namespace)
+    errors = [o for c in code for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not errors
+    # The plots reached the kernel's display, as they would in Jupyter.
+    images = [o for c in code for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert images, f"{path.name} showed no figure"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebooks_are_kept_without_outputs(path: Path) -> None:
+    # Stored outputs bloat git and go stale; the suite runs every notebook instead.
+    nb = nbformat.read(path, as_version=4)
+    stored = [
+        i
+        for i, c in enumerate(nb.cells)
+        if c.cell_type == "code" and (c.outputs or c.execution_count)
+    ]
+    assert not stored, f"{path.name}: cells {stored} keep outputs (clear them before committing)"
 
 
 def test_there_is_a_notebook() -> None:
