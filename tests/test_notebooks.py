@@ -8,6 +8,9 @@ suite; without it they run their full setting.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import nbformat
@@ -56,3 +59,18 @@ def test_notebooks_are_kept_without_outputs(path: Path) -> None:
 
 def test_there_is_a_notebook() -> None:
     assert NOTEBOOKS
+
+
+def test_importing_the_package_leaves_the_users_matplotlib_backend_alone() -> None:
+    # A library that calls matplotlib.use("Agg") at import turns a notebook's inline plots off.
+    code = (
+        "import matplotlib; matplotlib.use('svg')\n"
+        "import mpc_pinn.experiments.compare, mpc_pinn.experiments.plots\n"
+        "import mpc_pinn.experiments.sweep_report, mpc_pinn.experiments.estimate\n"
+        "import mpc_pinn.experiments.continual\n"
+        "print(matplotlib.get_backend())"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "svg"

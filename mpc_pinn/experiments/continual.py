@@ -1389,9 +1389,6 @@ def _flat_arm(a: Mapping[str, Any]) -> dict[str, Any]:
 
 def plot_study(result: Mapping[str, Any], out: Path) -> list[Path]:
     """Figures: per-minute prediction error and tracking per arm; plasticity over time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from mpc_pinn.experiments.plots import save_figure
