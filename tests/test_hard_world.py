@@ -89,10 +89,9 @@ def test_the_controller_sees_estimates_and_the_log_keeps_truth_measurement_estim
     err = np.linalg.norm(log.x[:, 0:3] - log.x_ref[:, 0:3], axis=1)[log.t >= 2.0 - 1e-9]
     assert s["pos_rmse_m"] == pytest.approx(np.sqrt(np.mean(err**2)))
     assert 0 < s["est_pos_rmse_m"] < 3e-3
-    # The estimate each step flew on is timed, and a control period costs it plus the step.
+    # The estimate each step flew on is timed (its filing: the fake-clock test below).
     est = log.info[ESTIMATE_KEY]
     assert est.shape == (n,) and np.all(est > 0)
-    np.testing.assert_allclose(control_period_ms(log), 1e3 * log.step_time_s + est)
     assert s["control_ms_p50"] > s["step_ms_p50"] and s["estimate_ms_p50"] > 0
 
 
