@@ -7,7 +7,7 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     duration_s = 20.0
     seed = 0
     [trajectory]
-    kind = "square"          # hover | line | circle | square | lemniscate
+    kind = "square"          # hover | line | circle | square | lemniscate | a registered one
     speed = 0.5              # further keys go to the trajectory's constructor
     [sim]                    # SimConfig fields
     physics_hz = 240.0
@@ -19,6 +19,8 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     start_s = 5.0
     duration_s = 1.0
     amplitude = [0.0, 1.0, 0.0]
+    [[wind.models]]          # a registered wind model (wind.register_wind_model)
+    kind = "rotating"        # further keys go to its factory
     [drag]
     kind = "linear"          # linear (coeffs, quadratic) | rotor (rotor_coeffs)
     coeffs = [5.56e-3, 5.56e-3, 6.25e-3]
@@ -84,6 +86,7 @@ from mpc_pinn.world.wind import (
     LinearDrag,
     RotorDrag,
     ScheduledWind,
+    make_wind_model,
 )
 
 Vec3 = tuple[float, float, float]
@@ -118,18 +121,34 @@ class GustConfig:
 
 
 @dataclass(frozen=True)
+class WindModelConfig:
+    """One ``[[wind.models]]`` table: a registered wind model (``register_wind_model``).
+
+    Attributes:
+        kind: The model's registered name.
+        options: The table's other keys, its factory's keyword arguments (SI units).
+    """
+
+    kind: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class WindConfig:
-    """Wind velocity field: steady part plus optional turbulence and gusts.
+    """Wind velocity field: steady part plus optional turbulence, gusts and added models.
 
     Attributes:
         steady: Steady wind velocity, world frame, m/s.
         dryden: Dryden turbulence on top of the steady wind, or None.
         gusts: Discrete gusts.
+        models: Wind models registered with :func:`~mpc_pinn.world.wind.register_wind_model`,
+            added to the rest (each its own random stream, after the others').
     """
 
     steady: Vec3 = (0.0, 0.0, 0.0)
     dryden: DrydenConfig | None = None
     gusts: tuple[GustConfig, ...] = ()
+    models: tuple[WindModelConfig, ...] = ()
 
 
 DRAG_KINDS = ("linear", "rotor")
@@ -361,6 +380,9 @@ class Scenario:
                 wind_parts.append(Gust(g.start_s, g.duration_s, g.amplitude))
         if steady is not None and not any(w.steady):
             wind_parts.append(steady)
+        for i, m in enumerate(w.models):  # last: the shipped components keep their streams
+            with _table(f"{where}[[wind.models]] #{i + 1} ({m.kind!r})"):
+                wind_parts.append(make_wind_model(m.kind, **m.options))
         wind = CompositeWind(wind_parts) if wind_parts else None
         drag: LinearDrag | RotorDrag | None = None
         if self.drag.enabled:
@@ -463,6 +485,11 @@ def scenario_from_dict(
     if not isinstance(estimator, dict):
         raise ConfigError(f"{source}: 'estimator' must be a table, got {estimator!r}")
     events = _events(data.pop("events", []), source)
+    wind_models: tuple[WindModelConfig, ...] = ()
+    if isinstance(data.get("wind"), dict) and "models" in data["wind"]:
+        wind = dict(data["wind"])
+        wind_models = _wind_models(wind.pop("models"), source)
+        data["wind"] = wind
     plant = data.get("plant")
     if isinstance(plant, dict) and _is_number(plant.get("inertia_factor")):
         data["plant"] = {**plant, "inertia_factor": [plant["inertia_factor"]] * 3}
@@ -475,6 +502,8 @@ def scenario_from_dict(
             {"trajectory", "source", "controller", "controllers", "events", "estimator"}
         ),
     )
+    if wind_models:
+        fields["wind"] = dataclasses.replace(fields["wind"], models=wind_models)
     try:
         scenario = Scenario(
             **fields,
@@ -512,6 +541,28 @@ def _events(raw: Any, source: str) -> tuple[Event, ...]:
                 f"{source}: events[{i}].kind must be one of {list(EVENT_KINDS)}, got {kind!r}"
             )
         out.append(build(EVENT_KINDS[kind], table, f"events[{i}].", source))
+    return tuple(out)
+
+
+def _wind_models(raw: Any, source: str) -> tuple[WindModelConfig, ...]:
+    """The ``[[wind.models]]`` array: each table's ``kind`` names the model, the rest its options.
+
+    The kinds and options are checked when the wind is built (at load).
+    """
+    if not isinstance(raw, list) or not all(isinstance(m, dict) for m in raw):
+        raise ConfigError(
+            f"{source}: 'wind.models' must be an array of tables ([[wind.models]]), got {raw!r}"
+        )
+    out = []
+    for i, table in enumerate(raw):
+        options = dict(table)
+        kind = options.pop("kind", None)
+        if not isinstance(kind, str):
+            raise ConfigError(
+                f"{source}: [[wind.models]] #{i + 1} needs kind = 'NAME' (a registered wind "
+                f"model), got {kind!r}"
+            )
+        out.append(WindModelConfig(kind, options))
     return tuple(out)
 
 

@@ -566,10 +566,49 @@ class TrajectorySequence(Trajectory):
         return tuple(out)
 
 
-#: Registry of the trajectory kinds by name.
-TRAJECTORIES: Mapping[str, type[Trajectory]] = MappingProxyType(
-    {cls.name: cls for cls in (Hover, Line, Circle, Square, Lemniscate, TrajectorySequence)}
-)
+_BUILT_IN: dict[str, type[Trajectory]] = {
+    cls.name: cls for cls in (Hover, Line, Circle, Square, Lemniscate, TrajectorySequence)
+}
+_KINDS: dict[str, type[Trajectory]] = dict(_BUILT_IN)
+#: Registry of the trajectory kinds by name (read-only; add one with :func:`register_trajectory`).
+TRAJECTORIES: Mapping[str, type[Trajectory]] = MappingProxyType(_KINDS)
+
+
+def register_trajectory(cls: type[Trajectory]) -> type[Trajectory]:
+    """Make ``cls`` a trajectory kind: ``[trajectory] kind = cls.name`` in a scenario file.
+
+    Usable as a class decorator. The registry is this process's: a sweep's Dask workers
+    know the kinds registered by the modules they import, so register in an importable module
+    for them (``sweep(..., workers=0)`` runs in this process). Registering a name again
+    replaces the earlier class (so that a notebook cell can be rerun), except a built-in one's.
+
+    Args:
+        cls: A concrete :class:`Trajectory` subclass with its own ``name`` (a Python
+            identifier); its constructor's keyword arguments are the ``[trajectory]`` table's
+            other keys.
+
+    Raises:
+        ConfigError: ``cls`` is not a concrete Trajectory subclass, has no name of its own, or
+            takes a built-in kind's name.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Trajectory)) or inspect.isabstract(cls):
+        raise ConfigError(
+            f"register_trajectory needs a concrete subclass of Trajectory (implementing "
+            f"_translation), got {cls!r}"
+        )
+    name = cls.__dict__.get("name")
+    if not (isinstance(name, str) and name.isidentifier()):
+        raise ConfigError(
+            f"register_trajectory: {cls.__qualname__} needs its own class attribute "
+            f"name = '...' (a Python identifier), got {name!r}"
+        )
+    if name in _BUILT_IN and _BUILT_IN[name] is not cls:
+        raise ConfigError(
+            f"register_trajectory: {name!r} is a built-in trajectory kind "
+            f"({_BUILT_IN[name].__qualname__}); choose another name"
+        )
+    _KINDS[name] = cls
+    return cls
 
 
 def make_trajectory(name: str, **kwargs: Any) -> Trajectory:
@@ -577,7 +616,7 @@ def make_trajectory(name: str, **kwargs: Any) -> Trajectory:
 
     Args:
         name: One of :data:`TRAJECTORIES` ("hover", "line", "circle", "square", "lemniscate",
-            "sequence").
+            "sequence", and any added by :func:`register_trajectory`).
         **kwargs: Constructor arguments of that trajectory (SI units, see each class).
 
     Raises:

@@ -17,9 +17,11 @@ substep); a time earlier than the previous one by more than 1e-12 s raises
 
 from __future__ import annotations
 
+import inspect
 import math
-from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable, Mapping, Sequence
+from types import MappingProxyType
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.linalg
@@ -29,6 +31,7 @@ from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
 __all__ = [
     "DEFAULT_DRAG_COEFFS",
     "ROTOR_DRAG_COEFFS",
+    "WIND_MODELS",
     "CompositeWind",
     "ConstantWind",
     "DrydenTurbulence",
@@ -38,6 +41,8 @@ __all__ = [
     "RotorDrag",
     "ScheduledWind",
     "WindComponent",
+    "make_wind_model",
+    "register_wind_model",
 ]
 
 #: Linear rotor-drag coefficients (x, y, z body axes) of the Crazyflie 2.0, N·s/m.
@@ -947,3 +952,106 @@ def _drag_arguments(
             f"{owner}: airspeed_world must be 3 finite values (m/s), got {airspeed_world!r}"
         )
     return R, v
+
+
+# --------------------------------------------------------------------------------------------
+# Wind models added by the user: ``[[wind.models]]`` tables of a scenario file
+
+#: Builds a wind component from a ``[[wind.models]]`` table's keys (SI units).
+WindFactory = Callable[..., WindComponent]
+_MODELS: dict[str, WindFactory] = {}
+#: The wind models a scenario's ``[[wind.models]]`` may name, by kind (read-only; add one with
+#: :func:`register_wind_model`).
+WIND_MODELS: Mapping[str, WindFactory] = MappingProxyType(_MODELS)
+
+
+def register_wind_model(name: str, factory: WindFactory) -> WindFactory:
+    """Make ``factory`` a wind model: ``[[wind.models]] kind = name`` in a scenario file.
+
+    The model is added to the scenario's other wind components (steady, Dryden, gusts) and gets
+    its own generator at every reset, spawned after theirs. The registry is this process's (as
+    :func:`~mpc_pinn.world.trajectories.register_trajectory`'s); registering a name again
+    replaces the earlier factory, so that a notebook cell can be rerun.
+
+    Args:
+        name: The kind, a Python identifier.
+        factory: A class or function whose keyword arguments are the table's other keys; it
+            returns a :class:`WindComponent` (``reset(rng)``, ``velocity(t)`` in m/s, world
+            frame, shape (3,)).
+
+    Returns:
+        ``factory``, unchanged.
+
+    Raises:
+        ConfigError: A bad name, or ``factory`` is not callable.
+    """
+    if not (isinstance(name, str) and name.isidentifier()):
+        raise ConfigError(f"register_wind_model: name must be a Python identifier, got {name!r}")
+    if not callable(factory):
+        raise ConfigError(
+            f"register_wind_model({name!r}): factory must be callable, got {factory!r}"
+        )
+    _MODELS[name] = factory
+    return factory
+
+
+def make_wind_model(name: str, **options: Any) -> WindComponent:
+    """Build the registered wind model ``name`` from its options, checked.
+
+    The component returned checks each velocity it gives (shape (3,), finite), so that a
+    model's bug stops the run with the model's name instead of reaching the plant as NaN.
+
+    Raises:
+        ConfigError: An unknown kind or option, or the factory fails or returns something that
+            is not a :class:`WindComponent`.
+    """
+    if name not in _MODELS:
+        known = ", ".join(sorted(_MODELS)) or "none registered (register_wind_model)"
+        raise ConfigError(f"unknown wind model {name!r}; valid kinds: {known}")
+    factory = _MODELS[name]
+    try:
+        params = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):  # a builtin without a signature: let the call decide
+        params = ()
+    if params and not any(p.kind is p.VAR_KEYWORD for p in params):
+        allowed = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        for key in options:
+            if key not in allowed:
+                raise ConfigError(
+                    f"unknown argument {key!r} for wind model {name!r}; valid: "
+                    f"{', '.join(allowed) or 'none'}"
+                )
+    try:
+        component = factory(**options)
+    except (ConfigError, InputError):
+        raise
+    except Exception as err:
+        raise ConfigError(f"wind model {name!r}: {type(err).__name__}: {err}") from err
+    if not isinstance(component, WindComponent):
+        raise ConfigError(
+            f"wind model {name!r} must give an object with reset(rng) and velocity(t), "
+            f"got {component!r}"
+        )
+    return _CheckedWind(name, component)
+
+
+class _CheckedWind:
+    """A user's wind component whose every velocity is checked (shape (3,), finite)."""
+
+    def __init__(self, name: str, component: WindComponent) -> None:
+        self.name, self.component = name, component
+
+    def __repr__(self) -> str:
+        return f"{self.component!r}"
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.component.reset(rng)
+
+    def velocity(self, t: float) -> np.ndarray:
+        v = np.asarray(self.component.velocity(t), dtype=float)
+        if v.shape != (3,) or not np.isfinite(v).all():
+            raise InputError(
+                f"wind model {self.name!r} gave velocity {v!r} at t = {t} s: expected 3 finite "
+                "values (m/s)"
+            )
+        return v
