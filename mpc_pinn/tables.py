@@ -11,11 +11,12 @@ their errors are prefixed with the same key and source.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
@@ -208,3 +209,47 @@ def _dataclass_of(hint: Any) -> type | None:
         inner = [a for a in typing.get_args(hint) if a is not type(None)]
         hint = inner[0] if len(inner) == 1 else None
     return hint if isinstance(hint, type) and dataclasses.is_dataclass(hint) else None
+
+
+def call_with_table(factory: Callable[..., Any], options: Mapping[str, Any], what: str) -> Any:
+    """``factory(**options)`` for a table of a scenario file, its keys checked first.
+
+    A key the factory does not take is refused naming the valid ones (unless the factory takes
+    ``**kwargs``); any error of the call but a :class:`ConfigError` is re-raised as one naming
+    ``what``, so that a user's class fails as the shipped ones do, not with a bare TypeError.
+
+    Args:
+        factory: A class or function taking keyword arguments.
+        options: The table's keys and values.
+        what: What is built, for the messages (e.g. ``"trajectory 'saddle'"``).
+
+    Raises:
+        ConfigError: An unknown key, or the call failed.
+    """
+    try:
+        params = list(inspect.signature(factory).parameters.values())
+    except (TypeError, ValueError):  # no signature to read (a builtin): the call decides
+        params = None
+    if params is not None and not any(p.kind is p.VAR_KEYWORD for p in params):
+        allowed = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        for key in options:
+            if key not in allowed:
+                raise ConfigError(
+                    f"unknown argument {key!r} for {what}; valid: {', '.join(allowed) or 'none'}"
+                )
+    try:
+        return factory(**options)
+    except ConfigError:
+        raise
+    except Exception as err:
+        raise ConfigError(f"{what}: {type(err).__name__}: {err}") from err
+
+
+def origin(obj: Any) -> str:
+    """``module:qualname`` of a class or function, for messages."""
+    return f"{getattr(obj, '__module__', '?')}:{getattr(obj, '__qualname__', repr(obj))}"
+
+
+def same_definition(a: Any, b: Any) -> bool:
+    """Whether ``a`` and ``b`` are one definition (the same object, or a cell run again)."""
+    return a is b or origin(a) == origin(b)

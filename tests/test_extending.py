@@ -11,7 +11,10 @@ import pytest
 
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.runner import run
+from mpc_pinn.experiments.sweep import expand_grid, sweep
 from mpc_pinn.world import trajectories, wind
 from mpc_pinn.world.scenario import load_scenario, scenario_from_dict
 from mpc_pinn.world.trajectories import (
@@ -85,19 +88,69 @@ def test_a_registered_trajectory_is_a_kind_with_its_keyword_arguments() -> None:
         make_trajectory("test_bob", heigth=0.2)
 
 
-def test_registering_again_replaces_but_a_built_in_name_is_refused() -> None:
-    class Bob2(Bob):
+def _bob_cell() -> type[Trajectory]:
+    """A notebook cell defining the class: each run makes a new class of one definition."""
+
+    class Rerun(Bob):
         name: ClassVar[str] = "test_bob"
 
-    register_trajectory(Bob2)  # a rerun notebook cell
-    assert TRAJECTORIES["test_bob"] is Bob2
+    return Rerun
+
+
+def test_the_same_definition_registers_again_but_another_needs_replace() -> None:
+    first, second = _bob_cell(), _bob_cell()
+    assert first is not second
+    register_trajectory(first, replace=True)  # takes the name from Bob
+    register_trajectory(second)  # the cell run again
+    assert TRAJECTORIES["test_bob"] is second
+
+    class Other(Bob):
+        name: ClassVar[str] = "test_bob"
+
+    with pytest.raises(ConfigError, match=r"'test_bob' is taken by .*Rerun.*replace=True"):
+        register_trajectory(Other)
+    assert TRAJECTORIES["test_bob"] is second
+    register_trajectory(Other, replace=True)
+    assert TRAJECTORIES["test_bob"] is Other
 
     class MyCircle(Bob):
         name: ClassVar[str] = "circle"
 
     with pytest.raises(ConfigError, match="'circle' is a built-in"):
-        register_trajectory(MyCircle)
+        register_trajectory(MyCircle, replace=True)
     assert TRAJECTORIES["circle"] is Circle
+
+
+def test_a_registered_trajectory_that_fails_is_refused_naming_the_file() -> None:
+    class Fussy(Bob):
+        name: ClassVar[str] = "test_fussy"
+
+        def __init__(self, radius: float) -> None:
+            if radius < 0:
+                raise ValueError("radius must be >= 0")
+            super().__init__()
+
+    class Misshapen(Bob):
+        name: ClassVar[str] = "test_misshapen"
+
+        def _translation(self, t: np.ndarray) -> tuple[np.ndarray, ...]:
+            return tuple(np.zeros((t.size, 2)) for _ in range(5))
+
+    register_trajectory(Fussy)
+    register_trajectory(Misshapen)
+    try:
+        cases = [
+            ({"kind": "test_fussy"}, "TypeError.*radius"),  # a required argument missing
+            ({"kind": "test_fussy", "radius": -1.0}, "ValueError: radius must be >= 0"),
+            ({"kind": "test_misshapen"}, r"flat\(t = \[0.0\]\) failed.*shape"),
+        ]
+        for table, match in cases:
+            with pytest.raises(ConfigError, match=match) as err:
+                scenario_from_dict({"trajectory": table}, source="mine.toml")
+            assert "mine.toml" in str(err.value) and table["kind"] in str(err.value)
+    finally:
+        for name in ("test_fussy", "test_misshapen"):
+            trajectories._KINDS.pop(name, None)
 
 
 @pytest.mark.parametrize(
@@ -159,9 +212,57 @@ def test_a_wind_model_that_gives_nan_stops_the_run_naming_it() -> None:
         run(sc, PIDController)
 
 
-def test_register_wind_model_refuses_a_bad_name_or_factory() -> None:
+def test_register_wind_model_refuses_a_bad_name_or_factory_or_a_taken_name() -> None:
     with pytest.raises(ConfigError, match="identifier"):
         register_wind_model("my breeze", Breeze)
     with pytest.raises(ConfigError, match="callable"):
         register_wind_model("breeze2", 3.0)  # type: ignore[arg-type]
     assert "breeze2" not in WIND_MODELS
+    register_wind_model("test_breeze", Breeze)  # the same definition again
+    with pytest.raises(ConfigError, match=r"'test_breeze' is taken by .*Breeze"):
+        register_wind_model("test_breeze", Broken)
+    assert WIND_MODELS["test_breeze"] is Breeze
+
+
+def test_a_wind_model_without_arguments_refuses_any_key() -> None:
+    register_wind_model("test_calm", lambda: Breeze(0.0))
+    try:
+        with pytest.raises(ConfigError, match=r"unknown argument 'speed'.*valid: none"):
+            scenario_from_dict({"wind": {"models": [{"kind": "test_calm", "speed": 1.0}]}})
+    finally:
+        wind._MODELS.pop("test_calm", None)
+
+
+def test_an_added_model_leaves_the_shipped_wind_as_it_was() -> None:
+    # The model's generator is spawned after the others': square_wind's turbulence is the same.
+    base = load_scenario("square_wind")
+    calm = {"kind": "test_breeze", "speed": 0.0}
+    raw = {"wind": {"steady": list(base.wind.steady), "dryden": {"w20": 3.0}, "models": [calm]}}
+    added = scenario_from_dict(raw | {"name": "square_wind_plus"})
+    t = np.arange(0, 2.0, 1 / 240)
+    winds = []
+    for sc in (base, added):
+        w, _, _ = sc.build_disturbances()
+        w.reset(np.random.default_rng(7))
+        winds.append(np.array([w.velocity(ti) for ti in t]))
+    np.testing.assert_array_equal(winds[0], winds[1])
+    assert np.ptp(winds[0][:, 0]) > 0.1  # the turbulence is there to compare
+
+
+def test_a_registered_kind_flies_in_a_sweep_in_this_process(tmp_path: Path) -> None:
+    path = tmp_path / "bob.toml"
+    path.write_text(
+        'duration_s = 0.5\nmetric_start_s = 0.0\n[trajectory]\nkind = "test_bob"\n'
+        '[[wind.models]]\nkind = "test_breeze"\nspeed = 1.5\n'
+    )
+    tasks = expand_grid([str(path)], ["pid"], [1])
+    rows = sweep(tasks, tmp_path / "out", workers=0)
+    assert list(rows["status"]) == ["ok"], rows.get("error")
+    log = run(load_scenario(path).with_overrides(seed=1), PIDController)
+    assert rows["pos_rmse_m"].iloc[0] == pytest.approx(summarize(log)["pos_rmse_m"], rel=1e-9)
+    # The provenance records the added kinds and their options, as plain JSON.
+    record = jsonable(provenance(scenario=load_scenario(path)))
+    assert record["scenario"]["wind"]["models"] == [
+        {"kind": "test_breeze", "options": {"speed": 1.5}}
+    ]
+    assert record["scenario"]["trajectory"]["kind"] == "test_bob"

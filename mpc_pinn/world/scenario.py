@@ -19,8 +19,8 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     start_s = 5.0
     duration_s = 1.0
     amplitude = [0.0, 1.0, 0.0]
-    [[wind.models]]          # a registered wind model (wind.register_wind_model)
-    kind = "rotating"        # further keys go to its factory
+    [[wind.models]]          # a wind model registered with wind.register_wind_model
+    kind = "rotating"        # (a name of yours); further keys go to its factory
     [drag]
     kind = "linear"          # linear (coeffs, quadratic) | rotor (rotor_coeffs)
     coeffs = [5.56e-3, 5.56e-3, 6.25e-3]
@@ -142,7 +142,9 @@ class WindConfig:
         dryden: Dryden turbulence on top of the steady wind, or None.
         gusts: Discrete gusts.
         models: Wind models registered with :func:`~mpc_pinn.world.wind.register_wind_model`,
-            added to the rest (each its own random stream, after the others').
+            added to the rest (each its own random stream, after the others'). The Dryden
+            turbulence's default ``airspeed`` is the steady wind's alone: give it where a
+            model is the main wind.
     """
 
     steady: Vec3 = (0.0, 0.0, 0.0)

@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.tables import call_with_table, origin, same_definition
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, rotmat_to_quat
 
@@ -574,22 +575,23 @@ _KINDS: dict[str, type[Trajectory]] = dict(_BUILT_IN)
 TRAJECTORIES: Mapping[str, type[Trajectory]] = MappingProxyType(_KINDS)
 
 
-def register_trajectory(cls: type[Trajectory]) -> type[Trajectory]:
+def register_trajectory(cls: type[Trajectory], replace: bool = False) -> type[Trajectory]:
     """Make ``cls`` a trajectory kind: ``[trajectory] kind = cls.name`` in a scenario file.
 
-    Usable as a class decorator. The registry is this process's: a sweep's Dask workers
-    know the kinds registered by the modules they import, so register in an importable module
-    for them (``sweep(..., workers=0)`` runs in this process). Registering a name again
-    replaces the earlier class (so that a notebook cell can be rerun), except a built-in one's.
+    Usable as a class decorator. The registry is this process's: :func:`run` and
+    ``sweep(..., workers=0)`` see it, Dask workers and the command line (other processes)
+    do not. The same definition registered again (a notebook cell run twice) replaces the
+    earlier one; another class under a taken name needs ``replace``.
 
     Args:
         cls: A concrete :class:`Trajectory` subclass with its own ``name`` (a Python
             identifier); its constructor's keyword arguments are the ``[trajectory]`` table's
             other keys.
+        replace: Take the name from another registered (not built-in) class.
 
     Raises:
-        ConfigError: ``cls`` is not a concrete Trajectory subclass, has no name of its own, or
-            takes a built-in kind's name.
+        ConfigError: ``cls`` is not a concrete Trajectory subclass, has no name of its own,
+            takes a built-in kind's name, or another class's without ``replace``.
     """
     if not (isinstance(cls, type) and issubclass(cls, Trajectory)) or inspect.isabstract(cls):
         raise ConfigError(
@@ -606,6 +608,11 @@ def register_trajectory(cls: type[Trajectory]) -> type[Trajectory]:
         raise ConfigError(
             f"register_trajectory: {name!r} is a built-in trajectory kind "
             f"({_BUILT_IN[name].__qualname__}); choose another name"
+        )
+    if name in _KINDS and not replace and not same_definition(_KINDS[name], cls):
+        raise ConfigError(
+            f"register_trajectory: {name!r} is taken by {origin(_KINDS[name])}; choose another "
+            "name, or pass replace=True"
         )
     _KINDS[name] = cls
     return cls
@@ -624,16 +631,19 @@ def make_trajectory(name: str, **kwargs: Any) -> Trajectory:
     """
     if name not in TRAJECTORIES:
         raise ConfigError(
-            f"unknown trajectory {name!r}; valid names: {', '.join(sorted(TRAJECTORIES))}"
+            f"unknown trajectory {name!r}; valid names: {', '.join(sorted(TRAJECTORIES))} "
+            "(and kinds registered in this process with register_trajectory)"
         )
     cls = TRAJECTORIES[name]
-    allowed = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
-    for key in kwargs:
-        if key not in allowed:
+    traj = call_with_table(cls, kwargs, f"trajectory {name!r}")
+    if cls is not _BUILT_IN.get(name):  # a user's class: evaluated once here, not mid-flight
+        try:
+            traj.flat(np.zeros(1))
+        except Exception as err:
             raise ConfigError(
-                f"unknown argument {key!r} for trajectory {name!r}; valid: {', '.join(allowed)}"
-            )
-    return cls(**kwargs)
+                f"trajectory {name!r}: flat(t = [0.0]) failed: {type(err).__name__}: {err}"
+            ) from err
+    return traj
 
 
 # --------------------------------------------------------------------------------------------

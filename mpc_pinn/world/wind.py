@@ -17,7 +17,6 @@ substep); a time earlier than the previous one by more than 1e-12 s raises
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
@@ -27,6 +26,7 @@ import numpy as np
 import scipy.linalg
 
 from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
+from mpc_pinn.tables import call_with_table, origin, same_definition
 
 __all__ = [
     "DEFAULT_DRAG_COEFFS",
@@ -965,31 +965,40 @@ _MODELS: dict[str, WindFactory] = {}
 WIND_MODELS: Mapping[str, WindFactory] = MappingProxyType(_MODELS)
 
 
-def register_wind_model(name: str, factory: WindFactory) -> WindFactory:
+def register_wind_model(name: str, factory: WindFactory, replace: bool = False) -> WindFactory:
     """Make ``factory`` a wind model: ``[[wind.models]] kind = name`` in a scenario file.
 
     The model is added to the scenario's other wind components (steady, Dryden, gusts) and gets
     its own generator at every reset, spawned after theirs. The registry is this process's (as
-    :func:`~mpc_pinn.world.trajectories.register_trajectory`'s); registering a name again
-    replaces the earlier factory, so that a notebook cell can be rerun.
+    :func:`~mpc_pinn.world.trajectories.register_trajectory`'s): :func:`run` and
+    ``sweep(..., workers=0)`` see it, Dask workers and the command line do not. The same
+    definition registered again (a notebook cell run twice) replaces the earlier one; another
+    factory under a taken name needs ``replace``.
 
     Args:
         name: The kind, a Python identifier.
         factory: A class or function whose keyword arguments are the table's other keys; it
             returns a :class:`WindComponent` (``reset(rng)``, ``velocity(t)`` in m/s, world
             frame, shape (3,)).
+        replace: Take the name from another registered factory.
 
     Returns:
         ``factory``, unchanged.
 
     Raises:
-        ConfigError: A bad name, or ``factory`` is not callable.
+        ConfigError: A bad name, ``factory`` is not callable, or the name is another
+            factory's and ``replace`` is off.
     """
     if not (isinstance(name, str) and name.isidentifier()):
         raise ConfigError(f"register_wind_model: name must be a Python identifier, got {name!r}")
     if not callable(factory):
         raise ConfigError(
             f"register_wind_model({name!r}): factory must be callable, got {factory!r}"
+        )
+    if name in _MODELS and not replace and not same_definition(_MODELS[name], factory):
+        raise ConfigError(
+            f"register_wind_model: {name!r} is taken by {origin(_MODELS[name])}; choose another "
+            "name, or pass replace=True"
         )
     _MODELS[name] = factory
     return factory
@@ -1006,27 +1015,12 @@ def make_wind_model(name: str, **options: Any) -> WindComponent:
             is not a :class:`WindComponent`.
     """
     if name not in _MODELS:
-        known = ", ".join(sorted(_MODELS)) or "none registered (register_wind_model)"
-        raise ConfigError(f"unknown wind model {name!r}; valid kinds: {known}")
-    factory = _MODELS[name]
-    try:
-        params = inspect.signature(factory).parameters.values()
-    except (TypeError, ValueError):  # a builtin without a signature: let the call decide
-        params = ()
-    if params and not any(p.kind is p.VAR_KEYWORD for p in params):
-        allowed = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-        for key in options:
-            if key not in allowed:
-                raise ConfigError(
-                    f"unknown argument {key!r} for wind model {name!r}; valid: "
-                    f"{', '.join(allowed) or 'none'}"
-                )
-    try:
-        component = factory(**options)
-    except (ConfigError, InputError):
-        raise
-    except Exception as err:
-        raise ConfigError(f"wind model {name!r}: {type(err).__name__}: {err}") from err
+        known = ", ".join(sorted(_MODELS)) or "none"
+        raise ConfigError(
+            f"unknown wind model {name!r}; valid kinds: {known} (wind models are registered "
+            "in this process with register_wind_model)"
+        )
+    component = call_with_table(_MODELS[name], options, f"wind model {name!r}")
     if not isinstance(component, WindComponent):
         raise ConfigError(
             f"wind model {name!r} must give an object with reset(rng) and velocity(t), "
