@@ -425,9 +425,11 @@ class OracleController(MPCController):
     and holds d over the whole horizon. In the ideal world that is the true external force
     over the mass (drag and any direct force: the model is the plant); where the plant is not
     the model it is everything the model misses (mass and motor errors, ground effect, drag),
-    free of sensor noise and lag: the upper bound of what knowing the disturbance is worth to
-    this MPC. Without the true states (a caller other than the runner) it falls back to the
-    simulator's true external force over the mass.
+    free of sensor noise and lag. In the ideal world that bounds what knowing the disturbance
+    is worth to this MPC; where the state is estimated it is no bound: the MPC still flies on
+    the estimate, whose filter predicts with the nominal model, and controllers with a better
+    estimate (``offset-free``, the hybrids) beat it. Without the true states (a caller other
+    than the runner) it falls back to the simulator's true external force over the mass.
     """
 
     name: ClassVar[str] = "oracle"

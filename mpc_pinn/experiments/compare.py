@@ -204,8 +204,9 @@ def report(
         f"{rows[0]['metric_start_s']:g} s. Every MPC uses the same QP, cost weights, horizon and "
         "solver settings; only the prediction model and the disturbance estimate differ. "
         "`oracle` is told the true disturbance (what its model missed over the last step, from the "
-        "plant's true states): an upper bound, not a controller one could "
-        "fly. Step times are wall-clock on this machine (p50 / p99); a deadline miss is a "
+        "plant's true states): a reference, not a controller one could fly (a bound in the "
+        "ideal world; on a state estimate, a better estimate beats it). Step times are "
+        "wall-clock on this machine (p50 / p99); a deadline miss is a "
         "control step longer than the 1/48 s period.",
         "",
         *table(rows),

@@ -69,7 +69,7 @@ CONTROLLERS: dict[str, Entry] = {
         Entry("dob", f"{_C}.mpc:DOBController", f"{_C}.mpc:DOBSettings",
               "the nominal MPC with a disturbance observer"),
         Entry("oracle", f"{_C}.mpc:OracleController", f"{_C}.mpc:MPCSettings",
-              "the nominal MPC told the true disturbance (an upper bound)"),
+              "the nominal MPC told the true disturbance (a reference, not flyable)"),
         Entry("offset-free", f"{_C}.offset_free:OffsetFreeController",
               f"{_C}.offset_free:OffsetFreeSettings",
               "the nominal MPC with disturbance states in the Kalman filter"),
