@@ -305,7 +305,8 @@ class Scenario:
         if self.trajectory.kind not in TRAJECTORIES:
             raise ConfigError(
                 f"trajectory.kind {self.trajectory.kind!r}{where} is not one of "
-                f"{sorted(TRAJECTORIES)}"
+                f"{sorted(TRAJECTORIES)} (kinds of your own are registered per process, with "
+                "register_trajectory)"
             )
         for i, event in enumerate(self.events):
             if not isinstance(event, MassEvent | WindEvent):
