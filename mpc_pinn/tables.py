@@ -253,3 +253,18 @@ def origin(obj: Any) -> str:
 def same_definition(a: Any, b: Any) -> bool:
     """Whether ``a`` and ``b`` are one definition (the same object, or a cell run again)."""
     return a is b or origin(a) == origin(b)
+
+
+def claim(registry: dict[str, Any], name: str, obj: Any, replace: bool, who: str) -> None:
+    """Put ``obj`` in ``registry`` under ``name``; another definition there needs ``replace``.
+
+    Raises:
+        ConfigError: ``name`` holds another definition (:func:`same_definition`) and
+            ``replace`` is off; ``who`` names the caller in the message.
+    """
+    if name in registry and not replace and not same_definition(registry[name], obj):
+        raise ConfigError(
+            f"{who}: {name!r} is taken by {origin(registry[name])}; choose another name, or "
+            "pass replace=True"
+        )
+    registry[name] = obj

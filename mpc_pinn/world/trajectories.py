@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError
-from mpc_pinn.tables import call_with_table, origin, same_definition
+from mpc_pinn.tables import call_with_table, claim
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, rotmat_to_quat
 
@@ -609,12 +609,7 @@ def register_trajectory(cls: type[Trajectory], replace: bool = False) -> type[Tr
             f"register_trajectory: {name!r} is a built-in trajectory kind "
             f"({_BUILT_IN[name].__qualname__}); choose another name"
         )
-    if name in _KINDS and not replace and not same_definition(_KINDS[name], cls):
-        raise ConfigError(
-            f"register_trajectory: {name!r} is taken by {origin(_KINDS[name])}; choose another "
-            "name, or pass replace=True"
-        )
-    _KINDS[name] = cls
+    claim(_KINDS, name, cls, replace, "register_trajectory")
     return cls
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import scipy.linalg
 
 from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
-from mpc_pinn.tables import call_with_table, origin, same_definition
+from mpc_pinn.tables import call_with_table, claim
 
 __all__ = [
     "DEFAULT_DRAG_COEFFS",
@@ -995,12 +995,7 @@ def register_wind_model(name: str, factory: WindFactory, replace: bool = False) 
         raise ConfigError(
             f"register_wind_model({name!r}): factory must be callable, got {factory!r}"
         )
-    if name in _MODELS and not replace and not same_definition(_MODELS[name], factory):
-        raise ConfigError(
-            f"register_wind_model: {name!r} is taken by {origin(_MODELS[name])}; choose another "
-            "name, or pass replace=True"
-        )
-    _MODELS[name] = factory
+    claim(_MODELS, name, factory, replace, "register_wind_model")
     return factory
 
 
