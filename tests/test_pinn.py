@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -176,6 +178,34 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path: Path, flights: Dataset
     torch.save(blob, tmp_path / "nan.pt")
     with pytest.raises(CheckpointError, match="non-finite"):
         load_checkpoint(tmp_path / "nan.pt")
+
+
+class _Payload:
+    """Unpickled, it would create ``marker``: what a hostile checkpoint could do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        return (os.makedirs, (str(self.marker),))
+
+
+def test_a_truncated_or_hostile_checkpoint_is_refused_in_one_line_and_runs_nothing(
+    tmp_path: Path,
+) -> None:
+    good = save_checkpoint(PINN("residual"), tmp_path / "good.pt")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:3000])
+    marker = tmp_path / "ran"
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"format": "x", "payload": _Payload(marker)}, hostile)  # a plain pickle inside
+    for path in (truncated, hostile):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # nor a warning from torch on the way
+            with pytest.raises(CheckpointError, match="not a readable checkpoint") as err:
+                load_checkpoint(path)
+        assert "\n" not in str(err.value) and str(path) in str(err.value)
+    assert not marker.exists()  # weights_only: the payload was refused, never called
 
 
 @pytest.mark.parametrize("structure", ["full", "residual"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -67,12 +68,17 @@ def load_checkpoint(path: str | Path) -> tuple[PINN, dict[str, Any]]:
     """
     path = Path(path)
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        # weights_only: a file that would run code when unpickled is refused, not run. Torch
+        # warns about pickle protocols of foreign files; the error below says what matters.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            blob = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such checkpoint file") from None
     except Exception as err:  # torch raises many types for a damaged file
+        first = (str(err).strip().splitlines() or [""])[0]  # torch's advice runs to paragraphs
         raise CheckpointError(
-            f"{path}: not a readable checkpoint ({type(err).__name__}: {err})"
+            f"{path}: not a readable checkpoint ({type(err).__name__}: {first})"
         ) from err
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an mpc_pinn PINN checkpoint")
