@@ -875,6 +875,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for key, value in ONE_THREAD_ENV.items():  # before any command imports numpy
         os.environ.setdefault(key, value)
+    if "MPLBACKEND" not in os.environ:  # the commands write figures to files, never to a window
+        import matplotlib
+
+        matplotlib.use("Agg")
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,

@@ -245,26 +245,27 @@ def call_with_table(factory: Callable[..., Any], options: Mapping[str, Any], wha
         raise ConfigError(f"{what}: {type(err).__name__}: {err}") from err
 
 
-def origin(obj: Any) -> str:
+def _origin(obj: Any) -> str:
     """``module:qualname`` of a class or function, for messages."""
     return f"{getattr(obj, '__module__', '?')}:{getattr(obj, '__qualname__', repr(obj))}"
 
 
-def same_definition(a: Any, b: Any) -> bool:
+def _same_definition(a: Any, b: Any) -> bool:
     """Whether ``a`` and ``b`` are one definition (the same object, or a cell run again)."""
-    return a is b or origin(a) == origin(b)
+    return a is b or _origin(a) == _origin(b)
 
 
 def claim(registry: dict[str, Any], name: str, obj: Any, replace: bool, who: str) -> None:
     """Put ``obj`` in ``registry`` under ``name``; another definition there needs ``replace``.
 
     Raises:
-        ConfigError: ``name`` holds another definition (:func:`same_definition`) and
-            ``replace`` is off; ``who`` names the caller in the message.
+        ConfigError: ``name`` holds another definition (not the same object, nor one of the
+            same module and qualified name: a cell run again) and ``replace`` is off; ``who``
+            names the caller in the message.
     """
-    if name in registry and not replace and not same_definition(registry[name], obj):
+    if name in registry and not replace and not _same_definition(registry[name], obj):
         raise ConfigError(
-            f"{who}: {name!r} is taken by {origin(registry[name])}; choose another name, or "
+            f"{who}: {name!r} is taken by {_origin(registry[name])}; choose another name, or "
             "pass replace=True"
         )
     registry[name] = obj

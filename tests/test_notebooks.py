@@ -74,3 +74,18 @@ def test_importing_the_package_leaves_the_users_matplotlib_backend_alone() -> No
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "svg"
+
+
+def test_the_command_line_draws_into_files_not_windows() -> None:
+    # The library leaves the backend to the application; the CLI, which only writes figures,
+    # chooses Agg (unless MPLBACKEND says otherwise), so a desktop's GUI backend is never started.
+    code = (
+        "import matplotlib\n"
+        "from mpc_pinn.cli import main\n"
+        "main(['modelcheck'])\n"
+        "print(dict.__getitem__(matplotlib.rcParams, 'backend'))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1].lower() == "agg"
