@@ -13,11 +13,14 @@ through its nominal lag, from the nominal hover thrust) and starts every QP
 from z_0 = (x_measured, f̂). With τ = 0 nothing of this exists and the controllers compute
 exactly what they did without it.
 
-Failure handling, every step: OSQP's status is checked; on a failed solve (any status but
-"solved", a non-finite solution, or the solve exceeding its time limit) the controller sends the
-next input of its last valid plan (shifted by one step per failure), and once that plan is used
-up, the feed-forward thrust with a PID correction. Every fallback is counted; the first of a
-run is logged, and the runner logs the run's counts once at its end.
+Failure handling, every step: a linearisation with NaN or inf, or with thrusts predicted to do
+nothing, is refused (:func:`linearisation_fault`), as are QP numbers OSQP would refuse
+(:meth:`~mpc_pinn.control.qp.LTVQP.solve`), and OSQP's status is checked. On a failed solve
+(a refused model or QP, any status but "solved", a non-finite solution, or the solve exceeding
+its time limit) the controller sends the next input of its last valid plan (shifted by one step
+per failure), and once that plan is used up, the feed-forward thrust with a PID correction.
+Every fallback is counted; the first of a run is logged, and the runner logs the run's counts
+once at its end.
 """
 
 from __future__ import annotations
@@ -53,6 +56,31 @@ log = logging.getLogger(__name__)
 
 #: ``step_info()["fallback"]`` values.
 FALLBACK_NONE, FALLBACK_SHIFTED, FALLBACK_PID = 0, 1, 2
+
+#: Failure statuses of a step whose linearisation the MPC refused before forming the QP.
+STATUS_NONFINITE_MODEL = "non-finite linearisation"
+STATUS_SINGULAR_MODEL = "singular model (thrusts without effect)"
+
+
+def linearisation_fault(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> str | None:
+    """Why a model's linearisation must not be planned with, or None if it may.
+
+    Non-finite numbers anywhere, or a first-stage input matrix B_0 of rank below 4 (some
+    combination of the four thrusts predicted to do nothing): a QP over such a model is
+    solvable, and its plan is the feed-forward thrusts the model cannot correct.
+
+    Args:
+        a: A (N, nx, nx).
+        b: B (N, nx, 4).
+        c: c (N, nx).
+    """
+    if not (np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all()):
+        return STATUS_NONFINITE_MODEL
+    sv = np.linalg.svd(b[0], compute_uv=False)
+    # The nominal model's smallest singular value (yaw torque) is about 1e-2 of its largest.
+    if sv[0] == 0.0 or sv[-1] <= 1e-9 * sv[0]:
+        return STATUS_SINGULAR_MODEL
+    return None
 
 
 #: Observer gain L per step of every controller with the disturbance observer (``dob`` and the
@@ -259,7 +287,12 @@ class MPCController(Controller):
         a, b, c = self.model.linearize(xs_lin, us_lin)
         c = c + self._e @ self.disturbance()
         lin_s = time.perf_counter() - tic
-        sol = self.qp.solve(self.qp.parameters(z, a, b, c, x_ref, u_ff[:n], self._u_prev))
+        fault = linearisation_fault(a, b, c)
+        if fault is None:
+            sol = self.qp.solve(self.qp.parameters(z, a, b, c, x_ref, u_ff[:n], self._u_prev))
+        else:
+            empty = np.empty((0, self.model.nx)), np.empty((0, NU))
+            sol = QPSolution(False, False, fault, -1, 0, 0.0, *empty)
         self._info.update(
             lin_ms=1e3 * lin_s, qp_ms=1e3 * sol.solve_s, qp_iter=sol.iterations, qp_ok=float(sol.ok)
         )

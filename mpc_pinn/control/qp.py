@@ -165,6 +165,29 @@ class MPCConfig:
             raise ConfigError(f"MPCConfig.floor_z must be finite or None, got {self.floor_z!r}")
 
 
+#: :attr:`QPSolution.status` of a QP refused before OSQP saw it: non-finite numbers.
+STATUS_BAD_DATA = "non-finite QP data"
+#: :attr:`QPSolution.status` of a QP refused before OSQP saw it: a lower bound above its upper.
+STATUS_BAD_BOUNDS = "infeasible bounds (lower > upper)"
+
+
+def _refusal(
+    px: np.ndarray, q: np.ndarray, ax: np.ndarray, lo: np.ndarray, up: np.ndarray
+) -> str | None:
+    """Why OSQP must not be given these numbers, or None: NaN/inf data, or crossed bounds.
+
+    A lower bound may be -inf and an upper +inf (OSQP clips them to its infinity); no NaN, and
+    no +inf lower or -inf upper bound (an inf in the model's affine term c lands there).
+    """
+    if not (np.isfinite(px).all() and np.isfinite(q).all() and np.isfinite(ax).all()):
+        return STATUS_BAD_DATA
+    if not ((lo < np.inf).all() and (up > -np.inf).all()):  # also False for NaN
+        return STATUS_BAD_DATA
+    if (lo > up).any():
+        return STATUS_BAD_BOUNDS
+    return None
+
+
 @dataclass
 class QPSolution:
     """Result of one QP solve.
@@ -173,8 +196,8 @@ class QPSolution:
         ok: OSQP reported "solved" or "solved inaccurate" (its relaxed tolerances met at the
             iteration or time cap) and the solution is finite.
         inaccurate: OSQP reported "solved inaccurate".
-        status: OSQP's status string.
-        status_val: OSQP's status code.
+        status: OSQP's status string, or :data:`STATUS_BAD_DATA` / :data:`STATUS_BAD_BOUNDS`.
+        status_val: OSQP's status code (-1 for a QP refused before OSQP).
         iterations: ADMM iterations.
         solve_s: Wall time of the QP work: forming its numbers, OSQP's update (which
             refactorises) and solve, s.
@@ -409,9 +432,21 @@ class LTVQP:
         )
 
     def solve(self, params: np.ndarray) -> QPSolution:
-        """Update the QP's numbers, warm start from the last solution, and solve."""
+        """Update the QP's numbers, warm start from the last solution, and solve.
+
+        Numbers OSQP would refuse never reach it: a non-finite cost or constraint matrix or
+        vector (a NaN in the model's linearisation, say) or a lower bound above its upper bound
+        is a failed solve with status :data:`STATUS_BAD_DATA` or :data:`STATUS_BAD_BOUNDS`.
+        OSQP's own check of an update prints to stderr, keeps the previous numbers and solves
+        them as if they were this step's, and a NaN matrix leaves its factorisation broken for
+        the steps after.
+        """
         tic = time.perf_counter()
         px, q, ax, lo, up = self._data(params)
+        refused = _refusal(px, q, ax, lo, up)
+        if refused is not None:
+            empty = np.empty((0, self.nx)), np.empty((0, NU))
+            return QPSolution(False, False, refused, -1, 0, time.perf_counter() - tic, *empty)
         self._solver.update(q=q, l=lo, u=up, Px=px, Ax=ax)
         if self.settings.warm_start and self._have_warm:
             # The previous solution as it is, not shifted by a stage: over consecutive
