@@ -6,9 +6,12 @@ no NaN reaches the motors, and that the summary counts what happened.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import numpy as np
+import pytest
+import torch
 
 from mpc_pinn.control.mpc import (
     STATUS_NONFINITE_MODEL,
@@ -18,6 +21,7 @@ from mpc_pinn.control.mpc import (
 )
 from mpc_pinn.control.qp import STATUS_BAD_BOUNDS, MPCConfig, OSQPSettings
 from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.registry import controller_class, resolve_settings
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.scenario import load_scenario
@@ -106,3 +110,120 @@ def test_infeasible_constraints_fly_on_the_pid_fallback() -> None:
     assert any("infeasible" in status for status in s["qp_failure_status"])
     assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
     assert s["pos_rmse_m"] < 0.03
+
+
+# ---------------------------------------------------------------------------------------------
+# Learner faults
+# ---------------------------------------------------------------------------------------------
+#: Deterministic learning: a fixed latency, no wall-time cap on a solve.
+DETERMINISTIC = {"mpc.osqp.time_limit_s": 0.0, "learner.latency_steps": 1}
+
+
+def _fly(name: str, scenario: str, duration_s: float, overrides=None, wrap=None):
+    """Fly controller ``name`` (optionally subclassed by ``wrap``); its log and summary."""
+    sc = load_scenario(scenario).with_overrides(duration_s=duration_s)
+    cls = controller_class(name)
+    settings = resolve_settings(name, sc, {**DETERMINISTIC, **(overrides or {})})
+    log = run(sc, partial(wrap(cls) if wrap else cls, settings=settings))
+    return log, summarize(log)
+
+
+def _corrupting(how: str, at_s: float):
+    """A wrapper that breaks the weights the controller flies with at ``at_s`` (s)."""
+
+    def wrap(cls):
+        class Corrupted(cls):
+            def step(self, t: float, x: np.ndarray) -> np.ndarray:
+                if abs(t - at_s) < 1e-9:
+                    net = self.pinn.net
+                    gen = torch.Generator().manual_seed(1)
+                    with torch.no_grad():
+                        for p in net.parameters():
+                            if how == "nan":
+                                p.fill_(float("nan"))
+                            else:  # noise: still finite, confidently wrong
+                                p.add_(0.3 * torch.randn(p.shape, generator=gen))
+                    self.pinn.set_network(net)
+                return super().step(t, x)
+
+        return Corrupted
+
+    return wrap
+
+
+def test_nan_weights_mid_flight_fall_back_to_the_nominal_model_until_a_new_network() -> None:
+    log, s = _fly("pinn-online", "lemniscate_wind", 5.0, wrap=_corrupting("nan", 2.5))
+    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+    # The MPC refused the one NaN linearisation (a shifted-plan step); the guard took the
+    # network out from the next step until the learner's next accepted network arrived.
+    assert s["qp_failure_status"] == {STATUS_NONFINITE_MODEL: 1} and s["fallback_pid"] == 0
+    assert s["model_fallbacks"] == 1 and s["model_fallback_first_s"] == pytest.approx(2.5)
+    on = log.info["on_nominal"].astype(bool)
+    k = int(np.argmax(on))
+    assert log.t[k] > 2.5 and on[k:].sum() == s["model_fallback_steps"] > 0 and not on[-1]
+    assert s["pos_rmse_m"] < 0.02
+
+
+def test_confidently_wrong_weights_are_caught_by_their_predictions_not_the_crash() -> None:
+    # Frozen: nothing hands a new network over, so the nominal model flies to the end.
+    log, s = _fly("pinn-offline", "lemniscate_wind", 5.0, wrap=_corrupting("noise", 2.5))
+    _, nominal = _fly("nominal", "lemniscate_wind", 5.0)
+    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+    assert s["model_fallback_reasons"] == {"predicts worse than the nominal model": 1}
+    assert 2.5 < s["model_fallback_first_s"] < 2.7  # within a tenth of a second or so
+    assert log.info["on_nominal"][-1] == 1.0
+    assert s["pos_rmse_m"] < 1.3 * nominal["pos_rmse_m"]
+    # Without the guard the same weights fly on, and track far worse.
+    _, unguarded = _fly(
+        "pinn-offline", "lemniscate_wind", 5.0, {"guard.enabled": False}, _corrupting("noise", 2.5)
+    )
+    assert unguarded["pos_rmse_m"] > 3 * s["pos_rmse_m"]
+
+
+def _garbage_burst(first: int, last: int):
+    """A wrapper feeding the learner garbage from sample ``first`` to ``last``: NaN, inf,
+    absurd speeds (each a tenth), and plausible-looking outliers (the rest)."""
+
+    def wrap(cls):
+        class Fed(cls):
+            k = -1
+            rng = np.random.default_rng(0)
+
+            def _learning_sample(self, transition):
+                sample = super()._learning_sample(transition)
+                self.k += 1
+                if not first <= self.k < last:
+                    return sample
+                y = sample.x_next.copy()
+                kind = self.k % 10
+                if kind == 0:
+                    y[7] = np.nan
+                elif kind == 1:
+                    y[8] = np.inf
+                elif kind == 2:
+                    y[9] = 50.0  # m/s
+                else:
+                    y[7:10] += self.rng.normal(0.0, 2.0, 3)
+                return dataclasses.replace(sample, x_next=y)
+
+        return Fed
+
+    return wrap
+
+
+def test_a_burst_of_garbage_data_is_refused_or_outvoted_and_the_flight_goes_on() -> None:
+    log, s = _fly("pinn-online", "lemniscate_wind", 6.0, wrap=_garbage_burst(100, 200))
+    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+    assert s["learner_refused"] == 30  # the NaN, inf and absurd ones; the outliers pass...
+    assert s["learner_rejected"] >= 1 and s["learner_accepted"] >= 1  # ...and are outvoted
+    assert s["model_fallbacks"] == 0
+    assert s["pos_rmse_m"] < 0.02  # about 1 cm clean, 3.6 cm frozen
+
+
+def test_a_diverging_learning_rate_never_goes_live() -> None:
+    log, s = _fly("pinn-online", "lemniscate_wind", 5.0, {"learner.lr": 100.0})
+    frozen_log, _ = _fly("pinn-offline", "lemniscate_wind", 5.0)
+    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+    assert s["learner_accepted"] == 0 and s["learner_rejected"] >= 5 and s["learner_applied"] == 0
+    # It flew its starting network throughout: exactly the frozen controller's flight.
+    np.testing.assert_allclose(log.x, frozen_log.x, rtol=0, atol=1e-9)

@@ -391,6 +391,51 @@ def test_a_dead_learner_process_is_reported(windy: Dataset) -> None:
         learner.close()
 
 
+@pytest.mark.parametrize("kind", [ThreadLearner, ProcessLearner])
+def test_a_hung_learner_is_given_up_on_logged_once_and_not_waited_for(
+    kind: type, windy: Dataset, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import signal
+    import threading
+
+    cfg = LearnerConfig(**FAST, worker_hang_s=0.3)
+    learner = kind(PINN("residual"), cfg)
+    release = threading.Event()
+    try:
+        for i in range(20):
+            assert learner.push(windy.x[i], windy.u[i], windy.y[i])
+            learner.poll()
+        learner.summary()  # all taken so far
+        # The worker stops taking samples, as one stuck in an update would.
+        if kind is ProcessLearner:
+            os.kill(learner._proc.pid, signal.SIGSTOP)
+        else:
+            add = OnlineLearner.add
+            monkeypatch.setattr(OnlineLearner, "add", lambda *a: release.wait() and add(*a))
+        for i in range(20, 25):  # a chunk it will not take
+            learner.push(windy.x[i], windy.u[i], windy.y[i])
+        time.sleep(0.5)  # past worker_hang_s of silence
+        learner.poll()
+        taken = [learner.push(windy.x[i], windy.u[i], windy.y[i]) for i in range(25, 100)]
+        # The first full chunk after the silence found it hung: from then on nothing is taken.
+        assert taken.count(True) == 4 and not any(taken[4:])
+        tic = time.perf_counter()
+        s = learner.summary()
+        learner.close()
+        assert time.perf_counter() - tic < 5.0  # neither waited for it
+        # Lost: all 75 (the chunk that found it hung held the 4 buffered ones).
+        assert s["worker"] == "hung" and s["lost_samples"] == 75
+        assert s["samples"] == 20  # the counts it last sent
+        hung = [r for r in caplog.records if "has taken no sample" in r.getMessage()]
+        assert len(hung) == 1 and hung[0].levelname == "ERROR"
+    finally:
+        release.set()
+        if kind is ProcessLearner and learner._proc.is_alive():
+            os.kill(learner._proc.pid, signal.SIGCONT)
+        learner.close()
+
+
 def test_a_learner_process_that_dies_mid_flight_neither_hangs_nor_loses_the_run() -> None:
     # In a subprocess: a parent whose child died must still exit (queued samples must not
     # block the interpreter's exit), and push must say the samples are no longer taken.

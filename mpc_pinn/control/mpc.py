@@ -296,6 +296,8 @@ class MPCController(Controller):
         self._info.update(
             lin_ms=1e3 * lin_s, qp_ms=1e3 * sol.solve_s, qp_iter=sol.iterations, qp_ok=float(sol.ok)
         )
+        #: Why the last step's solve failed ("" if it did not).
+        self.last_failure = "" if sol.ok else sol.status
         if sol.ok:
             self._counts["qp_inaccurate"] += int(sol.inaccurate)
             u = self._accept(sol)

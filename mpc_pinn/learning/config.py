@@ -14,6 +14,7 @@ from types import MappingProxyType
 
 from mpc_pinn.control.mpc import MPCSettings, ObserverConfig
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.learning.guard import GuardConfig
 
 Vec3 = tuple[float, float, float]
 
@@ -114,6 +115,9 @@ class LearnerConfig:
         torch_threads: Torch intra-op threads of the process that trains (set when the learner
             is built): one is fastest for a network this small and leaves the other core to
             the simulator and the QP.
+        worker_hang_s: ``thread`` and ``process`` only: a worker that has taken none of the
+            samples sent for this long (s, wall time; an update takes well under one) is
+            given up on as hung: learning stops, the controller keeps its network.
         seed: Seed of batch sampling, f̂ draws and CBP re-initialisation.
     """
 
@@ -145,6 +149,7 @@ class LearnerConfig:
     mode: str = Mode.SYNC
     latency_steps: int = 0
     torch_threads: int = 1
+    worker_hang_s: float = 30.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -161,6 +166,10 @@ class LearnerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"LearnerConfig.{name} must be finite and >= 0, got {value!r}")
+        if not (math.isfinite(self.worker_hang_s) and self.worker_hang_s > 0):
+            raise ConfigError(
+                f"LearnerConfig.worker_hang_s must be finite and > 0, got {self.worker_hang_s!r}"
+            )
         if not 0 <= self.decay < 1:
             raise ConfigError(f"LearnerConfig.decay must be in [0, 1), got {self.decay!r}")
         if self.maturity < 1:
@@ -310,11 +319,14 @@ class PINNSettings(MPCSettings):
             and of the frozen starting network on the step just flown (m/s): against the
             estimated next state, and, as a diagnostic the controller never acts on, on the
             plant's true states where the runner gives them.
+        guard: The runtime check of the network in use against the nominal model, which
+            falls back to the nominal model (:mod:`mpc_pinn.learning.guard`).
     """
 
     pinn: PINNConfig = field(default_factory=PINNConfig)
     estimator_model: bool = True
     record_prediction_error: bool = False
+    guard: GuardConfig = field(default_factory=GuardConfig)
 
 
 @dataclass(frozen=True)

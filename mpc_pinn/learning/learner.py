@@ -733,10 +733,10 @@ def _serve(
     """The worker's loop: take samples, train, send each network that went live back.
 
     Messages in: ``("samples", [(x, u, y), ...])``, ``("flush",)``, ``("stop",)``; out:
-    ``("network", pack(net), summary)``, ``("flushed", None, summary)``, ``("stopped", None,
-    summary)``. Everything that arrived while an update ran is
-    taken before the next one, which then trains on all of it (one merged update), so a worker
-    that falls behind catches up instead of queueing stale batches.
+    ``("network", pack(net), summary)``, ``("took", n_samples, None)`` after each round,
+    ``("flushed", None, summary)``, ``("stopped", None, summary)``. Everything that arrived
+    while an update ran is taken before the next one, which then trains on all of it (one
+    merged update), so a worker that falls behind catches up instead of queueing stale batches.
     """
     while True:
         msgs = [get(), *drain()]
@@ -754,6 +754,8 @@ def _serve(
         # Whatever went live since the last message: an accepted network, a fallback, a reset.
         if (net := core.poll()) is not None:
             put(("network", pack(net), core.summary()))
+        # A sign of life: the samples are taken (the parent tells a hung worker by its silence).
+        put(("took", sum(len(m[1]) for m in msgs if m[0] == "samples"), None))
         if flush or stop:
             put(("stopped" if stop else "flushed", None, core.summary()))
         if stop:
@@ -765,12 +767,18 @@ class _ParallelLearner(Learner):
 
     Samples are sent in chunks of ``chunk``; :meth:`poll` takes whatever the worker sent back
     without blocking. :meth:`summary` waits (up to :data:`WORKER_TIMEOUT_S`) until the worker
-    has processed every sample sent so far.
+    has processed every sample sent so far. A worker that has died, or has taken none of the
+    samples sent for ``hang_s`` seconds of wall time, is given up on (logged once): learning
+    stops, push returns False, and the controller flies on with the last network it applied.
     """
 
-    def __init__(self, net: PINN, chunk: int) -> None:
+    def __init__(self, net: PINN, chunk: int, hang_s: float) -> None:
         self._template = net
         self._chunk = chunk
+        self._hang_s = hang_s
+        self._outstanding = 0  # samples sent, not yet reported taken
+        self._waiting_since: float | None = None  # when the worker last made progress
+        self._hung = False
         self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._stats: dict[str, Any] = {}
         self._delivered = 0
@@ -817,12 +825,20 @@ class _ParallelLearner(Learner):
             return False
         self._buffer.append((np.asarray(x, float), np.asarray(u, float), np.asarray(x_next, float)))
         if len(self._buffer) >= self._chunk:
-            if not self._alive():
+            waited = (
+                time.monotonic() - self._waiting_since if self._waiting_since is not None else 0.0
+            )
+            if not self._alive() or waited > self._hang_s:
+                self._hung = self._alive()
                 self._dead = True
                 self._lost += len(self._buffer)
                 self._buffer = []
-                log.error("%s; learning stops, the controller keeps its network",
-                          self._death_message())  # fmt: skip
+                why = (
+                    f"the learner's worker has taken no sample in {waited:.1f} s"
+                    if self._hung
+                    else self._death_message()
+                )
+                log.error("%s; learning stops, the controller keeps its network", why)
                 return False
             self._flush_buffer()
         return True
@@ -846,6 +862,8 @@ class _ParallelLearner(Learner):
             self._send(("flush",))
             self._wait_for("flushed")
         extra = {"lost_samples": self._lost} if self._lost else {}
+        if self._dead:
+            extra["worker"] = "hung" if self._hung else "died"
         return dict(self._stats) | {"delivered": self._delivered} | extra
 
     def close(self) -> None:
@@ -854,7 +872,7 @@ class _ParallelLearner(Learner):
             return
         self._closed = True
         try:
-            if self._alive() and not self._dead:
+            if self._alive() and not self._dead:  # a hung worker is not waited for
                 self._send(("stop",))
                 self._wait_for("stopped")
         except MpcPinnError as err:
@@ -865,12 +883,19 @@ class _ParallelLearner(Learner):
     # ------------------------------------------------------------------------------------------
     def _flush_buffer(self) -> None:
         if self._buffer:
+            if self._outstanding == 0:
+                self._waiting_since = time.monotonic()
+            self._outstanding += len(self._buffer)
             self._send(("samples", self._buffer))
             self._buffer = []
 
     def _take(self, msg: tuple[Any, ...]) -> Any:
         """Book a message from the worker; its network payload, if it carries one."""
         kind, payload, stats = msg
+        if kind == "took":
+            self._outstanding -= payload
+            self._waiting_since = time.monotonic() if self._outstanding > 0 else None
+            return None
         self._stats = stats
         return payload if kind == "network" else None
 
@@ -888,7 +913,10 @@ class _ParallelLearner(Learner):
             if msg[0] == kind:
                 self._stats = msg[2]
                 return
-            self._backlog.append(msg)  # a network not yet polled stays for poll
+            if msg[0] == "took":
+                self._take(msg)
+            else:
+                self._backlog.append(msg)  # a network not yet polled stays for poll
 
     def _death_message(self) -> str:
         return "the learner's worker died"
@@ -908,7 +936,7 @@ class ThreadLearner(_ParallelLearner):
     """
 
     def __init__(self, net: PINN, config: LearnerConfig, chunk: int = 5) -> None:
-        super().__init__(net, chunk)
+        super().__init__(net, chunk, config.worker_hang_s)
         self._inbox: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self._outbox: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         core = OnlineLearner(copy.deepcopy(net), config)
@@ -928,7 +956,8 @@ class ThreadLearner(_ParallelLearner):
         return payload  # a network the worker never touches again
 
     def _stop(self) -> None:
-        self._thread.join(timeout=10)
+        # A hung thread cannot be stopped: it is a daemon, left to the interpreter's exit.
+        self._thread.join(timeout=0 if self._hung else 10)
 
 
 def _drain(q: Any) -> list[tuple[Any, ...]]:
@@ -987,7 +1016,7 @@ class ProcessLearner(_ParallelLearner):
     def __init__(self, net: PINN, config: LearnerConfig, chunk: int = 5) -> None:
         import multiprocessing as mp
 
-        super().__init__(net, chunk)
+        super().__init__(net, chunk, config.worker_hang_s)
         ctx = mp.get_context("spawn")
         self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
         self._proc = ctx.Process(
@@ -1013,9 +1042,10 @@ class ProcessLearner(_ParallelLearner):
         return fresh
 
     def _stop(self) -> None:
-        self._proc.join(timeout=10)
+        self._proc.join(timeout=0 if self._hung else 10)
         if self._proc.is_alive():
-            self._proc.terminate()
+            # A hung child may not be running at all (stopped): only SIGKILL ends that at once.
+            self._proc.kill() if self._hung else self._proc.terminate()
             self._proc.join(timeout=5)
         # Samples a dead child never read must not keep this process from exiting.
         for q in (self._inbox, self._outbox):

@@ -277,6 +277,9 @@ class PINNModel:
         #: Columns of ``u`` the model takes: the 4 thrusts, then the network's context.
         self.nu = _input_width(net)
         # Which of the inputs' (x, u) columns of the network's Jacobian the MPC sees.
+        #: Predict with the nominal model alone (the controller's fallback, set by its
+        #: :class:`~mpc_pinn.learning.guard.ModelGuard`); the network stays loaded.
+        self.nominal_only = False
         self._columns = np.zeros(NX + self.nu, dtype=bool)
         if self.jacobian is Jacobian.NETWORK:
             self._columns[:] = True
@@ -390,6 +393,13 @@ class PINNModel:
         ``u`` is the thrusts (N), then the network's context, if any.
         """
         u = np.asarray(u, dtype=float)
+        if self.nominal_only:
+            return self.nominal.step(x, u[:NU])
+        return self.network_step(x, u)
+
+    def network_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` by the network, also while :attr:`nominal_only` is set."""
+        u = np.asarray(u, dtype=float)
         out = self._output_of(x[None], u[None])
         base = self.nominal.step(x, u[:NU]) if self._structure is Structure.RESIDUAL else x
         nxt = base + self._g @ out[0]
@@ -447,6 +457,11 @@ class PINNModel:
         ``us`` (N, :attr:`nu`) and B (N, 13, :attr:`nu`): the thrusts' columns, then the
         context's (a motor-state model chains them into its own, ``MotorStateModel``).
         """
+        if self.nominal_only:
+            a, b, c = self.nominal.linearize(xs, np.ascontiguousarray(us[:, :NU]))
+            if self.nu > NU:  # the context has no effect
+                b = np.concatenate((b, np.zeros((len(xs), NX, self.nu - NU))), axis=2)
+            return a, b, c
         # The network's effect on the next state, G out (N, 13), and its Jacobian (N, 13, 17).
         out, jac_rows = self._chain(xs, us)
         g_out, gj = out @ self._g.T, self._g[:, self._rows] @ jac_rows

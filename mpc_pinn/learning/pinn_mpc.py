@@ -41,7 +41,13 @@ import numpy as np
 import torch
 
 from mpc_pinn.control.controller import Transition
-from mpc_pinn.control.mpc import DOBController, MPCController, nominal_model
+from mpc_pinn.control.mpc import (
+    STATUS_NONFINITE_MODEL,
+    STATUS_SINGULAR_MODEL,
+    DOBController,
+    MPCController,
+    nominal_model,
+)
 from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
@@ -53,6 +59,7 @@ from mpc_pinn.learning.config import (
     PINNOnlineSettings,
     PINNSettings,
 )
+from mpc_pinn.learning.guard import ModelGuard
 from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
@@ -112,6 +119,9 @@ class _PINNMixin:
         # Sums of squares and counts of the recorded errors over the flight (the summary's RMS).
         self._error_sums = dict.fromkeys(_PREDICTION_ERRORS, 0.0)
         self._error_counts = dict.fromkeys(_PREDICTION_ERRORS, 0)
+        guard = self.settings.guard
+        self.guard = ModelGuard(guard) if guard.enabled else None
+        self._info["on_nominal"] = 0.0  # type: ignore[attr-defined]
         # The learner last, so that a settings error above leaves no worker running.
         if self.learn:
             self.learner = make_learner(self.pinn.net, self.settings.learner)
@@ -149,32 +159,63 @@ class _PINNMixin:
 
     # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's newest network (between steps only), then one MPC step."""
+        """Swap in the learner's newest network (between steps only), then one MPC step.
+
+        A network the guard stopped trusting is replaced by the nominal model until the
+        learner hands over a new one; a linearisation the MPC refused trips the guard too.
+        """
         if self.learner is not None:
             net = self.learner.poll()
             if net is not None:
                 self._apply_network(net)
                 self.applied_updates += 1
-        return super().step(t, x)  # type: ignore[misc]
+                if self.guard is not None and not self.guard.trusted():
+                    self.guard.trust_again()
+                    self.pinn.nominal_only = False
+                    log.info("t = %.3f s: %s flies the learner's new network", t, self.name)  # type: ignore[attr-defined]
+        self._info["on_nominal"] = float(self.pinn.nominal_only)  # type: ignore[attr-defined]
+        if self.guard is not None and self.pinn.nominal_only:
+            self.guard.nominal_steps += 1
+        u = super().step(t, x)  # type: ignore[misc]
+        failure = self.last_failure  # type: ignore[attr-defined]
+        if self.guard is not None and failure in (STATUS_NONFINITE_MODEL, STATUS_SINGULAR_MODEL):
+            self._distrust(t, failure)
+        return u
 
-    def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The network's correction to the nominal prediction over the period, plus any d̂.
+    def _distrust(self, t: float, reason: str) -> None:
+        """Predict with the nominal model from the next step on; logged the first time."""
+        assert self.guard is not None
+        if not self.guard.trip(t, reason):
+            return
+        self.pinn.nominal_only = True
+        if sum(self.guard.trips.values()) == 1:
+            until = "the learner hands over a new one" if self.learner else "the end"
+            log.warning(
+                "t = %.3f s: %s stops predicting with its network (%s) and flies the nominal "
+                "model until %s (further fallbacks are counted)",
+                t, self.name, reason, until,  # type: ignore[attr-defined]
+            )  # fmt: skip
 
-        From (x, the period's mean thrust): the change the network adds to the nominal next
-        state, as acceleration and angular acceleration, for the estimator to predict with.
-        """
-        thrust = u if self.motor is None else self.motor.mean_last(u)
-        inputs = self._network_input(thrust)
-        change = self.pinn.step(x, inputs) - self.pinn.nominal.step(x, thrust)
-        accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
-        return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
+    def _guard_check(self, transition: Transition) -> None:
+        """Judge the network in use on the step just flown (:class:`ModelGuard`)."""
+        assert self.guard is not None
+        if not self.guard.trusted():
+            return
+        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+        live = self.pinn.network_step(transition.x, self._network_input(thrust))
+        nominal = self.pinn.nominal.step(transition.x, thrust)
+        reason = self.guard.check(live[VEL], nominal[VEL], transition.x_next[VEL])
+        if reason:
+            self._distrust(transition.t, reason)
 
     def _apply_network(self, net: PINN) -> None:
         """Predict with ``net`` from this step on."""
         self.pinn.set_network(net)
 
     def observe(self, transition: Transition) -> None:
-        """The base class's observation (the observer, if any), then learning."""
+        """The guard's check, the base class's observation (the observer, if any), learning."""
+        if self.guard is not None:
+            self._guard_check(transition)
         if self._frozen_pinn is not None:
             self._record_prediction_error(transition)
         if self.learner is None:
@@ -237,6 +278,8 @@ class _PINNMixin:
         error (``<key>_rms``, m/s; NaN if none was recorded).
         """
         out = super().summary()  # type: ignore[misc]
+        if self.guard is not None:
+            out |= self.guard.summary()
         if self._frozen_pinn is not None:
             for key, total in self._error_sums.items():
                 n = self._error_counts[key]
