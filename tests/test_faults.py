@@ -7,6 +7,7 @@ no NaN reaches the motors, and that the summary counts what happened.
 from __future__ import annotations
 
 import dataclasses
+import re
 from functools import partial
 
 import numpy as np
@@ -20,11 +21,14 @@ from mpc_pinn.control.mpc import (
     MPCSettings,
 )
 from mpc_pinn.control.qp import STATUS_BAD_BOUNDS, MPCConfig, OSQPSettings
-from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.metrics import RECOVERED_M, position_error, summarize
 from mpc_pinn.experiments.registry import controller_class, resolve_settings
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.vehicle.params import CRAZYFLIE
-from mpc_pinn.world.scenario import load_scenario
+from mpc_pinn.world.plant import MotorFault
+from mpc_pinn.world.scenario import GustConfig, load_scenario
+from mpc_pinn.world.sensors import SensorFault
 
 #: No wall-time cap on a solve: a machine hiccup must not add a fallback of its own.
 NO_LIMIT = MPCSettings(mpc=MPCConfig(osqp=OSQPSettings(time_limit_s=0.0)))
@@ -227,3 +231,75 @@ def test_a_diverging_learning_rate_never_goes_live() -> None:
     assert s["learner_accepted"] == 0 and s["learner_rejected"] >= 5 and s["learner_applied"] == 0
     # It flew its starting network throughout: exactly the frozen controller's flight.
     np.testing.assert_allclose(log.x, frozen_log.x, rtol=0, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Plant and sensor faults
+# ---------------------------------------------------------------------------------------------
+def _with(scenario: str, duration_s: float, **changes):
+    return load_scenario(scenario).with_overrides(duration_s=duration_s, **changes)
+
+
+def _fly_scenario(name: str, sc):
+    settings = resolve_settings(name, sc, DETERMINISTIC)
+    log = run(sc, partial(controller_class(name), settings=settings))
+    return log, summarize(log)
+
+
+def test_fault_events_are_read_from_a_scenario_file_and_bad_ones_refused(tmp_path) -> None:
+    path = tmp_path / "faulty.toml"
+    path.write_text(
+        "[[events]]\nat_s = 3.0\nkind = 'motor'\nmotor = 2\nthrust_factor = 0.7\n"
+        "[[events]]\nat_s = 4.0\nkind = 'sensor'\nduration_s = 0.2\nmode = 'frozen'\n"
+    )
+    sc = load_scenario(path)
+    assert sc.events == (MotorFault(3.0, 2, 0.7), SensorFault(4.0, 0.2, "frozen"))
+    assert sc.faults_end_s() == pytest.approx(4.2)
+    for bad, key in (
+        ("motor = 4\nthrust_factor = 0.7\nkind = 'motor'", "motor must be 0, 1, 2 or 3"),
+        ("motor = 1\nthrust_factor = 1.5\nkind = 'motor'", "thrust_factor must be in [0, 1]"),
+        ("duration_s = 0.2\nmode = 'stuck'\nkind = 'sensor'", "mode must be one of"),
+        ("duration_s = -1.0\nkind = 'sensor'", "duration_s must be finite and > 0"),
+    ):
+        path.write_text(f"[[events]]\nat_s = 3.0\n{bad}\n")
+        with pytest.raises(ConfigError, match=re.escape(key)) as err:
+            load_scenario(path)
+        assert str(path) in str(err.value) and "events[0]" in str(err.value)
+
+
+def test_a_motor_losing_30_percent_of_its_thrust_is_flown_through_and_reported() -> None:
+    sc = _with("square_real", 6.0, events=(MotorFault(3.0, 2, 0.7),))
+    log, s = _fly_scenario("dob", sc)
+    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+    err = position_error(log)
+    before, after = err[(log.t > 2.0) & (log.t < 3.0)], err[log.t > 5.0]
+    # No controller here models a torque disturbance: a steady offset of some 25 cm remains,
+    # and the summary says the run lost track rather than that it recovered.
+    assert before.max() < 0.05 and after.min() > RECOVERED_M
+    assert s["outcome"] == "lost track"
+
+
+def test_a_gust_beyond_the_thrust_margin_saturates_recovers_or_crashes_with_its_log() -> None:
+    base = load_scenario("square_real")
+    for amplitude, expected in ((60.0, "recovered"), (120.0, "crashed")):
+        wind = dataclasses.replace(base.wind, gusts=(GustConfig(3.0, 1.0, (amplitude, 0, 0)),))
+        log, s = _fly_scenario("dob", _with("square_real", 6.0, wind=wind))
+        peak = np.linalg.norm(log.external_force, axis=1).max()
+        p = base.plant_params()
+        assert peak > 4 * p.max_thrust - p.mass * 9.81  # more than the thrust can answer
+        assert s["outcome"] == expected and _motors_got_only_valid_thrusts(log.u)
+        if expected == "crashed":
+            assert "ground" in s["crash_reason"] and 3.0 < log.t[-1] < 6.0
+            assert log.n_steps == len(log.t) - 1  # every step flown up to the crash is kept
+
+
+@pytest.mark.parametrize("mode", ["missing", "frozen"])
+def test_a_sensor_dropout_is_flown_through_on_the_estimators_prediction(mode: str) -> None:
+    sc = _with("square_real", 6.0, events=(SensorFault(3.0, 0.2, mode),))
+    log, s = _fly_scenario("dob", sc)
+    n = round(0.2 * sc.sensors.rate_hz) if sc.sensors.rate_hz else round(0.2 * sc.sim.physics_hz)
+    assert s[f"sensor_{mode}"] == n
+    # A frozen sensor's repeats are refused as stale; before, the observer took the frozen
+    # pose for a stop, saw a large force and flipped the vehicle.
+    assert s["estimator_stale_measurements"] == (n if mode == "frozen" else 0)
+    assert s["outcome"] == "recovered" and position_error(log).max() < 0.1

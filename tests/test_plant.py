@@ -202,7 +202,7 @@ def test_battery_sag_scales_every_motor_over_time() -> None:
 def test_mass_event_changes_the_mass_at_its_time() -> None:
     u = 1.2 * HOVER
     at = 0.51  # inside control step 24 (0.5 .. 0.5208 s), before its 4th physics step
-    with QuadSim(mass_events=[MassEvent(at_s=at, mass_factor=1.15)]) as sim:
+    with QuadSim(plant_events=[MassEvent(at_s=at, mass_factor=1.15)]) as sim:
         steps = fly(sim, u, 26)
         vz = np.concatenate([[0.0]] + [info.states[:, 9] for _, info in steps])
         a = np.diff(vz) / H  # acceleration of each physics step
@@ -223,7 +223,7 @@ def test_mass_event_changes_the_mass_at_its_time() -> None:
 
 def test_mass_event_is_relative_to_the_plant_mass_and_events_apply_in_time_order() -> None:
     events = [MassEvent(at_s=0.2, mass_factor=0.9), MassEvent(at_s=0.1, mass_factor=1.2)]
-    with QuadSim(SimConfig(), plant=PlantConfig(mass_factor=1.1), mass_events=events) as sim:
+    with QuadSim(SimConfig(), plant=PlantConfig(mass_factor=1.1), plant_events=events) as sim:
         fly(sim, HOVER, 6)  # to 0.125 s
         assert sim.mass == pytest.approx(1.2 * 1.1 * CRAZYFLIE.mass)
         for _ in range(5):  # to 0.229 s

@@ -200,7 +200,7 @@ def test_plant_and_model_tables_load_and_stay_apart(tmp_path: Path) -> None:
         assert sim.params.mass == pytest.approx(1.1 * CRAZYFLIE.mass)
         assert sim.params is not nominal and sc.nominal_params().mass == CRAZYFLIE.mass
         assert sim.ground_effect and sim.battery is sc.battery
-        assert sim.mass_events == (MassEvent(3.0, 1.15),)
+        assert sim.plant_events == (MassEvent(3.0, 1.15),)
         assert isinstance(sim.drag, RotorDrag) and sim.drag.kf == plant.kf
         sim.reset(0, make_state(pos=[0, 0, 1]))
         np.testing.assert_array_equal(sim.motor_gains, [1.0, 0.97, 1.0, 1.02])

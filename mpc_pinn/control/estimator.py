@@ -41,6 +41,7 @@ import bisect
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -359,7 +360,9 @@ class KalmanEstimator(Estimator):
             "pose_dropouts": 0.0,
             "max_pos_innovation_m": 0.0,
             "max_att_innovation_rad": 0.0,
+            "stale_measurements": 0.0,
         }
+        self._last_values: tuple[Any, ...] = ()
 
     # -- the interface --------------------------------------------------------------------------
 
@@ -386,6 +389,7 @@ class KalmanEstimator(Estimator):
         self._next_c = self._no_correction
         for key in self._stats:
             self._stats[key] = 0.0
+        self._last_values = ()
 
     def command(self, t: float, u: np.ndarray) -> None:
         """Thrusts ``u`` (N) sent at ``t`` (s); clipped to [0, F_max] as the motors do."""
@@ -421,6 +425,8 @@ class KalmanEstimator(Estimator):
         if k_now < present.k:
             raise InputError(f"estimator update at t = {t!r} s is older than the previous one")
         for m in measurements:
+            if self._stale(m):
+                continue
             k_m = self._step(m.t)
             if not self.config.compensate_latency:
                 k_m += self._latency_steps  # applied on arrival, as if current
@@ -446,8 +452,27 @@ class KalmanEstimator(Estimator):
         return None if self._present is None else self._present.bias.copy()
 
     def summary(self) -> dict[str, float]:
-        """Measurements used, pose dropouts seen, largest position and attitude innovations."""
+        """Measurements used, pose dropouts seen, largest position and attitude innovations,
+        stale measurements refused.
+        """  # noqa: D205
         return dict(self._stats)
+
+    def _stale(self, m: Measurement) -> bool:
+        """Whether ``m`` repeats the previous measurement value for value (counted if so).
+
+        Noise makes no two real samples equal: a repeat is a stuck sensor, whose values would
+        tell the filter the vehicle stopped where it was (the disturbance observer then sees a
+        large force, and flew a test flight into the ground). A stale sample is not used: the
+        filter predicts through it as through a lost one.
+        """
+        values = tuple(v for v in (m.pos, m.quat, m.vel, m.gyro) if v is not None)
+        same = len(values) == len(self._last_values) and all(
+            np.array_equal(a, b) for a, b in zip(values, self._last_values, strict=True)
+        )
+        self._last_values = values
+        if same and values:
+            self._stats["stale_measurements"] += 1
+        return same and bool(values)
 
     # -- the filter -----------------------------------------------------------------------------
 

@@ -58,6 +58,8 @@ class Log:
         controller_summary: The controller's own run totals.
         provenance: Where the run came from (:mod:`mpc_pinn.experiments.provenance`), with
             the resolved scenario and the controller's resolved settings.
+        faults_end_s: When the scenario's last fault was over, s (None: it had none), for
+            the summary's ``outcome``.
     """
 
     scenario: str
@@ -83,6 +85,7 @@ class Log:
     wall_time_s: float = 0.0
     controller_summary: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
+    faults_end_s: float | None = None
 
     @property
     def n_steps(self) -> int:
@@ -109,6 +112,7 @@ class Log:
             "wall_time_s": self.wall_time_s,
             "controller_summary": self.controller_summary,
             "provenance": self.provenance,
+            "faults_end_s": self.faults_end_s,
             "info_keys": sorted(self.info),
         }
         arrays = {name: getattr(self, name) for name in _ARRAYS}

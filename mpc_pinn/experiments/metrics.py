@@ -8,6 +8,10 @@ import numpy as np
 
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log
 
+#: A run with faults ``recovered`` when, over the flight's last second after the last fault,
+#: its position error stayed under this, m.
+RECOVERED_M = 0.1
+
 
 def position_error(log: Log) -> np.ndarray:
     """Euclidean position error |p − p_ref| at every logged state, m, (n + 1,)."""
@@ -59,9 +63,27 @@ def summarize(log: Log) -> dict[str, Any]:
     if "qp_iter" in log.info:
         out["qp_iter_p50"] = _pct(log.info["qp_iter"], 50)
         out["qp_iter_max"] = float(log.info["qp_iter"].max()) if log.n_steps else float("nan")
+    out["outcome"] = outcome(log, err)
     out.setdefault("fallbacks", 0)
     out.update(log.controller_summary)
     return out
+
+
+def outcome(log: Log, err: np.ndarray | None = None) -> str:
+    """How the run ended: ``"crashed"``, or with faults ``"recovered"`` / ``"lost track"``, or
+    ``"flew"`` (no faults).
+
+    Recovered: over the flight's last second, or what there is of it after the last fault ended
+    (at least the final state), the position error stayed under :data:`RECOVERED_M`.
+    """  # noqa: D205
+    if log.crashed:
+        return "crashed"
+    if log.faults_end_s is None:
+        return "flew"
+    err = position_error(log) if err is None else err
+    after = log.t >= max(log.faults_end_s, log.t[-1] - 1.0) - 1e-9
+    after[-1] = True
+    return "recovered" if float(err[after].max()) < RECOVERED_M else "lost track"
 
 
 def control_period_ms(log: Log) -> np.ndarray:

@@ -92,7 +92,7 @@ def run(
             scenario.sim.physics_hz,
         )
         controller.attach_estimator(estimator)
-        sensor = Sensor(scenario.sensors, scenario.sim.physics_hz)
+        sensor = Sensor(scenario.sensors, scenario.sim.physics_hz, scenario.sensor_faults())
         sim = scenario.build_sim()
     except BaseException:
         controller.close()
@@ -159,6 +159,8 @@ def run(
         summary = controller.summary() | {
             f"estimator_{key}": value for key, value in estimator.summary().items()
         }
+        if sensor.faults:
+            summary |= {f"sensor_{key}": n for key, n in sensor.fault_counts.items()}
     finally:
         sim.close()
         controller.close()
@@ -174,6 +176,7 @@ def run(
         wall_time_s=wall,
         controller_summary=summary,
         provenance=record,
+        faults_end_s=scenario.faults_end_s(),
     )
 
 

@@ -223,6 +223,35 @@ class MassEvent:
         _positive("MassEvent", "mass_factor", self.mass_factor)
 
 
-def sorted_mass_events(events: Sequence[MassEvent]) -> tuple[MassEvent, ...]:
+@dataclass(frozen=True)
+class MotorFault:
+    """From ``at_s`` (s) motor ``motor`` (0-3) gives ``thrust_factor`` × the thrust it gave.
+
+    A damaged propeller or a failing motor driver: the controllers are not told. ``kind`` is
+    always ``"motor"`` (the ``[[events]]`` key).
+    """
+
+    at_s: float
+    motor: int
+    thrust_factor: float
+    kind: str = "motor"
+
+    def __post_init__(self) -> None:
+        if self.kind != "motor":
+            raise ConfigError(f"MotorFault.kind must be 'motor', got {self.kind!r}")
+        if not (math.isfinite(self.at_s) and self.at_s >= 0):
+            raise ConfigError(f"MotorFault.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        if isinstance(self.motor, bool) or self.motor not in range(4):
+            raise ConfigError(f"MotorFault.motor must be 0, 1, 2 or 3, got {self.motor!r}")
+        if not (math.isfinite(self.thrust_factor) and 0 <= self.thrust_factor <= 1):
+            raise ConfigError(
+                f"MotorFault.thrust_factor must be in [0, 1], got {self.thrust_factor!r}"
+            )
+
+
+PlantEvent = MassEvent | MotorFault
+
+
+def sorted_events(events: Sequence[PlantEvent]) -> tuple[PlantEvent, ...]:
     """The events in time order (equal times keep their given order)."""
     return tuple(sorted(events, key=lambda e: e.at_s))

@@ -46,6 +46,16 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     at_s = 12.0
     kind = "wind"            # the steady wind steps to this velocity, m/s
     steady = [0.0, 2.0, 0.0]
+    [[events]]
+    at_s = 14.0
+    kind = "motor"           # motor 0-3 gives thrust_factor × its thrust from now on
+    motor = 2
+    thrust_factor = 0.7
+    [[events]]
+    at_s = 16.0
+    kind = "sensor"          # the sensor fails for duration_s: "missing" (nothing delivered)
+    duration_s = 0.1         # or "frozen" (the last values repeated as if fresh)
+    mode = "frozen"
 
 The plant's motor lag, thrust-rate limit and command delay are ``[sim]`` keys (``motor_tau_s``,
 ``thrust_rate_limit``, ``command_delay_steps``); ``[model] motor_tau_s`` is only what the
@@ -70,9 +80,15 @@ from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
-from mpc_pinn.world.plant import BatterySag, GroundEffectConfig, MassEvent, PlantConfig
+from mpc_pinn.world.plant import (
+    BatterySag,
+    GroundEffectConfig,
+    MassEvent,
+    MotorFault,
+    PlantConfig,
+)
 from mpc_pinn.world.plant import plant_params as _plant_params
-from mpc_pinn.world.sensors import SensorConfig, sample_interval_steps
+from mpc_pinn.world.sensors import SensorConfig, SensorFault, sample_interval_steps
 from mpc_pinn.world.simulator import QuadSim, SimConfig
 from mpc_pinn.world.trajectories import TRAJECTORIES, Trajectory, make_trajectory
 from mpc_pinn.world.wind import (
@@ -206,8 +222,10 @@ class WindEvent:
 
 
 #: ``[[events]]`` kinds and the event each builds.
-EVENT_KINDS: dict[str, type] = {"mass": MassEvent, "wind": WindEvent}
-Event = MassEvent | WindEvent
+EVENT_KINDS: dict[str, type] = {
+    "mass": MassEvent, "wind": WindEvent, "motor": MotorFault, "sensor": SensorFault,
+}  # fmt: skip
+Event = MassEvent | WindEvent | MotorFault | SensorFault
 
 
 @dataclass(frozen=True)
@@ -252,7 +270,8 @@ class Scenario:
         plant: How the simulated vehicle differs from ``model``.
         ground_effect: Ground effect on the rotors.
         battery: Thrust gain over the run.
-        events: Mass and wind changes at given times (``[[events]]``).
+        events: Changes at given times (``[[events]]``): the plant's mass, the steady wind,
+            a motor's thrust, the sensor's failures.
         sensors: What the vehicle measures of its state, how often, how noisily, how late.
         estimator: The ``[estimator]`` table, turning measurements into the state estimate
             every controller gets (:class:`~mpc_pinn.control.estimator.EstimatorConfig`
@@ -309,9 +328,10 @@ class Scenario:
                 "register_trajectory)"
             )
         for i, event in enumerate(self.events):
-            if not isinstance(event, MassEvent | WindEvent):
+            if not isinstance(event, Event):
                 raise ConfigError(
-                    f"events[{i}]{where} must be a MassEvent or WindEvent, got {event!r}"
+                    f"events[{i}]{where} must be one of "
+                    f"{', '.join(k.__name__ for k in EVENT_KINDS.values())}, got {event!r}"
                 )
         prefix = f"{self.source}: " if self.source else ""
         try:
@@ -400,6 +420,20 @@ class Scenario:
                 force = GaussianForce(self.force.sigma_n, self.sim.dt, self.force.mean_n)
         return wind, drag, force
 
+    def sensor_faults(self) -> tuple[SensorFault, ...]:
+        """The ``[[events]]`` at which the sensor fails."""
+        return tuple(e for e in self.events if isinstance(e, SensorFault))
+
+    def faults_end_s(self) -> float | None:
+        """When the last fault is over, s (a motor's at once: it stays), or None if none.
+
+        Faults: motor and sensor events, and ``[[wind.gusts]]``.
+        """
+        ends = [e.at_s for e in self.events if isinstance(e, MotorFault)]
+        ends += [e.at_s + e.duration_s for e in self.sensor_faults()]
+        ends += [g.start_s + g.duration_s for g in self.wind.gusts]
+        return max(ends) if ends else None
+
     def build_sim(self) -> QuadSim:
         """A fresh simulator of this scenario's plant, wind, drag, force and events.
 
@@ -416,7 +450,7 @@ class Scenario:
             plant=self.plant,
             battery=self.battery,
             ground_effect=self.ground_effect.enabled,
-            mass_events=[e for e in self.events if isinstance(e, MassEvent)],
+            plant_events=[e for e in self.events if isinstance(e, MassEvent | MotorFault)],
         )
 
     def _dryden(self) -> DrydenTurbulence:

@@ -26,8 +26,10 @@ does not depend on its dropouts.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -182,6 +184,44 @@ def _rotate_body(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
     return out / math.sqrt(float(out @ out))
 
 
+#: ``SensorFault.mode`` values.
+SENSOR_FAULT_MODES = ("missing", "frozen")
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    """From ``at_s`` for ``duration_s`` (s) the sensor fails (``[[events]]`` kind ``"sensor"``).
+
+    ``mode`` ``"missing"``: nothing is delivered, not even the gyro (a dead link); ``"frozen"``:
+    every sample due repeats the values of the last one before the fault, stamped with its own
+    time (a stuck driver: nothing tells the estimator the values are stale).
+    """
+
+    at_s: float
+    duration_s: float
+    mode: str = "missing"
+    kind: str = "sensor"
+
+    def __post_init__(self) -> None:
+        if self.kind != "sensor":
+            raise ConfigError(f"SensorFault.kind must be 'sensor', got {self.kind!r}")
+        if not (math.isfinite(self.at_s) and self.at_s >= 0):
+            raise ConfigError(f"SensorFault.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError(
+                f"SensorFault.duration_s must be finite and > 0 s, got {self.duration_s!r}"
+            )
+        if self.mode not in SENSOR_FAULT_MODES:
+            raise ConfigError(
+                f"SensorFault.mode must be one of {', '.join(SENSOR_FAULT_MODES)}, "
+                f"got {self.mode!r}"
+            )
+
+    def covers(self, t: float) -> bool:
+        """Whether a sample at ``t`` (s) falls in the fault."""
+        return self.at_s - _TIME_TOL <= t < self.at_s + self.duration_s - _TIME_TOL
+
+
 def _frozen(a: np.ndarray | None) -> np.ndarray | None:
     if a is not None:
         a.setflags(write=False)
@@ -194,13 +234,20 @@ class Sensor:
     Args:
         config: The measurement model.
         physics_hz: Physics rate, Hz; samples fall on its grid t0 + k / physics_hz.
+        faults: Times at which it fails (:class:`SensorFault`).
 
     Raises:
         ConfigError: ``config.rate_hz`` does not divide ``physics_hz``.
     """
 
-    def __init__(self, config: SensorConfig, physics_hz: float) -> None:
+    def __init__(
+        self, config: SensorConfig, physics_hz: float, faults: Sequence[SensorFault] = ()
+    ) -> None:
         self.config = config
+        self.faults = tuple(faults)
+        self._last: Measurement | None = None  # the last sample delivered before a fault
+        #: Samples lost to faults (missing) and repeated (frozen) this run.
+        self.fault_counts = {"missing": 0, "frozen": 0}
         self.physics_hz = float(physics_hz)
         self.interval_steps = sample_interval_steps(config, physics_hz)
         self._rng: np.random.Generator | None = None
@@ -231,6 +278,8 @@ class Sensor:
         self._rng = rng
         self._t0 = float(t0)
         self._last_k = -1
+        self._last = None
+        self.fault_counts = {"missing": 0, "frozen": 0}
         self._queue.clear()
         self._bias_k = 0
         if self.config.kind == "perfect":
@@ -255,7 +304,17 @@ class Sensor:
         if k % self.interval_steps:
             return
         x = check_state(x_true, "true state")
-        self._queue.append((k + self.config.latency_steps, self._measure(t, k, x)))
+        m = self._measure(t, k, x)  # drawn whatever a fault does: the noise keeps its stream
+        fault = next((f for f in self.faults if f.covers(t)), None)
+        if fault is None:
+            self._last = m
+        elif fault.mode == "missing" or self._last is None:
+            self.fault_counts["missing"] += 1
+            return
+        else:
+            self.fault_counts["frozen"] += 1
+            m = dataclasses.replace(self._last, t=float(t))
+        self._queue.append((k + self.config.latency_steps, m))
 
     def read(self, t: float) -> list[Measurement]:
         """The samples available at ``t`` (s): sample time + latency <= t; oldest first, once."""

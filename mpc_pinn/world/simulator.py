@@ -5,7 +5,8 @@ is clipped to [0, F_max] when sent and reaches the motors ``command_delay_steps`
 later (until then they follow the previous command). At every physics step the simulator, in
 this order of computation:
 
-* applies any mass event due (:class:`~mpc_pinn.world.plant.MassEvent`);
+* applies any plant event due (a mass change, :class:`~mpc_pinn.world.plant.MassEvent`, or a
+  motor's loss of thrust, :class:`~mpc_pinn.world.plant.MotorFault`);
 * moves each motor's thrust towards its command through the first-order lag
   (:func:`~mpc_pinn.vehicle.motors.physics_step_gain`), then limits the change to
   ``thrust_rate_limit`` · h;
@@ -53,11 +54,12 @@ from mpc_pinn.vehicle.state import OMEGA, QUAT, check_input, check_state, quat_t
 from mpc_pinn.world.plant import (
     BatterySag,
     MassEvent,
+    MotorFault,
     PlantConfig,
     draw_motor_gains,
     ground_effect_ratio,
     plant_params,
-    sorted_mass_events,
+    sorted_events,
 )
 
 log = logging.getLogger(__name__)
@@ -268,7 +270,7 @@ class QuadSim:
         ground_effect: Multiply each rotor's thrust by its ground-effect ratio
             (:func:`~mpc_pinn.world.plant.ground_effect_ratio`) while roll and pitch are
             within ±90°.
-        mass_events: Changes of the plant mass during the run.
+        plant_events: Changes of the plant during the run: its mass, a motor's thrust.
 
     Attributes:
         params: The plant's parameters (mass, inertia and arm at the start of a run).
@@ -286,7 +288,7 @@ class QuadSim:
         plant: PlantConfig | None = None,
         battery: BatterySag | None = None,
         ground_effect: bool = False,
-        mass_events: Sequence[MassEvent] = (),
+        plant_events: Sequence[MassEvent | MotorFault] = (),
     ) -> None:
         self.config = config or SimConfig()
         self.plant = plant or PlantConfig()
@@ -296,7 +298,7 @@ class QuadSim:
         self.force_disturbance = force_disturbance
         self.battery = battery if battery is not None and battery.active else None
         self.ground_effect = bool(ground_effect)
-        self.mass_events = sorted_mass_events(mass_events)
+        self.plant_events = sorted_events(plant_events)
         cfg = self.config
         self._lag_gain = physics_step_gain(cfg.motor_tau_s, cfg.physics_dt)
         rate = cfg.thrust_rate_limit
@@ -318,7 +320,7 @@ class QuadSim:
         self._target = np.zeros(4)  # the command the motors follow now, N
         self._queue: deque[tuple[int, np.ndarray]] = deque()  # (arrival step, command)
         self._k_phys = 0  # physics steps since reset
-        self._event = 0  # next mass event
+        self._event = 0  # next plant event
         self._next_event_t = math.inf
         self.mass = self.params.mass
         self.t = 0.0
@@ -422,7 +424,7 @@ class QuadSim:
             while queue and queue[0][0] <= self._k_phys:
                 self._target = queue.popleft()[1]
             if self.t >= self._next_event_t:
-                self._apply_mass_events()
+                self._apply_events()
             thrust = self._thrust + a * (self._target - self._thrust)
             if rate_step is not None:  # minimum/maximum: np.clip's wrapper costs more here
                 change = np.minimum(np.maximum(thrust - self._thrust, -rate_step), rate_step)
@@ -525,21 +527,29 @@ class QuadSim:
         return boosted, rot[:, 2] * float((boosted - thrusts).sum())
 
     def _event_time(self, index: int) -> float:
-        """Time from which mass event ``index`` is due, s (inf: none left)."""
-        if index >= len(self.mass_events):
+        """Time from which plant event ``index`` is due, s (inf: none left)."""
+        if index >= len(self.plant_events):
             return math.inf
-        return self.mass_events[index].at_s - _EVENT_SLACK_S
+        return self.plant_events[index].at_s - _EVENT_SLACK_S
 
-    def _apply_mass_events(self) -> None:
-        """Apply every mass event due at the current time (the inertia is kept)."""
+    def _apply_events(self) -> None:
+        """Apply every event due at the current time: a mass change (the inertia is kept), a
+        motor fault (that motor's gain scaled).
+        """  # noqa: D205
         while self.t >= self._next_event_t:
-            event = self.mass_events[self._event]
-            self.mass = self.params.mass * event.mass_factor
-            # Given the mass alone, PyBullet recomputes the inertia from the collision shape.
-            pb.changeDynamics(
-                self._body, -1, mass=self.mass, localInertiaDiagonal=list(self.params.inertia),
-                physicsClientId=self._client,
-            )  # fmt: skip
+            event = self.plant_events[self._event]
+            if isinstance(event, MotorFault):
+                self._gains = self._gains.copy()
+                self._gains[event.motor] *= event.thrust_factor
+                self._unit_gains = False
+                log.info("t = %.3f s: %s", self.t, event)
+            else:
+                self.mass = self.params.mass * event.mass_factor
+                # Given the mass alone, PyBullet recomputes the inertia from the collision shape.
+                pb.changeDynamics(
+                    self._body, -1, mass=self.mass, localInertiaDiagonal=list(self.params.inertia),
+                    physicsClientId=self._client,
+                )  # fmt: skip
             self._event += 1
             self._next_event_t = self._event_time(self._event)
 
