@@ -431,6 +431,53 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _soak(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+    from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.experiments.soak import soak
+    from mpc_pinn.world.scenario import load_scenario
+
+    if not (args.minutes > 0):
+        raise ConfigError(f"--minutes must be > 0, got {args.minutes!r}")
+    sc, notes = override_scenario(load_scenario(args.scenario), 60.0 * args.minutes, args.seed)
+    for note in notes:
+        _note(note)
+    overrides = _overrides(args)
+    out = output_dir(args.out, "soak")
+    say = _say(args)
+    say(f"{args.controller} on {sc.name}, {args.minutes:g} min, seed {sc.seed}")
+
+    def on_minute(row: dict[str, Any]) -> None:
+        extra = "".join(f"  {k} {v}" for k, v in row.items() if k not in ("minute", "t_s",
+                                                                           "rss_mb"))  # fmt: skip
+        say(f"minute {row['minute']}: RSS {row['rss_mb']:.0f} MB{extra}")
+
+    rows, summary = soak(sc, args.controller, overrides, on_minute)
+    write_json(out / "soak.json", {
+        "provenance": provenance(scenario=sc, overrides=overrides), "controller": args.controller,
+        "minutes": rows, "summary": summary,
+    })  # fmt: skip
+    head = ("min", "step p50", "p99", "max", "obs p50", "p99", "max", "upd p50", "max",
+            "updates", "RSS MB", "replay", "rmse cm")  # fmt: skip
+    print("".join(f"{h:>9}" for h in head) + "   (times in ms)")
+    for r in rows:
+        cells = (r["step_ms_p50"], r["step_ms_p99"], r["step_ms_max"], r["observe_ms_p50"],
+                 r["observe_ms_p99"], r["observe_ms_max"], r["update_ms_p50"],
+                 r["update_ms_max"])  # fmt: skip
+        print(f"{r['minute']:>9d}" + "".join(f"{c:>9.2f}" for c in cells)
+              + f"{r.get('updates', 0):>9d}{r['rss_mb']:>9.0f}"
+              + f"{r.get('replay', 0):>9d}{100 * r['pos_rmse_m']:>9.2f}")  # fmt: skip
+    mb_min = summary["log_bytes_per_step"] * 60 * sc.sim.control_hz / 2**20
+    print(
+        f"outcome {summary['outcome']}; the log's own arrays add {mb_min:.1f} MB a minute as "
+        f"they are written; learner replay capacity {rows[-1].get('replay_capacity', '-')}; "
+        f"guard fallbacks {summary.get('model_fallbacks', '-')}, QP fallbacks "
+        f"{summary['fallbacks']}"
+    )
+    print(f"wrote {out / 'soak.json'}")
+    return 0
+
+
 def _floats(text: str, option: str) -> list[float]:
     try:
         return [float(v) for v in text.split(",")]
@@ -766,6 +813,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_set(fly)
     fly.set_defaults(func=_fly)
 
+    soak = sub.add_parser("soak", parents=[common],
+                          help="a long flight with learning on, minute by minute: step and "
+                          "update times, memory, buffers")  # fmt: skip
+    soak.add_argument("scenario", nargs="?", default="endurance",
+                      help="scenario file or name (default: endurance)")  # fmt: skip
+    soak.add_argument("--minutes", type=float, default=10.0, help="flight length (default: 10)")
+    soak.add_argument("--controller", default="pinn-online-dob")
+    soak.add_argument("--seed", type=int, help="the scenario's seed (default: its own)")
+    soak.add_argument("--out", help="output folder (default: a fresh runs/soak-TIMESTAMP)")
+    _add_set(soak)
+    soak.set_defaults(func=_soak)
     bench = sub.add_parser("bench", parents=[common],
                            help="time the controllers' steps in closed loop, and the QP and "
                            "linearisation back-ends")  # fmt: skip

@@ -114,6 +114,10 @@ class Learner(ABC):
     def close(self) -> None:
         """Stop any worker (idempotent)."""
 
+    def buffers(self) -> dict[str, int]:
+        """Sizes of what this learner holds in this process, for long-run checks (entries)."""
+        return {}
+
     def __enter__(self) -> Learner:
         return self
 
@@ -453,6 +457,16 @@ class OnlineLearner(Learner):
             "units_replaced": int(self._cbp.replaced_total) if self._cbp else 0,
         }
 
+    def buffers(self) -> dict[str, int]:
+        """Sizes of the replay (and its capacity), windows awaiting a batch, the partial window,
+        and the update-time record: all bounded but the last, a float per update.
+        """  # noqa: D205
+        return {
+            "replay": len(self._replay), "replay_capacity": self._replay.capacity,
+            "pending_windows": len(self._pending), "recent": len(self._recent),
+            "update_times": len(self.stats["update_s"]),
+        }  # fmt: skip
+
     def summary(self) -> dict[str, Any]:
         """Counts and update-time percentiles (s)."""
         t = np.asarray(self.stats["update_s"])
@@ -713,6 +727,10 @@ class EmulatedLearner(Learner):
         """The learner that trains (for studies that probe it between steps)."""
         return self._core
 
+    def buffers(self) -> dict[str, int]:
+        """The core's, and the networks waiting out their latency."""
+        return self._core.buffers() | {"scheduled": len(self._scheduled)}
+
     def summary(self) -> dict[str, Any]:
         """The learner's counts; ``delivered`` counts the networks handed out."""
         return self._core.summary() | {"delivered": self._delivered}
@@ -854,6 +872,13 @@ class _ParallelLearner(Learner):
             return None
         self._delivered += 1
         return self._unpack(latest)
+
+    def buffers(self) -> dict[str, int]:
+        """Samples not yet sent, messages read but not yet polled, samples the worker owes."""
+        return {
+            "unsent": len(self._buffer), "backlog": len(self._backlog),
+            "outstanding": self._outstanding,
+        }  # fmt: skip
 
     def summary(self) -> dict[str, Any]:
         """The worker's counts once it has processed every sample sent (``delivered`` here)."""

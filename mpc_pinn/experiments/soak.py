@@ -1,0 +1,123 @@
+"""A long flight with learning on, read minute by minute: does anything grow or slow down?
+
+``mpc-pinn soak`` flies one controller for many minutes and reports, per simulated minute, the
+control step's time (p50, p99, max), the ``observe`` time that holds the learner's updates
+(p50, p99, max, and the updates' own wall times), the process's resident memory at the
+minute's end, the sizes of the learner's buffers, and the minute's tracking error.
+
+Memory: the run's :class:`~mpc_pinn.experiments.log.Log` is allocated for the whole flight up
+front and its pages are touched as steps are written, so the resident set grows by the log's
+size per minute (:func:`log_bytes_per_step`, reported beside it); everything else should stay
+flat.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from mpc_pinn.control.controller import Controller
+from mpc_pinn.experiments.log import OBSERVE_KEY, Log
+from mpc_pinn.experiments.metrics import position_error, summarize
+from mpc_pinn.experiments.registry import controller_class, resolve_settings
+from mpc_pinn.experiments.runner import run
+from mpc_pinn.world.scenario import Scenario
+
+MinuteFn = Callable[[dict[str, Any]], None]
+
+
+def rss_mb() -> float:
+    """Resident set size of this process now, MB (Linux ``/proc``; else the peak so far)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
+
+
+def log_bytes_per_step(log: Log) -> int:
+    """Bytes the log holds per control step (all its per-step arrays)."""
+    arrays = [v for v in vars(log).values() if isinstance(v, np.ndarray)]
+    arrays += list(log.info.values())
+    return int(sum(a.nbytes for a in arrays) / max(log.n_steps, 1))
+
+
+def soak(
+    scenario: Scenario,
+    controller: str = "pinn-online-dob",
+    overrides: Mapping[str, Any] | None = None,
+    on_minute: MinuteFn | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Fly ``controller`` over ``scenario`` and read each simulated minute.
+
+    Args:
+        scenario: What to fly (its ``duration_s`` sets the length).
+        controller: Registry name.
+        overrides: Controller settings by dotted key (``--set``).
+        on_minute: Called with each minute's row as the minute ends (RSS and buffers are read
+            then; times and tracking are filled in from the log after the flight).
+
+    Returns:
+        The per-minute rows, and the run's summary.
+    """
+    settings = resolve_settings(controller, scenario, overrides)
+    built: list[Controller] = []
+
+    def factory(*args: Any) -> Controller:
+        built.append(controller_class(controller)(*args, settings=settings))
+        return built[0]
+
+    per_min = round(60.0 * scenario.sim.control_hz)
+    rows: list[dict[str, Any]] = []
+
+    def progress(k: int, n: int, t: float) -> None:
+        if k % per_min and k != n:
+            return
+        learner = getattr(built[0], "learner", None)
+        row: dict[str, Any] = {"minute": len(rows) + 1, "t_s": t, "rss_mb": rss_mb()}
+        row |= learner.buffers() if learner is not None else {}
+        if learner is not None and hasattr(learner, "core"):
+            row["updates"] = len(learner.core.stats["update_s"])
+        rows.append(row)
+        if on_minute is not None:
+            on_minute(row)
+
+    log = run(scenario, factory, progress=progress)
+    summary = summarize(log)
+    err = position_error(log)
+    step_ms = 1e3 * log.step_time_s
+    observe_ms = log.info[OBSERVE_KEY]
+    learner = getattr(built[0], "learner", None)
+    update_s = (
+        np.asarray(learner.core.stats["update_s"])
+        if learner is not None and hasattr(learner, "core")
+        else np.empty(0)
+    )
+    done_updates = 0
+    for i, row in enumerate(rows):
+        lo, hi = i * per_min, min((i + 1) * per_min, log.n_steps)
+        row["step_ms_p50"], row["step_ms_p99"], row["step_ms_max"] = _pcts(step_ms[lo:hi])
+        row["observe_ms_p50"], row["observe_ms_p99"], row["observe_ms_max"] = _pcts(
+            observe_ms[lo:hi]
+        )
+        n_up = row.get("updates", 0)
+        minute_updates = 1e3 * update_s[done_updates:n_up]
+        done_updates = n_up
+        row["update_ms_p50"], row["update_ms_p99"], row["update_ms_max"] = _pcts(minute_updates)
+        row["pos_rmse_m"] = float(np.sqrt(np.mean(err[lo + 1 : hi + 1] ** 2)))
+    summary["log_bytes_per_step"] = log_bytes_per_step(log)
+    return rows, summary
+
+
+def _pcts(values: np.ndarray) -> tuple[float, float, float]:
+    if not values.size:
+        return (float("nan"),) * 3
+    return (
+        float(np.percentile(values, 50)),
+        float(np.percentile(values, 99)),
+        float(values.max()),
+    )
