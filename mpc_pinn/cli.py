@@ -7,13 +7,16 @@ command imports what it needs when it runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from mpc_pinn.errors import ConfigError, MpcPinnError
+from mpc_pinn.errors import ConfigError, Interrupted, MpcPinnError
 from mpc_pinn.experiments.registry import CONTROLLERS
 from mpc_pinn.world.catalog import shipped_scenarios
 
@@ -119,8 +122,11 @@ def _fly(args: argparse.Namespace) -> int:
         scenario.n_steps, f"{scenario.name}/{args.controller}", args.quiet, unit="step"
     )
     progress = None if bar is None else (lambda k, n, t: bar.update(k - bar.n))
+    interrupted: Interrupted | None = None
     try:
         log = run(scenario, controller_factory(args.controller, settings), progress=progress)
+    except Interrupted as err:  # the steps flown are saved as a run would be
+        interrupted, log = err, err.partial
     finally:
         if bar is not None:
             bar.close()
@@ -132,6 +138,8 @@ def _fly(args: argparse.Namespace) -> int:
     record = provenance(scenario=scenario, controller_config=settings, overrides=overrides)
     write_json(out / "summary.json", {"provenance": record, **summary})
     status = f"CRASHED ({log.crash_reason})" if log.crashed else "ok"
+    if interrupted is not None:
+        status = f"INTERRUPTED ({interrupted.signal_name}) at t = {log.sim_time_s:.2f} s"
     print(
         f"{scenario.name} / {args.controller}: {status}; "
         f"position RMSE {100 * summary['pos_rmse_m']:.2f} cm, "
@@ -142,6 +150,8 @@ def _fly(args: argparse.Namespace) -> int:
         + f"\nwrote {out / 'summary.json'}, {log_path.name}"
         + "".join(f", {Path(p).name}" for p in summary["plots"])
     )
+    if interrupted is not None:
+        return interrupted.exit_status
     return 1 if log.crashed else 0
 
 
@@ -173,6 +183,11 @@ def _compare(args: argparse.Namespace) -> int:
             scenarios, controllers, args.out, args.duration, progress, _overrides(args), _note,
             seeds, args.workers, args.scheduler,
         )  # fmt: skip
+    except Interrupted as err:
+        done, out = err.partial
+        print(f"compare: interrupted ({err.signal_name}) after {len(done)} of {n_runs} runs; "
+              f"wrote {out / 'summary.json'} (\"interrupted\": true)")  # fmt: skip
+        return err.exit_status
     finally:
         if bar is not None:
             bar.close()
@@ -318,6 +333,21 @@ def _sweep(args: argparse.Namespace) -> int:
     try:
         table = sweep(tasks, out, args.scheduler, args.workers, args.resume, progress,
                       grid=grid, retry_errors=args.retry_errors)  # fmt: skip
+    except Interrupted as err:
+        from mpc_pinn.experiments.output import write_json
+
+        finished = 0 if err.partial is None else len(err.partial)
+        resume = ["mpc-pinn", *sys.argv[1:]] if "--resume" in sys.argv else None
+        resume = resume or ["mpc-pinn", *sys.argv[1:], *(["--out", str(out)] if not args.out
+                                                          else []), "--resume"]  # fmt: skip
+        write_json(out / "summary.json", {"interrupted": True, "signal": err.signal_name,
+                                          "finished": finished, "planned": len(tasks),
+                                          "resume": " ".join(resume)})  # fmt: skip
+        print(
+            f"sweep: interrupted ({err.signal_name}) after {finished} of {len(tasks)} runs; "
+            f"the finished ones are in {out / 'results'}; to finish: {' '.join(resume)}"
+        )
+        return err.exit_status
     finally:
         if bar is not None:
             bar.close()
@@ -448,8 +478,8 @@ def _soak(args: argparse.Namespace) -> int:
     say(f"{args.controller} on {sc.name}, {args.minutes:g} min, seed {sc.seed}")
 
     def on_minute(row: dict[str, Any]) -> None:
-        extra = "".join(f"  {k} {v}" for k, v in row.items() if k not in ("minute", "t_s",
-                                                                           "rss_mb"))  # fmt: skip
+        shown = {k: v for k, v in row.items() if k not in ("minute", "t_s", "rss_mb")}
+        extra = "".join(f"  {k} {v}" for k, v in shown.items() if not k.startswith("_"))
         say(f"minute {row['minute']}: RSS {row['rss_mb']:.0f} MB{extra}")
 
     rows, summary = soak(sc, args.controller, overrides, on_minute)
@@ -553,6 +583,15 @@ def _train(args: argparse.Namespace) -> int:
 
         try:
             net, info = train_offline(data, config, progress=progress)
+        except Interrupted as err:  # keep the best network so far, under a name that says so
+            net, info = err.partial
+            info["provenance"] = provenance(flight_s=args.flight_s)
+            ckpt = save_checkpoint(net, out / f"pinn_offline_{structure}_interrupted.pt", info)
+            write_json(out / f"train_{structure}.json", info)
+            print(f"{structure}: interrupted ({err.signal_name}) at iteration "
+                  f"{info['iterations']}; the best network so far (iteration "
+                  f"{info['best_iteration']}) -> {ckpt}")  # fmt: skip
+            return err.exit_status
         finally:
             if bar is not None:
                 bar.close()
@@ -949,11 +988,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = ["mpc-pinn", *(sys.argv[1:] if argv is None else argv)]
     try:
         # Log lines above the progress bars, not inside them.
-        with logging_redirect_tqdm(), recording_command(command):
+        with logging_redirect_tqdm(), recording_command(command), _interruptible():
             return args.func(args)
     except MpcPinnError as err:
         print(f"mpc-pinn: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:  # before or after the work that saves partial results
+        sig = getattr(err, "signal_name", "SIGINT")
+        print(f"mpc-pinn: interrupted ({sig})", file=sys.stderr)
+        return Interrupted(sig).exit_status
+
+
+@contextlib.contextmanager
+def _interruptible() -> Iterator[None]:
+    """Ctrl-C and SIGTERM raise :class:`~mpc_pinn.errors.Interrupted` (naming the signal), so
+    that the long commands save what they finished; the handlers are restored after.
+    """  # noqa: D205
+    if threading.current_thread() is not threading.main_thread():  # signals need the main one
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 if __name__ == "__main__":

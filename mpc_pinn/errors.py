@@ -29,3 +29,33 @@ def check_real(name: str, value: Any, lo: float, hi: float, *, upper_open: bool 
         bracket = ")" if upper_open else "]"
         raise ConfigError(f"{name} must be a real number in [{lo}, {hi}{bracket}, got {value!r}")
     return value
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) or SIGTERM during long work, with what was finished before it.
+
+    A ``KeyboardInterrupt``, so code that does not look for it stops as it would on Ctrl-C;
+    code that does finds the partial result (a run's :class:`~mpc_pinn.experiments.log.Log`
+    up to the interruption, say) in :attr:`partial` and can save it.
+
+    Args:
+        signal_name: ``"SIGINT"`` or ``"SIGTERM"``.
+        partial: What was finished, or None.
+    """
+
+    def __init__(self, signal_name: str = "SIGINT", partial: Any = None) -> None:
+        super().__init__(signal_name)
+        self.signal_name = signal_name
+        self.partial = partial
+
+    @classmethod
+    def carrying(cls, err: KeyboardInterrupt, partial: Any) -> Interrupted:
+        """An Interrupted for the interruption ``err`` (a plain Ctrl-C, or one of these),
+        carrying ``partial``.
+        """  # noqa: D205
+        return cls(getattr(err, "signal_name", "SIGINT"), partial)
+
+    @property
+    def exit_status(self) -> int:
+        """The shell's status for the signal: 128 + its number (130 for SIGINT, 143 SIGTERM)."""
+        return 143 if self.signal_name == "SIGTERM" else 130

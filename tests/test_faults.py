@@ -25,6 +25,7 @@ from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import RECOVERED_M, position_error, summarize
 from mpc_pinn.experiments.registry import controller_class, resolve_settings
 from mpc_pinn.experiments.runner import run
+from mpc_pinn.experiments.soak import soak
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.plant import MotorFault
 from mpc_pinn.world.scenario import GustConfig, load_scenario
@@ -303,3 +304,20 @@ def test_a_sensor_dropout_is_flown_through_on_the_estimators_prediction(mode: st
     # pose for a stop, saw a large force and flipped the vehicle.
     assert s["estimator_stale_measurements"] == (n if mode == "frozen" else 0)
     assert s["outcome"] == "recovered" and position_error(log).max() < 0.1
+
+
+# ---------------------------------------------------------------------------------------------
+# Long runs (the 10-minute figures: `mpc-pinn soak`, README)
+# ---------------------------------------------------------------------------------------------
+def test_the_soak_reads_each_period_and_the_learners_buffers_stay_within_capacity() -> None:
+    sc = load_scenario("endurance").with_overrides(duration_s=7.0)
+    rows, summary = soak(sc, "pinn-online-dob", DETERMINISTIC, period_s=2.0)
+    assert [r["minute"] for r in rows] == [1, 2, 3, 4]  # 2, 4, 6 and the last 1 s
+    assert all(0 < r["replay"] <= r["replay_capacity"] for r in rows)
+    assert all(r["pending_windows"] < 10 and r["recent"] <= 8 for r in rows)
+    assert sum(r["updates"] for r in rows) == summary["learner_updates"] > 0
+    for r in rows:
+        assert 0 < r["step_ms_p50"] <= r["step_ms_p99"] <= r["step_ms_max"]
+        assert r["rss_mb"] > 50 and np.isfinite(r["pos_rmse_m"])
+    assert np.isfinite(rows[0]["update_ms_p50"]) and "_update_s" not in rows[0]
+    assert summary["log_bytes_per_step"] > 13 * 8 * 5  # five state arrays at least

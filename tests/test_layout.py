@@ -12,9 +12,9 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "mpc_pinn"
 #: Layers, lowest first; a module may import only from its own layer or lower ones. The shared
-#: leaf modules (errors, tables) and the package root sit below every layer.
+#: leaf modules (errors, tables, files) and the package root sit below every layer.
 LAYERS = ("vehicle", "world", "control", "learning", "experiments", "cli")
-BASE = ("errors", "tables", "__init__")
+BASE = ("errors", "tables", "files", "__init__")
 
 
 def _modules() -> list[Path]:

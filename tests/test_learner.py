@@ -91,7 +91,7 @@ def test_collocation_points_follow_the_flown_data(windy: Dataset) -> None:
     learner = OnlineLearner(PINN("residual"), cfg)
     stream(learner, windy, 8 * 30)
     # Redrawn when the flown data has doubled (8, 16, 32, 64, 128 samples), then every 10.
-    assert learner.stats["collocation_draws"] == [1, 2, 4, 8, 16, 26]
+    assert list(learner.stats["collocation_draws"]) == [1, 2, 4, 8, 16, 26]
 
 
 def test_absurd_and_nan_samples_are_refused_counted_and_logged_once(

@@ -17,7 +17,7 @@ from typing import Any
 import matplotlib.pyplot as plt
 import numpy as np
 
-from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.errors import Interrupted, MpcPinnError
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error, summarize
 from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
@@ -26,6 +26,7 @@ from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario
 from mpc_pinn.experiments.sweep import SweepProgress, Task, sweep
+from mpc_pinn.files import write_text
 from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import load_scenario
 
@@ -74,6 +75,10 @@ def compare(
     Returns:
         One summary row per run (with its ``controller_config``) and the output folder.
         Every settings error is raised before the first flight.
+
+    Raises:
+        Interrupted: Ctrl-C or SIGTERM; ``summary.json`` then holds the finished runs' rows
+            and ``"interrupted": true``, and ``partial`` is (those rows, the folder).
     """
     overrides = dict(overrides or {})
     check_overrides(overrides, controllers, "--set")  # also refuses an unknown controller
@@ -104,9 +109,18 @@ def compare(
             tasks[(sc.name, sc.seed, name)] = Task(
                 str(source), name, sc.seed, tuple(own), (), duration_s, str(engine / "logs")
             )
-    table = sweep(list(tasks.values()), engine, scheduler, workers, progress=progress,
-                  grid={"compare": list(scenarios), "controllers": list(controllers),
-                        "seeds": None if seeds is None else list(seeds)})  # fmt: skip
+    try:
+        table = sweep(list(tasks.values()), engine, scheduler, workers, progress=progress,
+                      grid={"compare": list(scenarios), "controllers": list(controllers),
+                            "seeds": None if seeds is None else list(seeds)})  # fmt: skip
+    except Interrupted as err:  # the finished runs' summaries, and the engine's table, stay
+        done = err.partial
+        runs = [] if done is None or not len(done) else done.to_dict("records")
+        record = provenance(scenarios=loaded, overrides=overrides, seeds=seeds, workers=workers,
+                            scheduler=scheduler)  # fmt: skip
+        write_json(out / "summary.json", {"provenance": record, "interrupted": True,
+                                          "planned": len(tasks), "runs": runs})  # fmt: skip
+        raise Interrupted(err.signal_name, (runs, out)) from err
     failed = table[table["status"] != "ok"]
     if len(failed):
         first = failed.iloc[0]
@@ -141,7 +155,7 @@ def compare(
         plot_paths(group, out / f"paths_{name}.png")
         plot_errors(group, out / f"errors_{name}.png")
         plot_step_times(group, out / f"step_times_{name}.png")
-    (out / "report.md").write_text(report(rows, sorted(logs), seeds))
+    write_text(out / "report.md", report(rows, sorted(logs), seeds))
     return rows, out
 
 

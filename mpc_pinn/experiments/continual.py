@@ -78,6 +78,7 @@ from mpc_pinn.experiments.runner import check_scenario, run
 from mpc_pinn.experiments.stats import bootstrap_mean_ci, paired
 from mpc_pinn.experiments.studies import DETERMINISTIC
 from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
+from mpc_pinn.files import atomic_path
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.tables import apply_overrides, has_key
 from mpc_pinn.world.scenario import Scenario, load_scenario
@@ -882,7 +883,8 @@ def _fly_stream_job(plan: StreamPlan, i: int, path: str) -> str:
 
     set_torch_threads(1)
     seg = fly_segment(plan.scenario, plan.flight_seeds[i], plan.durations[i], plan.controller)
-    np.savez_compressed(path, **seg)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, **seg)
     return path
 
 
@@ -1070,7 +1072,8 @@ def stream_study(
             with np.load(p) as f:
                 for k in f.files:
                     arrays.setdefault(k, []).append(f[k])
-        np.savez_compressed(path, **{k: np.concatenate(v) for k, v in arrays.items()})
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, **{k: np.concatenate(v) for k, v in arrays.items()})
         for p in parts:
             p.unlink()
 
@@ -1338,7 +1341,8 @@ def write_tables(result: Mapping[str, Any], out: Path) -> list[Path]:
     def save(rows: list[dict[str, Any]], name: str) -> None:
         if rows:
             path = out / name
-            pd.DataFrame(rows).to_csv(path, index=False)
+            with atomic_path(path) as tmp:
+                pd.DataFrame(rows).to_csv(tmp, index=False)
             paths.append(path)
 
     loop = result.get("loop")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,7 @@ import numpy as np
 
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.experiments.provenance import jsonable
+from mpc_pinn.files import atomic_path
 
 LOG_VERSION = 3
 _ARRAYS = (
@@ -60,6 +62,7 @@ class Log:
             the resolved scenario and the controller's resolved settings.
         faults_end_s: When the scenario's last fault was over, s (None: it had none), for
             the summary's ``outcome``.
+        interrupted: The run was stopped by Ctrl-C or SIGTERM before its end.
     """
 
     scenario: str
@@ -86,6 +89,7 @@ class Log:
     controller_summary: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     faults_end_s: float | None = None
+    interrupted: bool = False
 
     @property
     def n_steps(self) -> int:
@@ -98,7 +102,10 @@ class Log:
         return self.n_steps * self.dt
 
     def save(self, path: str | Path) -> Path:
-        """Write the log as a compressed ``.npz`` (arrays + JSON metadata); returns the path."""
+        """Write the log as a compressed ``.npz`` (arrays + JSON metadata); returns the path.
+
+        Atomically (:func:`~mpc_pinn.files.atomic_path`): an interrupted save leaves no file.
+        """
         path = Path(path)
         meta = {
             "version": LOG_VERSION,
@@ -113,11 +120,13 @@ class Log:
             "controller_summary": self.controller_summary,
             "provenance": self.provenance,
             "faults_end_s": self.faults_end_s,
+            "interrupted": self.interrupted,
             "info_keys": sorted(self.info),
         }
         arrays = {name: getattr(self, name) for name in _ARRAYS}
         arrays.update({f"info__{k}": v for k, v in self.info.items()})
-        np.savez_compressed(path, meta=np.array(json.dumps(jsonable(meta))), **arrays)
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, meta=np.array(json.dumps(jsonable(meta))), **arrays)
         return path
 
     @classmethod
@@ -132,8 +141,11 @@ class Log:
                     )
                 arrays = {name: data[name] for name in _ARRAYS}
                 info = {k: data[f"info__{k}"] for k in meta["info_keys"]}
-        except (OSError, KeyError, ValueError) as err:
-            raise MpcPinnError(f"{path}: not a readable mpc_pinn log ({err})") from err
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            # A truncated file is a bad zip; a foreign .npz lacks our keys.
+            raise MpcPinnError(
+                f"{path}: not a readable mpc_pinn log ({type(err).__name__}: {err})"
+            ) from err
         del meta["version"], meta["info_keys"]
         return cls(**meta, **arrays, info=info)
 

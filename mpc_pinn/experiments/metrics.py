@@ -42,6 +42,7 @@ def summarize(log: Log) -> dict[str, Any]:
         "metric_start_s": log.metric_start_s,
         "crashed": log.crashed,
         "crash_reason": log.crash_reason,
+        "interrupted": log.interrupted,
         "sim_time_s": log.sim_time_s,
         "wall_time_s": wall,
         "realtime_factor": log.sim_time_s / wall if wall > 0 else float("nan"),
@@ -70,14 +71,16 @@ def summarize(log: Log) -> dict[str, Any]:
 
 
 def outcome(log: Log, err: np.ndarray | None = None) -> str:
-    """How the run ended: ``"crashed"``, or with faults ``"recovered"`` / ``"lost track"``, or
-    ``"flew"`` (no faults).
+    """How the run ended: ``"crashed"``, ``"interrupted"``, or with faults ``"recovered"`` /
+    ``"lost track"``, or ``"flew"`` (no faults).
 
     Recovered: over the flight's last second, or what there is of it after the last fault ended
     (at least the final state), the position error stayed under :data:`RECOVERED_M`.
     """  # noqa: D205
     if log.crashed:
         return "crashed"
+    if log.interrupted:
+        return "interrupted"
     if log.faults_end_s is None:
         return "flew"
     err = position_error(log) if err is None else err

@@ -8,12 +8,12 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.provenance import jsonable
+from mpc_pinn.files import write_text
 from mpc_pinn.world.scenario import Scenario
 
 #: Folder that fresh run folders are made in, relative to the working directory.
@@ -49,11 +49,7 @@ def write_json(path: str | Path, payload: Any) -> Path:
     Atomically: the text goes to a temporary file beside ``path`` that then replaces it, so an
     interrupted write never leaves half a file.
     """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(jsonable(payload), indent=1) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text(path, json.dumps(jsonable(payload), indent=1) + "\n")
 
 
 def override_scenario(

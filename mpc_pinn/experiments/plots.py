@@ -9,6 +9,7 @@ import numpy as np
 
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error
+from mpc_pinn.files import atomic_path
 
 
 def _title(log: Log) -> str:
@@ -79,10 +80,14 @@ def save_run_plots(log: Log, out_dir: str | Path) -> list[Path]:
 
 
 def save_figure(fig: plt.Figure, path: str | Path) -> Path:
-    """Lay ``fig`` out tightly, write it to ``path`` (PNG, 110 dpi, folders made), close it."""
+    """Lay ``fig`` out tightly, write it to ``path`` (PNG, 110 dpi, folders made, atomically),
+    close it.
+    """  # noqa: D205
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return path

@@ -11,7 +11,7 @@ import numpy as np
 
 from mpc_pinn.control.controller import Controller, Transition
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
-from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.errors import ConfigError, InputError, Interrupted
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.tables import build
@@ -57,6 +57,11 @@ def run(
     either way the returned Log holds every step flown (true state, measurement, estimate,
     command) and says why it ended. Its ``provenance`` records the resolved scenario and the
     controller's resolved settings.
+
+    Raises:
+        Interrupted: Ctrl-C (or SIGTERM, where the application turns it into
+            :class:`~mpc_pinn.errors.Interrupted`) during the flight; its ``partial`` is the
+            Log of the steps flown, marked ``interrupted``, with the controller's summary.
     """
     params = scenario.nominal_params() if params is None else params
     traj = scenario.build_trajectory()
@@ -105,56 +110,64 @@ def run(
         rec.x[0] = x
         controller.reset(0.0, x_hat)
         wall0 = time.perf_counter()
-        for k in range(n):
-            t = k * dt
-            tic = time.perf_counter()
-            try:
-                u = check_input(controller.step(t, x_hat))
-            except InputError as err:
-                crash_reason = f"controller {controller.name!r} sent an invalid command: {err}"
-                log.error("t = %.3f s: %s", t, crash_reason)
-                break
-            except Exception as err:  # the run ends, but everything logged so far is kept
-                crash_reason = f"controller {controller.name!r} failed: {type(err).__name__}: {err}"
-                log.exception("t = %.3f s: %s", t, crash_reason)
-                break
-            rec.step_time_s[k] = time.perf_counter() - tic
-            estimator.command(t, u)
-            x_next, info = sim.step(u)
-            for i, x_sub in enumerate(info.states):
-                sensor.sample(t + (i + 1) * h, x_sub)
-            x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
-            tic = time.perf_counter()
-            try:
-                controller.observe(
-                    Transition(
-                        t, x_hat, np.asarray(u, float), x_hat_next, info.external_force,
-                        x_true=x, x_true_next=x_next,
+        interrupted: KeyboardInterrupt | None = None
+        try:
+            for k in range(n):
+                t = k * dt
+                tic = time.perf_counter()
+                try:
+                    u = check_input(controller.step(t, x_hat))
+                except InputError as err:
+                    crash_reason = f"controller {controller.name!r} sent an invalid command: {err}"
+                    log.error("t = %.3f s: %s", t, crash_reason)
+                    break
+                except Exception as err:  # the run ends, but everything logged so far is kept
+                    crash_reason = (
+                        f"controller {controller.name!r} failed: {type(err).__name__}: {err}"
                     )
-                )  # fmt: skip
-            except Exception as err:  # as for step: the run ends, the log is kept
-                crash_reason = (
-                    f"controller {controller.name!r} failed to observe: {type(err).__name__}: {err}"
-                )
-                log.exception("t = %.3f s: %s", t, crash_reason)
-            rec.info[OBSERVE_KEY][k] = 1e3 * (time.perf_counter() - tic)
-            rec.u[k] = u
-            rec.external_force[k] = info.external_force
-            rec.wind_velocity[k] = info.wind_velocity
-            rec.applied_thrust[k] = info.applied_thrust
-            rec.clipped[k] = info.clipped
-            for key, value in controller.step_info().items():
-                rec.info[key][k] = value
-            rec.x[k + 1] = x_next
-            rec.k = k + 1
-            x, x_hat = x_next, x_hat_next
-            if progress is not None:
-                progress(k + 1, n, (k + 1) * dt)
-            if info.crashed:
-                crash_reason = info.crash_reason
-                break
-            if crash_reason:
-                break
+                    log.exception("t = %.3f s: %s", t, crash_reason)
+                    break
+                rec.step_time_s[k] = time.perf_counter() - tic
+                estimator.command(t, u)
+                x_next, info = sim.step(u)
+                for i, x_sub in enumerate(info.states):
+                    sensor.sample(t + (i + 1) * h, x_sub)
+                x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
+                tic = time.perf_counter()
+                try:
+                    controller.observe(
+                        Transition(
+                            t, x_hat, np.asarray(u, float), x_hat_next, info.external_force,
+                            x_true=x, x_true_next=x_next,
+                        )
+                    )  # fmt: skip
+                except Exception as err:  # as for step: the run ends, the log is kept
+                    crash_reason = (
+                        f"controller {controller.name!r} failed to observe: "
+                        f"{type(err).__name__}: {err}"
+                    )
+                    log.exception("t = %.3f s: %s", t, crash_reason)
+                rec.info[OBSERVE_KEY][k] = 1e3 * (time.perf_counter() - tic)
+                rec.u[k] = u
+                rec.external_force[k] = info.external_force
+                rec.wind_velocity[k] = info.wind_velocity
+                rec.applied_thrust[k] = info.applied_thrust
+                rec.clipped[k] = info.clipped
+                for key, value in controller.step_info().items():
+                    rec.info[key][k] = value
+                rec.x[k + 1] = x_next
+                rec.k = k + 1
+                x, x_hat = x_next, x_hat_next
+                if progress is not None:
+                    progress(k + 1, n, (k + 1) * dt)
+                if info.crashed:
+                    crash_reason = info.crash_reason
+                    break
+                if crash_reason:
+                    break
+        except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: what was flown is kept
+            interrupted = err
+            log.warning("t = %.3f s: interrupted; the run ends here", rec.k * dt)
         wall = time.perf_counter() - wall0
         summary = controller.summary() | {
             f"estimator_{key}": value for key, value in estimator.summary().items()
@@ -165,7 +178,7 @@ def run(
         sim.close()
         controller.close()
     _log_fallbacks(scenario.name, controller.name, summary)
-    return rec.finish(
+    result = rec.finish(
         scenario=scenario.name,
         controller=controller.name,
         seed=scenario.seed,
@@ -177,7 +190,11 @@ def run(
         controller_summary=summary,
         provenance=record,
         faults_end_s=scenario.faults_end_s(),
+        interrupted=interrupted is not None,
     )
+    if interrupted is not None:
+        raise Interrupted.carrying(interrupted, result) from interrupted
+    return result
 
 
 def estimator_config(scenario: Scenario) -> EstimatorConfig:

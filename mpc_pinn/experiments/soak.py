@@ -51,6 +51,7 @@ def soak(
     controller: str = "pinn-online-dob",
     overrides: Mapping[str, Any] | None = None,
     on_minute: MinuteFn | None = None,
+    period_s: float = 60.0,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Fly ``controller`` over ``scenario`` and read each simulated minute.
 
@@ -60,6 +61,7 @@ def soak(
         overrides: Controller settings by dotted key (``--set``).
         on_minute: Called with each minute's row as the minute ends (RSS and buffers are read
             then; times and tracking are filled in from the log after the flight).
+        period_s: Length of a "minute", s (shorter ones for tests).
 
     Returns:
         The per-minute rows, and the run's summary.
@@ -71,7 +73,7 @@ def soak(
         built.append(controller_class(controller)(*args, settings=settings))
         return built[0]
 
-    per_min = round(60.0 * scenario.sim.control_hz)
+    per_min = round(period_s * scenario.sim.control_hz)
     rows: list[dict[str, Any]] = []
 
     def progress(k: int, n: int, t: float) -> None:
@@ -81,7 +83,10 @@ def soak(
         row: dict[str, Any] = {"minute": len(rows) + 1, "t_s": t, "rss_mb": rss_mb()}
         row |= learner.buffers() if learner is not None else {}
         if learner is not None and hasattr(learner, "core"):
-            row["updates"] = len(learner.core.stats["update_s"])
+            stats = learner.core.stats
+            new = stats["updates"] - sum(r.get("updates", 0) for r in rows)
+            row["updates"] = new
+            row["_update_s"] = list(stats["update_s"])[len(stats["update_s"]) - new :]
         rows.append(row)
         if on_minute is not None:
             on_minute(row)
@@ -91,23 +96,14 @@ def soak(
     err = position_error(log)
     step_ms = 1e3 * log.step_time_s
     observe_ms = log.info[OBSERVE_KEY]
-    learner = getattr(built[0], "learner", None)
-    update_s = (
-        np.asarray(learner.core.stats["update_s"])
-        if learner is not None and hasattr(learner, "core")
-        else np.empty(0)
-    )
-    done_updates = 0
     for i, row in enumerate(rows):
         lo, hi = i * per_min, min((i + 1) * per_min, log.n_steps)
         row["step_ms_p50"], row["step_ms_p99"], row["step_ms_max"] = _pcts(step_ms[lo:hi])
         row["observe_ms_p50"], row["observe_ms_p99"], row["observe_ms_max"] = _pcts(
             observe_ms[lo:hi]
         )
-        n_up = row.get("updates", 0)
-        minute_updates = 1e3 * update_s[done_updates:n_up]
-        done_updates = n_up
-        row["update_ms_p50"], row["update_ms_p99"], row["update_ms_max"] = _pcts(minute_updates)
+        update_ms = 1e3 * np.asarray(row.pop("_update_s", []))
+        row["update_ms_p50"], row["update_ms_p99"], row["update_ms_max"] = _pcts(update_ms)
         row["pos_rmse_m"] = float(np.sqrt(np.mean(err[lo + 1 : hi + 1] ** 2)))
     summary["log_bytes_per_step"] = log_bytes_per_step(log)
     return rows, summary

@@ -30,7 +30,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, Interrupted
 from mpc_pinn.experiments import ONE_THREAD_ENV
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
@@ -389,12 +389,23 @@ def _read_part(path: Path) -> pd.DataFrame:
     import pandas as pd
 
     try:
-        return pd.read_parquet(path)
+        part = pd.read_parquet(path)
     except Exception as err:  # a foreign or damaged file: say which, lose nothing else
         raise ConfigError(
             f"{path}: not a readable part of a results table ({type(err).__name__}: {err}); "
             "move it away and --resume runs its tasks again"
         ) from err
+    missing = [c for c in _PART_COLUMNS if c not in part.columns]
+    if missing:  # a Parquet file, but not one a sweep wrote
+        raise ConfigError(
+            f"{path}: not a part of a results table (no column {missing[0]!r}); move it away "
+            "and --resume runs its tasks again"
+        )
+    return part
+
+
+#: Columns every row of a results table has, failed runs' too.
+_PART_COLUMNS = ("task_id", "status")
 
 
 def sweep(
@@ -427,6 +438,8 @@ def sweep(
 
     Raises:
         ConfigError: The folder has rows and ``resume`` is off; ``workers`` < 0.
+        Interrupted: Ctrl-C or SIGTERM; the finished rows are written (``--resume`` finishes
+            the rest) and are its ``partial`` table.
     """
     out = Path(out_dir)
     table = ResultTable(out)
@@ -483,8 +496,12 @@ def sweep(
                 collector.add(run_task(task))
         elif todo:
             _run_on_dask(todo, scheduler, workers, collector)
+    except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the finished runs are kept
+        collector.write()
+        log.warning("sweep interrupted: %d of %d run(s) finished", collector.done, len(tasks))
+        raise Interrupted.carrying(err, table.read()) from err
     finally:
-        collector.write()  # whatever finished before an interruption is kept
+        collector.write()  # whatever finished before an error is kept
     table.compact()
     return table.read()
 

@@ -27,6 +27,7 @@ from mpc_pinn.experiments.stats import (
     ok_mask,
     paired,
 )
+from mpc_pinn.files import atomic_path, write_text
 
 METRIC = "pos_rmse_m"
 CM = 100.0  # m -> cm
@@ -114,11 +115,13 @@ def report(
                 name = f"paired_{_slug(b)}_{_slug(scenario)}.png"
                 path = plot_paired(p, b, scenario, out / name)
                 figures += [f"![paired against {b}]({path.name})", ""]
-    groups.to_csv(out / "stats_groups.csv", index=False)  # the numbers, for other tools
+    with atomic_path(out / "stats_groups.csv") as tmp:  # the numbers, for other tools
+        groups.to_csv(tmp, index=False)
     for b in baselines:
-        pairs[b].to_csv(out / f"stats_paired_{_slug(b)}.csv", index=False)
+        with atomic_path(out / f"stats_paired_{_slug(b)}.csv") as tmp:
+            pairs[b].to_csv(tmp, index=False)
     md = out / "report.md"
-    md.write_text("\n".join([*lines, "", *figures]))
+    write_text(md, "\n".join([*lines, "", *figures]))
     return lines, md
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from mpc_pinn.errors import MpcPinnError
+from mpc_pinn.files import atomic_path
 from mpc_pinn.learning.network import PINN, Activation
 from mpc_pinn.vehicle.params import CrazyflieParams
 
@@ -33,29 +34,25 @@ class CheckpointError(MpcPinnError):
 def save_checkpoint(net: PINN, path: str | Path, info: dict[str, Any] | None = None) -> Path:
     """Write ``net`` (architecture, normalisation, weights) and ``info`` to ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "format": FORMAT,
-            "version": VERSION,
-            "structure": str(net.structure),
-            "hidden": net.hidden,
-            "layers": net.n_layers,
-            "activation": str(net.activation),
-            "context": net.context,
-            "dt": net.dt,
-            "substeps": net.substeps,
-            "params": {
-                f.name: getattr(net.params, f.name)
-                for f in dataclasses.fields(net.params)
-                if f.init
-            },
-            "state_dict": net.state_dict(),
-            # Plain JSON types only, so that loading needs no pickled objects.
-            "info": json.loads(json.dumps(info or {})),
+    blob = {
+        "format": FORMAT,
+        "version": VERSION,
+        "structure": str(net.structure),
+        "hidden": net.hidden,
+        "layers": net.n_layers,
+        "activation": str(net.activation),
+        "context": net.context,
+        "dt": net.dt,
+        "substeps": net.substeps,
+        "params": {
+            f.name: getattr(net.params, f.name) for f in dataclasses.fields(net.params) if f.init
         },
-        path,
-    )
+        "state_dict": net.state_dict(),
+        # Plain JSON types only, so that loading needs no pickled objects.
+        "info": json.loads(json.dumps(info or {})),
+    }
+    with atomic_path(path) as tmp:  # an interrupted save never leaves half a checkpoint
+        torch.save(blob, tmp)
     return path
 
 

@@ -65,6 +65,10 @@ log = logging.getLogger(__name__)
 
 #: Seconds a parallel learner may take to start, or to answer a summary request.
 WORKER_TIMEOUT_S = 120.0
+#: Entries kept of the per-update records (update times, collocation redraws): the newest, so
+#: that a learner flying for hours holds bounded memory (the closed loop updates about 5 times
+#: a second; the summary's update-time percentiles are over the newest this-many).
+RECORD_KEPT = 10_000
 
 
 def set_torch_threads(n: int) -> None:
@@ -327,7 +331,8 @@ class OnlineLearner(Learner):
             "samples": 0, "refused": 0, "windows": 0, "updates": 0, "proposed": 0,
             "accepted": 0, "rejected": 0, "expired": 0, "fallbacks": 0, "resets": 0,
             "delivered": 0,
-            "update_s": [], "replaced_units": 0, "last_gate": {}, "collocation_draws": [],
+            "update_s": deque(maxlen=RECORD_KEPT), "replaced_units": 0, "last_gate": {},
+            "collocation_draws": deque(maxlen=RECORD_KEPT),
         }  # fmt: skip
         self._nominal = NominalModel(net.params, net.dt, "plant", net.substeps, 1, jit=False)
         self._pool: CollocationPool | None = None
@@ -459,7 +464,7 @@ class OnlineLearner(Learner):
 
     def buffers(self) -> dict[str, int]:
         """Sizes of the replay (and its capacity), windows awaiting a batch, the partial window,
-        and the update-time record: all bounded but the last, a float per update.
+        and the update-time record (at most :data:`RECORD_KEPT`).
         """  # noqa: D205
         return {
             "replay": len(self._replay), "replay_capacity": self._replay.capacity,

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, Interrupted
 from mpc_pinn.learning.dataset import Dataset
 from mpc_pinn.learning.losses import (
     CollocationPool,
@@ -155,6 +155,11 @@ def train_offline(
 
     The history holds, per evaluation, the iteration, losses, learning rate and the held-out
     velocity errors, plus the wall time and why training stopped.
+
+    Raises:
+        Interrupted: Ctrl-C (or SIGTERM, as the application turns it into one) while
+            training; its ``partial`` is the (best network so far, info) pair, stopped
+            ``"interrupted"``.
     """
     config = config or TrainConfig()
     torch.manual_seed(config.seed)
@@ -184,49 +189,53 @@ def train_offline(
     since_best, lr = 0, config.lr
     stop = "max_iterations"
     tic = time.perf_counter()
-    for it in range(1, config.max_iterations + 1):
-        # One forward pass over [data batch; collocation points] against derivative targets.
-        xc, uc, fc = pool.sample(n_c, gen)
-        idx = torch.randint(0, x.shape[0], (n_d,), generator=gen)
-        target = torch.cat((tgt_data[idx], physics_targets(net, fc, config.disturbance, gen)))
-        per_sample, _ = per_sample_derivative_loss(
-            net, torch.cat((x[idx], xc)), torch.cat((u[idx], uc)), target,
-            torch.cat((nom_data[idx], fc)),
-        )  # fmt: skip
-        loss = (weights * per_sample).sum()
-        ld = per_sample[:n_d].mean()
-        lp = per_sample[n_d:].mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if it % config.eval_every == 0 or it == config.max_iterations:
-            with torch.no_grad():
-                val = float(data_loss(net, xv, uv, yv))
-            errs = velocity_errors(net, val_set)
-            rec = {
-                "iteration": it,
-                "physics_loss": lp.item(),
-                "data_loss": ld.item(),
-                "loss": loss.item(),
-                "val_data_loss": val,
-                "lr": lr,
-                "val_vel_max_err_mps": max(errs["vel_max_err_mps"]),
-                "val_vel_rmse_mps": float(np.sqrt(np.mean(np.square(errs["vel_rmse_mps"])))),
-            }
-            history.append(rec)
-            if progress is not None:
-                progress(it, config.max_iterations, rec)
-            if val < best[0] * (1 - 1e-3):
-                best, since_best = (val, copy.deepcopy(net.state_dict()), it), 0
-            else:
-                since_best += 1
-                if since_best % config.patience == 0:
-                    lr *= 0.5
-                    for group in opt.param_groups:
-                        group["lr"] = lr
-                if since_best >= 2 * config.patience * 3 or lr < config.min_lr:
-                    stop = "early stopping"
-                    break
+    interrupted: KeyboardInterrupt | None = None
+    try:
+        for it in range(1, config.max_iterations + 1):
+            # One forward pass over [data batch; collocation points] against derivative targets.
+            xc, uc, fc = pool.sample(n_c, gen)
+            idx = torch.randint(0, x.shape[0], (n_d,), generator=gen)
+            target = torch.cat((tgt_data[idx], physics_targets(net, fc, config.disturbance, gen)))
+            per_sample, _ = per_sample_derivative_loss(
+                net, torch.cat((x[idx], xc)), torch.cat((u[idx], uc)), target,
+                torch.cat((nom_data[idx], fc)),
+            )  # fmt: skip
+            loss = (weights * per_sample).sum()
+            ld = per_sample[:n_d].mean()
+            lp = per_sample[n_d:].mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if it % config.eval_every == 0 or it == config.max_iterations:
+                with torch.no_grad():
+                    val = float(data_loss(net, xv, uv, yv))
+                errs = velocity_errors(net, val_set)
+                rec = {
+                    "iteration": it,
+                    "physics_loss": lp.item(),
+                    "data_loss": ld.item(),
+                    "loss": loss.item(),
+                    "val_data_loss": val,
+                    "lr": lr,
+                    "val_vel_max_err_mps": max(errs["vel_max_err_mps"]),
+                    "val_vel_rmse_mps": float(np.sqrt(np.mean(np.square(errs["vel_rmse_mps"])))),
+                }
+                history.append(rec)
+                if progress is not None:
+                    progress(it, config.max_iterations, rec)
+                if val < best[0] * (1 - 1e-3):
+                    best, since_best = (val, copy.deepcopy(net.state_dict()), it), 0
+                else:
+                    since_best += 1
+                    if since_best % config.patience == 0:
+                        lr *= 0.5
+                        for group in opt.param_groups:
+                            group["lr"] = lr
+                    if since_best >= 2 * config.patience * 3 or lr < config.min_lr:
+                        stop = "early stopping"
+                        break
+    except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the best network so far is kept
+        interrupted, stop = err, "interrupted"
     net.load_state_dict(best[1])
     info = {
         "config": _jsonable(config),
@@ -238,7 +247,10 @@ def train_offline(
         "val_samples": len(val_set),
         "val_errors": velocity_errors(net, val_set),
         "history": history,
+        "interrupted": interrupted is not None,
     }
+    if interrupted is not None:
+        raise Interrupted.carrying(interrupted, (net, info)) from interrupted
     return net, info
 
 
