@@ -91,6 +91,7 @@ def test_ctrl_c_during_train_keeps_the_best_network_so_far(tmp_path: Path) -> No
 def test_an_interrupted_sweep_or_comparison_keeps_its_finished_runs(
     tmp_path: Path, command: str, workers: str, sig: int
 ) -> None:
+    # (Resuming the rest is tests/test_sweep.py's.)
     args = [command, "lemniscate_calm", "--controllers", "nominal,pid", "--seeds", "0-19",
             "--duration", "1.5", "--workers", workers, "--out", "out"]  # fmt: skip
     status, out, err = _signal_once_working(args, sig, tmp_path)
@@ -100,49 +101,44 @@ def test_an_interrupted_sweep_or_comparison_keeps_its_finished_runs(
     finished = summary["finished"] if command == "sweep" else len(summary["runs"])
     assert 1 <= finished < 40
     assert "Traceback" not in err and _no_temporary_files(tmp_path)
-    if command == "sweep":  # the finished rows are read back, and --resume finishes the rest
-        assert f"{finished} of 40 runs" in out and "--resume" in summary["resume"]
-        again = subprocess.run(
-            [sys.executable, "-m", "mpc_pinn.cli", *summary["resume"].split()[1:], "-q"],
-            cwd=tmp_path, capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
-        assert again.returncode == 0, again.stderr[-2000:]
+    if command == "sweep":  # the finished rows are there to resume from
+        results = tmp_path / "out" / "results"
+        assert len(list(results.glob("part-*.parquet"))) == finished
+        assert f"{finished} of 40 runs" in out and summary["resume"].endswith("--resume")
 
 
-def _cli(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "mpc_pinn.cli", *args],
-        cwd=tmp_path, capture_output=True, text=True, timeout=120,
-        env=dict(os.environ, MPLBACKEND="Agg"),
-    )  # fmt: skip
+def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], *names: str) -> None:
+    """``mpc-pinn ARGV`` in this process: status 2 and one error line naming ``names``."""
+    from mpc_pinn.cli import main
 
-
-def _one_line_error(proc: subprocess.CompletedProcess[str], *names: str) -> None:
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("mpc-pinn: error: ")]
-    assert proc.returncode == 2 and len(errors) == 1, proc.stderr
-    assert all(n in errors[0] for n in names) and "Traceback" not in proc.stderr
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("mpc-pinn: error: ")]
+    assert len(errors) == 1 and all(n in errors[0] for n in names), err
+    assert "Traceback" not in err
 
 
 def test_a_truncated_or_foreign_checkpoint_or_results_table_is_one_line_and_status_2(
-    tmp_path: Path,
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from mpc_pinn.learning.checkpoint import shipped_checkpoint
 
+    monkeypatch.chdir(tmp_path)
     good = shipped_checkpoint("residual").read_bytes()
     (tmp_path / "cut.pt").write_bytes(good[: len(good) // 2])
     (tmp_path / "foreign.pt").write_bytes(b"PK\x03\x04 not a torch file")
     for name in ("cut.pt", "foreign.pt"):
-        proc = _cli(tmp_path, "fly", "lemniscate_calm", "--controller", "pinn-offline", "-q",
-                    "--duration", "3", "--set", f"pinn.checkpoint={name}")  # fmt: skip
-        _one_line_error(proc, name)
+        argv = ["fly", "lemniscate_calm", "--controller", "pinn-offline", "-q", "--duration",
+                "3", "--set", f"pinn.checkpoint={name}"]  # fmt: skip
+        _one_line_error(capsys, argv, name)
     results = tmp_path / "sweep" / "results"
     results.mkdir(parents=True)
     (results / "part-00000.parquet").write_bytes(b"PAR1 truncated")
-    _one_line_error(_cli(tmp_path, "report", "sweep"), "part-00000.parquet")
+    _one_line_error(capsys, ["report", "sweep"], "part-00000.parquet")
     import pandas as pd
 
     pd.DataFrame({"a": [1, 2]}).to_parquet(results / "part-00000.parquet")
-    _one_line_error(_cli(tmp_path, "report", "sweep"), "sweep")
+    _one_line_error(capsys, ["report", "sweep"], "part-00000.parquet", "task_id")
 
 
 def test_a_truncated_or_foreign_log_is_refused_in_one_line(tmp_path: Path) -> None:
