@@ -252,3 +252,27 @@ def test_prediction_errors_are_recorded_for_the_live_and_the_frozen_network() ->
     s = log.controller_summary
     for key in ("live_vel_err_mps", "frozen_vel_err_mps", "true_live_vel_err_mps"):
         assert s[f"{key}_rms"] == pytest.approx(np.sqrt(np.mean(log.info[key] ** 2)), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["pinn-offline", "pinn-online-dob"])
+def test_a_pinn_controller_hands_its_networks_correction_to_the_estimator(name: str) -> None:
+    from mpc_pinn.experiments.registry import make_controller
+    from mpc_pinn.vehicle.params import CRAZYFLIE
+    from mpc_pinn.vehicle.state import VEL, make_state
+    from mpc_pinn.world.scenario import load_scenario
+
+    sc = load_scenario("square_wind")
+    ctrl = make_controller(name, sc.build_trajectory(), CRAZYFLIE, sc.sim.dt)
+    try:
+        x = make_state(pos=np.array([0.0, 0.0, 1.0]), vel=np.array([2.0, -1.0, 0.5]))
+        u = CRAZYFLIE.hover_input()
+        accel, _ = ctrl.model_correction(x, u)
+        change = (ctrl.pinn.step(x, u) - ctrl.pinn.nominal.step(x, u))[VEL] / sc.sim.dt
+        # The shipped network's correction at 2.3 m/s: small (m/s²), not zero.
+        assert np.abs(change).max() > 1e-4
+        np.testing.assert_allclose(accel - ctrl.disturbance(), change, rtol=1e-12, atol=1e-12)
+        ctrl.pinn.nominal_only = True  # on the guard's fallback: no correction of the network
+        accel, _ = ctrl.model_correction(x, u)
+        np.testing.assert_allclose(accel, ctrl.disturbance(), atol=1e-15)
+    finally:
+        ctrl.close()

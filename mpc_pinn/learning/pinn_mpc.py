@@ -208,6 +208,19 @@ class _PINNMixin:
         if reason:
             self._distrust(transition.t, reason)
 
+    def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network's correction to the nominal prediction over the period, plus any d̂.
+
+        From (x, the period's mean thrust): the change the network adds to the nominal next
+        state, as acceleration and angular acceleration, for the estimator to predict with
+        (none while the guard has the controller on the nominal model).
+        """
+        thrust = u if self.motor is None else self.motor.mean_last(u)
+        inputs = self._network_input(thrust)
+        change = self.pinn.step(x, inputs) - self.pinn.nominal.step(x, thrust)
+        accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
+        return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
+
     def _apply_network(self, net: PINN) -> None:
         """Predict with ``net`` from this step on."""
         self.pinn.set_network(net)
