@@ -283,3 +283,15 @@ def test_kalman_refuses_times_off_the_grid_and_use_before_reset() -> None:
     est.command(DT, PLANT.hover_input())
     with pytest.raises(InputError, match="older"):
         est.command(0.0, PLANT.hover_input())
+
+
+def test_a_repeated_sample_is_refused_as_stale_only_from_a_noisy_sensor() -> None:
+    x = make_state(pos=np.array([0.0, 0.0, 1.0]))
+    pose = {"pos": x[0:3].copy(), "quat": x[3:7].copy(), "vel": None, "gyro": np.zeros(3)}
+    noise_free = SensorConfig(kind="mocap_imu")
+    for sensor, stale in ((MOCAP, 9), (noise_free, 0)):
+        est = make_estimator(EstimatorConfig(kind="kalman"), sensor, PLANT, DT, PHYSICS_HZ)
+        est.reset(0.0, x)
+        for k in range(1, 11):  # the same values at ten sample times: stuck, or holding still
+            est.update(k * H, [Measurement(t=k * H, **pose)])
+        assert est.summary()["stale_measurements"] == stale

@@ -399,7 +399,7 @@ def test_a_hung_learner_is_given_up_on_logged_once_and_not_waited_for(
     import signal
     import threading
 
-    cfg = LearnerConfig(**FAST, worker_hang_s=0.3)
+    cfg = LearnerConfig(**FAST, worker_hang_s=1.0)
     learner = kind(PINN("residual"), cfg)
     release = threading.Event()
     try:
@@ -413,19 +413,21 @@ def test_a_hung_learner_is_given_up_on_logged_once_and_not_waited_for(
         else:
             add = OnlineLearner.add
             monkeypatch.setattr(OnlineLearner, "add", lambda *a: release.wait() and add(*a))
-        for i in range(20, 25):  # a chunk it will not take
-            learner.push(windy.x[i], windy.u[i], windy.y[i])
-        time.sleep(0.5)  # past worker_hang_s of silence
-        learner.poll()
-        taken = [learner.push(windy.x[i], windy.u[i], windy.y[i]) for i in range(25, 100)]
-        # The first full chunk after the silence found it hung: from then on nothing is taken.
-        assert taken.count(True) == 4 and not any(taken[4:])
+        # The flight goes on, a sample every 20 ms, while the worker takes none.
+        taken = []
+        for i in range(20, len(windy)):
+            taken.append(learner.push(windy.x[i], windy.u[i], windy.y[i]))
+            if False in taken and len(taken) - taken.index(False) >= 10:
+                break
+            time.sleep(0.02)
+        # Found hung after worker_hang_s of silence; from then on nothing is taken.
+        first = taken.index(False)
+        assert 1.0 / 0.02 * 0.5 < first and not any(taken[first:])
         tic = time.perf_counter()
         s = learner.summary()
         learner.close()
         assert time.perf_counter() - tic < 5.0  # neither waited for it
-        # Lost: all 75 (the chunk that found it hung held the 4 buffered ones).
-        assert s["worker"] == "hung" and s["lost_samples"] == 75
+        assert s["worker"] == "hung" and s["lost_samples"] >= len(taken) - first
         assert s["samples"] == 20  # the counts it last sent
         hung = [r for r in caplog.records if "has taken no sample" in r.getMessage()]
         assert len(hung) == 1 and hung[0].levelname == "ERROR"
@@ -531,3 +533,27 @@ def test_a_reset_reaches_the_controller_in_every_mode(windy: Dataset, mode: str)
     frozen = [n for n in handed if all(torch.equal(a, b) for a, b in
               zip(n.state_dict().values(), start.state_dict().values(), strict=True))]  # fmt: skip
     assert len(frozen) == 2 if mode == "emulated" else len(handed) >= 1
+
+
+def test_a_learner_that_hangs_after_its_last_samples_is_given_up_on_at_the_summary(
+    windy: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import threading
+
+    learner = ThreadLearner(PINN("residual"), LearnerConfig(**FAST, worker_hang_s=1.0))
+    release = threading.Event()
+    try:
+        for i in range(20):
+            learner.push(windy.x[i], windy.u[i], windy.y[i])
+        learner.summary()
+        add = OnlineLearner.add
+        monkeypatch.setattr(OnlineLearner, "add", lambda *a: release.wait() and add(*a))
+        for i in range(20, 25):  # the last chunk of the flight, which it never takes
+            assert learner.push(windy.x[i], windy.u[i], windy.y[i])
+        tic = time.perf_counter()
+        s = learner.summary()  # waits worker_hang_s, not WORKER_TIMEOUT_S
+        assert s["worker"] == "hung" and time.perf_counter() - tic < 10.0
+        assert learner.poll() is None  # nothing it sends now is flown
+    finally:
+        release.set()
+        learner.close()

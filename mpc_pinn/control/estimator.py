@@ -363,6 +363,12 @@ class KalmanEstimator(Estimator):
             "stale_measurements": 0.0,
         }
         self._last_values: tuple[Any, ...] = ()
+        # A repeat is a stuck sensor only where noise makes repeats impossible; a noise-free
+        # sensor repeats itself whenever the vehicle holds still.
+        self._check_stale = (
+            sensor.kind != "perfect"
+            and min(sensor.pos_noise_m, sensor.att_noise_deg, sensor.gyro_noise_rps) > 0
+        )
 
     # -- the interface --------------------------------------------------------------------------
 
@@ -460,11 +466,14 @@ class KalmanEstimator(Estimator):
     def _stale(self, m: Measurement) -> bool:
         """Whether ``m`` repeats the previous measurement value for value (counted if so).
 
-        Noise makes no two real samples equal: a repeat is a stuck sensor, whose values would
-        tell the filter the vehicle stopped where it was (the disturbance observer then sees a
-        large force, and flew a test flight into the ground). A stale sample is not used: the
-        filter predicts through it as through a lost one.
+        With noise on the position, attitude and gyro no two real samples are equal: a repeat
+        is a stuck sensor, whose values would tell the filter the vehicle stopped where it was
+        (the disturbance observer then sees a large force, and flipped a test flight). A stale
+        sample is not used: the filter predicts through it as through a lost one. Without such
+        noise (a ``perfect`` sensor, a zero noise setting) nothing is refused.
         """
+        if not self._check_stale:
+            return False
         values = tuple(v for v in (m.pos, m.quat, m.vel, m.gyro) if v is not None)
         same = len(values) == len(self._last_values) and all(
             np.array_equal(a, b) for a, b in zip(values, self._last_values, strict=True)

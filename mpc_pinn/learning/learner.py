@@ -802,6 +802,7 @@ class _ParallelLearner(Learner):
         self._outstanding = 0  # samples sent, not yet reported taken
         self._waiting_since: float | None = None  # when the worker last made progress
         self._hung = False
+        self._last_push = time.monotonic()
         self._buffer: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._stats: dict[str, Any] = {}
         self._delivered = 0
@@ -846,28 +847,42 @@ class _ParallelLearner(Learner):
         if self._dead:
             self._lost += 1
             return False
+        now = time.monotonic()
+        if now - self._last_push > self._hang_s and self._waiting_since is not None:
+            self._waiting_since = now  # this process was away (paused, stopped): not the worker
+        self._last_push = now
         self._buffer.append((np.asarray(x, float), np.asarray(u, float), np.asarray(x_next, float)))
         if len(self._buffer) >= self._chunk:
-            waited = (
-                time.monotonic() - self._waiting_since if self._waiting_since is not None else 0.0
-            )
-            if not self._alive() or waited > self._hang_s:
-                self._hung = self._alive()
-                self._dead = True
-                self._lost += len(self._buffer)
-                self._buffer = []
-                why = (
-                    f"the learner's worker has taken no sample in {waited:.1f} s"
-                    if self._hung
-                    else self._death_message()
-                )
-                log.error("%s; learning stops, the controller keeps its network", why)
+            self._read_pending()  # a sign of life may be waiting to be read
+            if not self._alive():
+                self._give_up(self._death_message())
+                return False
+            silent = 0.0 if self._waiting_since is None else now - self._waiting_since
+            if silent > self._hang_s:
+                self._give_up(f"the learner's worker has taken no sample in {silent:.1f} s", True)
                 return False
             self._flush_buffer()
         return True
 
+    def _read_pending(self) -> None:
+        """Book the messages that have arrived (networks wait for :meth:`poll`)."""
+        while (msg := self._get(None)) is not None:
+            if msg[0] == "took":
+                self._take(msg)
+            else:
+                self._backlog.append(msg)
+
+    def _give_up(self, why: str, hung: bool = False) -> None:
+        """Stop using the worker (logged once): what it holds and what comes is lost."""
+        self._dead, self._hung = True, hung
+        self._lost += len(self._buffer)
+        self._buffer = []
+        log.error("%s; learning stops, the controller keeps its network", why)
+
     def poll(self) -> PINN | None:
         """The newest network the worker has sent since the last poll, without waiting."""
+        if self._hung:  # given up on: nothing it sends is flown
+            return None
         latest = None
         while self._backlog or (msg := self._get(None)) is not None:
             if self._backlog:
@@ -929,17 +944,28 @@ class _ParallelLearner(Learner):
         self._stats = stats
         return payload if kind == "network" else None
 
-    def _wait_for(self, kind: str) -> None:
-        """Read messages (keeping networks for :meth:`poll`) until one of ``kind`` arrives."""
-        deadline = time.monotonic() + WORKER_TIMEOUT_S
+    def _wait_for(self, kind: str, hang: bool = True) -> None:
+        """Read messages (keeping networks for :meth:`poll`) until one of ``kind`` arrives.
+
+        With ``hang``, a worker silent for ``hang_s`` is given up on as hung (and this
+        returns); else, or in any case after :data:`WORKER_TIMEOUT_S`, an error is raised.
+        """
+        start = heard = time.monotonic()
         while True:
             msg = self._get(0.2)
+            now = time.monotonic()
             if msg is None:
                 if not self._alive():
                     raise MpcPinnError(self._death_message())
-                if time.monotonic() > deadline:
+                if hang and now - heard > self._hang_s:
+                    self._give_up(
+                        f"the learner's worker has not answered in {now - heard:.1f} s", hung=True
+                    )
+                    return
+                if now - start > WORKER_TIMEOUT_S:
                     raise MpcPinnError(f"the learner did not answer in {WORKER_TIMEOUT_S:g} s")
                 continue
+            heard = now
             if msg[0] == kind:
                 self._stats = msg[2]
                 return
@@ -1057,7 +1083,7 @@ class ProcessLearner(_ParallelLearner):
         )
         self._proc.start()
         try:
-            self._wait_for("ready")
+            self._wait_for("ready", hang=False)  # imports take their time
         except MpcPinnError:
             self._closed = True
             self._stop()
