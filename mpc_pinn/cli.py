@@ -334,23 +334,26 @@ def _sweep(args: argparse.Namespace) -> int:
         table = sweep(tasks, out, args.scheduler, args.workers, args.resume, progress,
                       grid=grid, retry_errors=args.retry_errors)  # fmt: skip
     except Interrupted as err:
+        import shlex
+
         from mpc_pinn.experiments.output import write_json
 
         finished = 0 if err.partial is None else len(err.partial)
-        resume = ["mpc-pinn", *sys.argv[1:]] if "--resume" in sys.argv else None
-        resume = resume or ["mpc-pinn", *sys.argv[1:], *(["--out", str(out)] if not args.out
-                                                          else []), "--resume"]  # fmt: skip
+        resume = list(args.command)
+        resume += [] if args.out else ["--out", str(out)]
+        resume += [] if "--resume" in resume else ["--resume"]
         write_json(out / "summary.json", {"interrupted": True, "signal": err.signal_name,
                                           "finished": finished, "planned": len(tasks),
-                                          "resume": " ".join(resume)})  # fmt: skip
+                                          "resume": shlex.join(resume)})  # fmt: skip
         print(
             f"sweep: interrupted ({err.signal_name}) after {finished} of {len(tasks)} runs; "
-            f"the finished ones are in {out / 'results'}; to finish: {' '.join(resume)}"
+            f"the finished ones are in {out / 'results'}; to finish: {shlex.join(resume)}"
         )
         return err.exit_status
     finally:
         if bar is not None:
             bar.close()
+    (out / "summary.json").unlink(missing_ok=True)  # an interrupted start's, now finished
     lines, _ = report(out, args.baseline, tuple(args.also.split(",")) if args.also else ())
     print("\n".join(lines))
     errors = int((table["status"] != "ok").sum())
@@ -585,6 +588,10 @@ def _train(args: argparse.Namespace) -> int:
             net, info = train_offline(data, config, progress=progress)
         except Interrupted as err:  # keep the best network so far, under a name that says so
             net, info = err.partial
+            if not info["history"]:
+                print(f"{structure}: interrupted ({err.signal_name}) before the first "
+                      "evaluation; nothing to keep")  # fmt: skip
+                return err.exit_status
             info["provenance"] = provenance(flight_s=args.flight_s)
             ckpt = save_checkpoint(net, out / f"pinn_offline_{structure}_interrupted.pt", info)
             write_json(out / f"train_{structure}.json", info)
@@ -988,6 +995,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = ["mpc-pinn", *(sys.argv[1:] if argv is None else argv)]
     try:
         # Log lines above the progress bars, not inside them.
+        args.command = command
         with logging_redirect_tqdm(), recording_command(command), _interruptible():
             return args.func(args)
     except MpcPinnError as err:
@@ -1009,6 +1017,10 @@ def _interruptible() -> Iterator[None]:
         return
 
     def handler(signum: int, frame: Any) -> None:
+        # While the partial results are saved: more SIGTERMs are ignored, a second Ctrl-C
+        # aborts the save (the user insists).
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         raise Interrupted(signal.Signals(signum).name)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}

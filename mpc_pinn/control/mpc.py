@@ -245,6 +245,8 @@ class MPCController(Controller):
             "fallback_shifted": 0, "fallback_pid": 0, "qp_failures": 0, "qp_inaccurate": 0,
         }  # fmt: skip
         self._fail_status: dict[str, int] = {}
+        #: Why the last step's solve failed ("" if it did not).
+        self.last_failure = ""
 
     def disturbance(self) -> np.ndarray:
         """External acceleration d (m/s², world) assumed over the horizon; zero here."""
@@ -296,7 +298,6 @@ class MPCController(Controller):
         self._info.update(
             lin_ms=1e3 * lin_s, qp_ms=1e3 * sol.solve_s, qp_iter=sol.iterations, qp_ok=float(sol.ok)
         )
-        #: Why the last step's solve failed ("" if it did not).
         self.last_failure = "" if sol.ok else sol.status
         if sol.ok:
             self._counts["qp_inaccurate"] += int(sol.inaccurate)

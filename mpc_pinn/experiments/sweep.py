@@ -369,9 +369,13 @@ class ResultTable:
     def _write(self, frame: pd.DataFrame) -> Path:
         self.folder.mkdir(parents=True, exist_ok=True)
         tmp = self.folder / f".part-{os.getpid()}-{time.monotonic_ns()}.tmp"  # not globbed
-        frame.to_parquet(tmp, index=False)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
+        try:
+            frame.to_parquet(tmp, index=False)
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+        except BaseException:  # Ctrl-C included: no half part is left behind
+            tmp.unlink(missing_ok=True)
+            raise
         parts = self.parts()
         index = 1 + max((int(p.stem.removeprefix("part-")) for p in parts), default=-1)
         while True:  # claim the next free name: never replace a part, even beside a rival

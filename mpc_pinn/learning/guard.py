@@ -55,7 +55,7 @@ class GuardConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"GuardConfig.enabled must be true or false, got {self.enabled!r}")
-        if self.window < 1:
+        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
             raise ConfigError(f"GuardConfig.window must be >= 1, got {self.window!r}")
         if not (math.isfinite(self.ratio) and self.ratio >= 1):
             raise ConfigError(f"GuardConfig.ratio must be finite and >= 1, got {self.ratio!r}")

@@ -427,11 +427,12 @@ class Scenario:
     def faults_end_s(self) -> float | None:
         """When the last fault is over, s (a motor's at once: it stays), or None if none.
 
-        Faults: motor and sensor events, and ``[[wind.gusts]]``.
+        Faults: motor and sensor events, and ``[[wind.gusts]]``, that start within the flight.
         """
-        ends = [e.at_s for e in self.events if isinstance(e, MotorFault)]
-        ends += [e.at_s + e.duration_s for e in self.sensor_faults()]
-        ends += [g.start_s + g.duration_s for g in self.wind.gusts]
+        spans = [(e.at_s, e.at_s) for e in self.events if isinstance(e, MotorFault)]
+        spans += [(e.at_s, e.at_s + e.duration_s) for e in self.sensor_faults()]
+        spans += [(g.start_s, g.start_s + g.duration_s) for g in self.wind.gusts]
+        ends = [end for start, end in spans if start < self.duration_s]
         return max(ends) if ends else None
 
     def build_sim(self) -> QuadSim:
