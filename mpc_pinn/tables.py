@@ -21,6 +21,10 @@ from typing import Any
 
 from mpc_pinn.errors import ConfigError
 
+#: TOML's integers are 64-bit signed: a larger one (which Python's reader still accepts) is
+#: refused, so that no field meets an integer beyond what numpy, C and a float can hold.
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
+
 
 def build(
     cls: type, table: Any, prefix: str, source: str, skip: frozenset[str] = frozenset()
@@ -38,13 +42,13 @@ def build(
         At the top (``prefix == ""``) the dict of converted field values; below it an instance.
     """
     if not isinstance(table, dict):
-        raise ConfigError(f"{source}: '{prefix.rstrip('.')}' must be a table, got {table!r}")
+        raise ConfigError(f"{source}: {prefix.rstrip('.')!r} must be a table, got {table!r}")
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls) if f.init} - set(skip)
     unknown = sorted(set(table) - known)
     if unknown:
         raise ConfigError(
-            f"{source}: unknown key '{prefix}{unknown[0]}' (valid keys here: {sorted(known)})"
+            f"{source}: unknown key {prefix + unknown[0]!r} (valid keys here: {sorted(known)})"
         )
     out = {
         key: convert(hints[key], value, f"{prefix}{key}", source) for key, value in table.items()
@@ -58,7 +62,16 @@ def build(
 
 
 def convert(hint: Any, value: Any, key: str, source: str) -> Any:
-    """``value`` converted to type ``hint`` (float, int, bool, str, tuples, dataclasses)."""
+    """``value`` converted to type ``hint`` (float, int, bool, str, tuples, dataclasses).
+
+    Keys are quoted with ``repr`` in the messages, so that a key holding a newline or a quote
+    (TOML allows any quoted key) still gives a one-line message.
+    """
+    where = f"{source}: {key!r}"
+    if isinstance(value, int) and not isinstance(value, bool) and not INT_MIN <= value <= INT_MAX:
+        raise ConfigError(
+            f"{where} is out of range (TOML integers have 64 bits), got {_short(value)}"
+        )
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if origin in (types.UnionType, typing.Union):
@@ -71,35 +84,39 @@ def convert(hint: Any, value: Any, key: str, source: str) -> Any:
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             if not isinstance(value, list):
-                raise ConfigError(f"{source}: '{key}' must be a list, got {value!r}")
+                raise ConfigError(f"{where} must be a list, got {value!r}")
             return tuple(convert(args[0], v, f"{key}[{i}]", source) for i, v in enumerate(value))
         if not isinstance(value, list) or len(value) != len(args):
-            raise ConfigError(
-                f"{source}: '{key}' must be a list of {len(args)} numbers, got {value!r}"
-            )
+            raise ConfigError(f"{where} must be a list of {len(args)} numbers, got {value!r}")
         return tuple(
             convert(a, v, f"{key}[{i}]", source)
             for i, (a, v) in enumerate(zip(args, value, strict=True))
         )
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{source}: '{key}' must be a number, got {value!r}")
+            raise ConfigError(f"{where} must be a number, got {value!r}")
         if not math.isfinite(value):
-            raise ConfigError(f"{source}: '{key}' must be finite, got {value!r}")
+            raise ConfigError(f"{where} must be finite, got {value!r}")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: '{key}' must be an integer, got {value!r}")
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: '{key}' must be true or false, got {value!r}")
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
         return value
     if hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{source}: '{key}' must be a string, got {value!r}")
+            raise ConfigError(f"{where} must be a string, got {value!r}")
         return value
-    raise ConfigError(f"{source}: '{key}' has an unsupported type {hint!r}")  # pragma: no cover
+    raise ConfigError(f"{where} has an unsupported type {hint!r}")  # pragma: no cover
+
+
+def _short(value: int) -> str:
+    """A huge integer for a message: its first and last digits and how many there are."""
+    text = str(value)
+    return text if len(text) <= 24 else f"{text[:10]}…{text[-4:]} ({len(text.lstrip('-'))} digits)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,7 +180,7 @@ def apply_overrides(obj: Any, overrides: Mapping[str, Any], source: str) -> Any:
     for key, value in overrides.items():
         if not has_key(type(obj), key):
             raise ConfigError(
-                f"{source}: unknown setting '{key}' for {type(obj).__name__}; valid keys: "
+                f"{source}: unknown setting {key!r} for {type(obj).__name__}; valid keys: "
                 f"{', '.join(valid_keys(type(obj)))}"
             )
         parts = key.split(".")
@@ -171,7 +188,7 @@ def apply_overrides(obj: Any, overrides: Mapping[str, Any], source: str) -> Any:
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ConfigError(f"{source}: '{key}' sets a field inside a value set whole")
+                raise ConfigError(f"{source}: {key!r} sets a field inside a value set whole")
         node[parts[-1]] = value
     return _replace(obj, nested, "", source)
 

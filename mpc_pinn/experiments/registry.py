@@ -112,7 +112,7 @@ def check_overrides(overrides: Mapping[str, Any], names: Iterable[str], source: 
         if not any(has_key(cls, key) for cls in classes.values()):
             keys = sorted({k for cls in classes.values() for k in valid_keys(cls)})
             raise ConfigError(
-                f"{source}: no controller here ({', '.join(classes)}) has a setting '{key}'; "
+                f"{source}: no controller here ({', '.join(classes)}) has a setting {key!r}; "
                 f"valid keys: {', '.join(keys)}"
             )
 

@@ -159,7 +159,8 @@ class LearnerConfig:
             "physics_weight", "replacement_rate", "max_speed", "max_step_change",
         ):  # fmt: skip
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
+            # An int is finite, and math.isfinite would overflow on one beyond a float's range.
+            if not (value >= 0 and (isinstance(value, int) or math.isfinite(value))):
                 raise ConfigError(f"LearnerConfig.{name} must be finite and >= 0, got {value!r}")
         if not 0 <= self.decay < 1:
             raise ConfigError(f"LearnerConfig.decay must be in [0, 1), got {self.decay!r}")

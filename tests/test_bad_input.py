@@ -1,0 +1,76 @@
+"""Bad input the fuzzing found (tests/test_fuzz.py), one plain case per bug class.
+
+Each is refused with a one-line error naming where it came from and the key or value, before
+anything flies; before the fixes each was a traceback from inside the package or a library, a
+flight that started anyway, or a default silently taken for a typo.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mpc_pinn.errors import ConfigError
+
+BIG = 10**400  # a TOML integer Python's reader accepts, beyond a float and 64 bits
+
+
+def _write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _refused(path: Path, fragment: str) -> str:
+    from mpc_pinn.world.scenario import load_scenario
+
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    msg = str(err.value)
+    assert fragment in msg and str(path) in msg and "\n" not in msg, msg
+    return msg
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str], fragment: str) -> None:
+    """``mpc-pinn ARGV`` exits 2 with one error line holding ``fragment``, and no traceback."""
+    from mpc_pinn.cli import main
+
+    assert main([*argv, "-q"]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("mpc-pinn: error:")]
+    assert len(lines) == 1 and fragment in lines[0] and "Traceback" not in err, err
+
+
+# ---------------------------------------------------------------------------------------------
+# The key-by-key converter (tables.py)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_a_key_holding_a_newline_is_named_in_one_line(tmp_path: Path) -> None:
+    # Was: the key printed raw inside quotes, so the message ran over two lines.
+    msg = _refused(_write(tmp_path, '"dura\\ntion_s" = 3.0\n'), "unknown key 'dura\\ntion_s'")
+    assert "\n" not in msg
+    from mpc_pinn.experiments.registry import check_overrides
+
+    with pytest.raises(ConfigError, match=r"has a setting 'mpc\.hor\\nizon'"):
+        check_overrides({"mpc.hor\nizon": 3}, ["nominal"], "--set")
+
+
+def test_an_integer_beyond_64_bits_is_refused_by_key(tmp_path: Path) -> None:
+    # Was: OverflowError (int too large to convert to float) from the converter's finite check.
+    _refused(
+        _write(tmp_path, f"duration_s = {BIG}\n"),
+        "'duration_s' is out of range (TOML integers have 64 bits), got 1000000000…0000 "
+        "(401 digits)",
+    )
+    from mpc_pinn.experiments.registry import resolve_settings
+    from mpc_pinn.tables import parse_assignment
+
+    key, value = parse_assignment(f"learner.replay_capacity={BIG}")
+    with pytest.raises(ConfigError, match=r"--set: 'learner\.replay_capacity' is out of range"):
+        resolve_settings("pinn-online", overrides={key: value})
+    from mpc_pinn.learning.config import LearnerConfig
+
+    with pytest.raises(ConfigError, match=r"LearnerConfig\.replay_capacity must be finite"):
+        LearnerConfig(replay_capacity=-BIG)  # from Python: no OverflowError either
