@@ -195,8 +195,14 @@ def apply_overrides(obj: Any, overrides: Mapping[str, Any], source: str) -> Any:
 
 def _replace(obj: Any, table: dict[str, Any], prefix: str, source: str) -> Any:
     hints = typing.get_type_hints(type(obj))
+    known = {f.name for f in dataclasses.fields(obj) if f.init}
     changes = {}
     for key, value in table.items():
+        if key not in known:  # a key inside a table given whole: --set 'mpc={horizn = 3}'
+            raise ConfigError(
+                f"{source}: unknown setting {prefix + key!r} for {type(obj).__name__}; valid "
+                f"keys: {', '.join(prefix + k for k in valid_keys(type(obj)))}"
+            )
         current = getattr(obj, key)
         if isinstance(value, dict) and dataclasses.is_dataclass(current):
             changes[key] = _replace(current, value, f"{prefix}{key}.", source)

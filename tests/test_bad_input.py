@@ -74,3 +74,15 @@ def test_an_integer_beyond_64_bits_is_refused_by_key(tmp_path: Path) -> None:
 
     with pytest.raises(ConfigError, match=r"LearnerConfig\.replay_capacity must be finite"):
         LearnerConfig(replay_capacity=-BIG)  # from Python: no OverflowError either
+
+
+def test_a_table_given_whole_is_checked_key_by_key() -> None:
+    # Was: AttributeError ('MPCConfig' object has no attribute 'horizn').
+    from mpc_pinn.experiments.registry import resolve_settings
+    from mpc_pinn.tables import parse_assignment
+
+    key, value = parse_assignment("mpc={horizn = 3}")
+    with pytest.raises(ConfigError, match=r"--set: unknown setting 'mpc\.horizn' for MPCConfig"):
+        resolve_settings("nominal", overrides={key: value})
+    key, value = parse_assignment("mpc={weights = {pos = [1, 2, 3]}}")  # a right one still works
+    assert resolve_settings("nominal", overrides={key: value}).mpc.weights.pos == (1.0, 2.0, 3.0)
