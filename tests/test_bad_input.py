@@ -86,3 +86,15 @@ def test_a_table_given_whole_is_checked_key_by_key() -> None:
         resolve_settings("nominal", overrides={key: value})
     key, value = parse_assignment("mpc={weights = {pos = [1, 2, 3]}}")  # a right one still works
     assert resolve_settings("nominal", overrides={key: value}).mpc.weights.pos == (1.0, 2.0, 3.0)
+
+
+def test_a_negative_learning_seed_is_refused_by_name() -> None:
+    # Was: numpy's ValueError (expected non-negative integer) when the learner was built.
+    from mpc_pinn.experiments.registry import resolve_settings
+
+    with pytest.raises(ConfigError, match=r"--set: \[learner\] LearnerConfig\.seed must be >= 0"):
+        resolve_settings("pinn-online", overrides={"learner.seed": -1})
+    from mpc_pinn.learning.training import TrainConfig
+
+    with pytest.raises(ConfigError, match=r"TrainConfig\.seed must be >= 0, got -1"):
+        TrainConfig(seed=-1)  # train --seed -1: the same ValueError, after the data flights

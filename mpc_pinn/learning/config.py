@@ -166,6 +166,8 @@ class LearnerConfig:
             raise ConfigError(f"LearnerConfig.decay must be in [0, 1), got {self.decay!r}")
         if self.maturity < 1:
             raise ConfigError(f"LearnerConfig.maturity must be >= 1, got {self.maturity}")
+        if self.seed < 0:  # numpy's generators take no negative seed
+            raise ConfigError(f"LearnerConfig.seed must be >= 0, got {self.seed}")
         if self.latency_steps < 0:
             raise ConfigError(f"LearnerConfig.latency_steps must be >= 0, got {self.latency_steps}")
         if not (math.isfinite(self.lr) and self.lr > 0):

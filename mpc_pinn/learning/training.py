@@ -85,8 +85,11 @@ class TrainConfig:
     activation: str = Activation.RELU
 
     def __post_init__(self) -> None:
-        if self.max_iterations < 1 or self.eval_every < 1 or self.patience < 1:
-            raise ConfigError("TrainConfig max_iterations, eval_every and patience must be >= 1")
+        for name in ("max_iterations", "eval_every", "patience"):
+            if getattr(self, name) < 1:  # the value named, as every other message does
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.seed < 0:  # numpy's generators take no negative seed
+            raise ConfigError(f"TrainConfig.seed must be >= 0, got {self.seed!r}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"TrainConfig.lr must be > 0, got {self.lr!r}")
         if not 0 < self.val_fraction < 1:
