@@ -98,3 +98,18 @@ def test_a_negative_learning_seed_is_refused_by_name() -> None:
 
     with pytest.raises(ConfigError, match=r"TrainConfig\.seed must be >= 0, got -1"):
         TrainConfig(seed=-1)  # train --seed -1: the same ValueError, after the data flights
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario files
+# ---------------------------------------------------------------------------------------------
+
+
+def test_a_kind_that_is_a_list_or_table_is_refused(tmp_path: Path) -> None:
+    # Was: TypeError (unhashable type) from the lookup of the kind.
+    _refused(
+        _write(tmp_path, "[[events]]\nkind = []\nat_s = 1.0\n"),
+        "events[0].kind must be one of ['mass', 'wind'], got []",
+    )
+    text = "[trajectory]\nkind = 'sequence'\nsegments = [{kind = {a = 1}}]\n"
+    _refused(_write(tmp_path, text), "unknown trajectory {'a': 1}")

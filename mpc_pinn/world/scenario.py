@@ -539,7 +539,7 @@ def _events(raw: Any, source: str) -> tuple[Event, ...]:
     out = []
     for i, table in enumerate(raw):
         kind = table.get("kind")
-        if kind not in EVENT_KINDS:
+        if not isinstance(kind, str) or kind not in EVENT_KINDS:  # a list or table: unhashable
             raise ConfigError(
                 f"{source}: events[{i}].kind must be one of {list(EVENT_KINDS)}, got {kind!r}"
             )

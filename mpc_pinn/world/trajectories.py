@@ -624,7 +624,7 @@ def make_trajectory(name: str, **kwargs: Any) -> Trajectory:
     Raises:
         ConfigError: For an unknown name or keyword argument, or an invalid value.
     """
-    if name not in TRAJECTORIES:
+    if not isinstance(name, str) or name not in TRAJECTORIES:  # a list or table: unhashable
         raise ConfigError(
             f"unknown trajectory {name!r}; valid names: {', '.join(sorted(TRAJECTORIES))} "
             "(and kinds registered in this process with register_trajectory)"
