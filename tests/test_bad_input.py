@@ -113,3 +113,21 @@ def test_a_kind_that_is_a_list_or_table_is_refused(tmp_path: Path) -> None:
     )
     text = "[trajectory]\nkind = 'sequence'\nsegments = [{kind = {a = 1}}]\n"
     _refused(_write(tmp_path, text), "unknown trajectory {'a': 1}")
+
+
+def test_a_run_too_long_or_too_finely_stepped_is_refused(tmp_path: Path) -> None:
+    # Was: OverflowError (cannot convert float infinity to integer) counting the steps, and at a
+    # physics rate of 1e30 Hz a LinAlgError from the turbulence filter (or a run never ending).
+    _refused(
+        _write(tmp_path, "duration_s = 1e308\n"),
+        "duration_s in " + str(tmp_path / "bad.toml") + " must be at most 1e+07 control steps",
+    )
+    _refused(
+        _write(tmp_path, "[sim]\nphysics_hz = 1e30\n[wind.dryden]\nw20 = 3.0\n"),
+        "[sim] physics_hz in " + str(tmp_path / "bad.toml") + " must be at most 10000 × control_hz",
+    )
+    from mpc_pinn.experiments.output import override_scenario
+    from mpc_pinn.world.scenario import load_scenario
+
+    with pytest.raises(ConfigError, match=r"--duration must be at most 1e\+07 control steps"):
+        override_scenario(load_scenario("square_calm"), duration_s=1e9)

@@ -14,7 +14,7 @@ from typing import Any
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.provenance import jsonable
-from mpc_pinn.world.scenario import Scenario
+from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario
 
 #: Folder that fresh run folders are made in, relative to the working directory.
 RUNS_DIR = Path("runs")
@@ -71,6 +71,12 @@ def override_scenario(
             raise ConfigError(
                 f"--duration must be at least one control step ({scenario.sim.dt:.4g} s), "
                 f"got {duration_s!r}"
+            )
+        longest = MAX_CONTROL_STEPS * scenario.sim.dt
+        if duration_s > longest:  # said here as --duration, not as the file's duration_s
+            raise ConfigError(
+                f"--duration must be at most {MAX_CONTROL_STEPS:.0e} control steps "
+                f"({longest:.4g} s), got {duration_s!r}"
             )
         changes["duration_s"] = duration_s
         if scenario.metric_start_s >= duration_s:

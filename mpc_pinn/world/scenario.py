@@ -91,6 +91,16 @@ from mpc_pinn.world.wind import (
 
 Vec3 = tuple[float, float, float]
 
+#: The most control steps a run may take. The runner keeps every step in memory (the log's
+#: states, estimate, measurement, reference and commands: about 0.7 kB a step), so ten million
+#: steps (58 h at 48 Hz) are some 7 GB; a longer run is a typo, refused at load rather than
+#: by a MemoryError (or an overflow, for a duration near 1e308 s) when the run starts.
+MAX_CONTROL_STEPS = 10_000_000
+#: The most physics steps per control step (``[sim] physics_hz / control_hz``): 10⁴ is a 480 kHz
+#: physics at 48 Hz control. SimConfig takes any integer ratio, but a run at a physics rate of
+#: 1e30 Hz would never end its first control step.
+MAX_SUBSTEPS = 10_000
+
 
 @dataclass(frozen=True)
 class DrydenConfig:
@@ -289,12 +299,24 @@ class Scenario:
 
     def __post_init__(self) -> None:
         where = f" in {self.source}" if self.source else ""
+        if self.sim.substeps > MAX_SUBSTEPS:
+            raise ConfigError(
+                f"[sim] physics_hz{where} must be at most {MAX_SUBSTEPS} × control_hz, got "
+                f"physics_hz = {self.sim.physics_hz!r} Hz, control_hz = {self.sim.control_hz!r} Hz"
+            )
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"duration_s must be > 0 s{where}, got {self.duration_s!r}")
         if self.duration_s < self.sim.dt:
             raise ConfigError(
                 f"duration_s{where} must cover at least one control step "
                 f"({self.sim.dt:.4g} s), got {self.duration_s!r}"
+            )
+        steps = self.duration_s * self.sim.control_hz  # inf for a duration near 1e308 s
+        if not steps <= MAX_CONTROL_STEPS:
+            raise ConfigError(
+                f"duration_s{where} must be at most {MAX_CONTROL_STEPS:.0e} control steps "
+                f"({MAX_CONTROL_STEPS / self.sim.control_hz:.4g} s at {self.sim.control_hz:g} Hz), "
+                f"got {self.duration_s!r}"
             )
         if self.seed < 0:
             raise ConfigError(f"seed{where} must be >= 0, got {self.seed!r}")
