@@ -131,3 +131,19 @@ def test_a_run_too_long_or_too_finely_stepped_is_refused(tmp_path: Path) -> None
 
     with pytest.raises(ConfigError, match=r"--duration must be at most 1e\+07 control steps"):
         override_scenario(load_scenario("square_calm"), duration_s=1e9)
+
+
+def test_a_sensor_rate_or_turbulence_that_overflows_is_refused(tmp_path: Path) -> None:
+    # Was: OverflowError (a sample interval of inf steps; log2 of an infinite filter norm).
+    _refused(
+        _write(tmp_path, "[sensors]\nkind = 'full'\nrate_hz = 5e-324\n"),
+        "[sensors] SensorConfig.rate_hz (5e-324 Hz) must divide the physics rate",
+    )
+    _refused(
+        _write(tmp_path, "[wind.dryden]\nw20 = 3.0\nairspeed = 1e308\n"),
+        "[wind.dryden] DrydenTurbulence: cannot discretise channel v",
+    )
+    from mpc_pinn.world.wind import DrydenTurbulence
+
+    with pytest.raises(ConfigError, match="cannot discretise"):  # was a LinAlgError
+        DrydenTurbulence((1.0, 1.0, 1.0), (10.0, 10.0, 10.0), 1.0, dt=1e-30)

@@ -136,8 +136,8 @@ def sample_interval_steps(config: SensorConfig, physics_hz: float) -> int:
         raise ConfigError(f"physics rate must be finite and > 0 Hz, got {physics_hz!r}")
     if config.rate_hz is None:
         return 1
-    ratio = physics_hz / config.rate_hz
-    n = round(ratio)
+    ratio = physics_hz / config.rate_hz  # inf for a rate below ~1e-308 Hz
+    n = round(ratio) if math.isfinite(ratio) else 0
     if n < 1 or abs(ratio - n) > 1e-9 * ratio:
         raise ConfigError(
             f"SensorConfig.rate_hz ({config.rate_hz!r} Hz) must divide the physics rate "

@@ -439,10 +439,12 @@ def _discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np
     ‖A‖h <= 1 and the step is then doubled exactly: Ad ← Ad², Qd ← Ad Qd Adᵀ + Qd.
 
     Returns:
-        (Ad, Qd), each (n, n).
+        (Ad, Qd), each (n, n); NaN where ‖A‖·dt overflows (the caller refuses it).
     """
     n = A.shape[0]
     scale = float(np.linalg.norm(A, 1)) * dt
+    if not math.isfinite(scale):  # τ so short that 1/τ² overflows: no step to take
+        return np.full((n, n), math.nan), np.full((n, n), math.nan)
     doublings = max(0, math.ceil(math.log2(scale))) if scale > 1.0 else 0
     h = dt / 2.0**doublings
     M = np.zeros((2 * n, 2 * n))
@@ -516,8 +518,11 @@ class DrydenTurbulence:
             Ad, Qd = _discretise(A, B, self._dt)
             var = math.nan
             if np.all(np.isfinite(Ad)) and np.all(np.isfinite(Qd)):
-                P = scipy.linalg.solve_discrete_lyapunov(Ad, Qd)
-                var = float((C @ P @ C.T)[0, 0])
+                try:
+                    P = scipy.linalg.solve_discrete_lyapunov(Ad, Qd)
+                    var = float((C @ P @ C.T)[0, 0])
+                except np.linalg.LinAlgError:  # Ad = I to machine precision: dt ≪ τ
+                    pass
             if not (math.isfinite(var) and var > 0.0):
                 raise ConfigError(
                     f"{owner}: cannot discretise channel {'uvw'[axis]} with "
