@@ -147,3 +147,21 @@ def test_a_sensor_rate_or_turbulence_that_overflows_is_refused(tmp_path: Path) -
 
     with pytest.raises(ConfigError, match="cannot discretise"):  # was a LinAlgError
         DrydenTurbulence((1.0, 1.0, 1.0), (10.0, 10.0, 10.0), 1.0, dt=1e-30)
+
+
+@pytest.mark.parametrize(
+    ("table", "fragment"),
+    [
+        ("kind = 'square'\nramp_s = 5e-324", "ramp_s = 5e-324 s asks for a snap of about 1e970"),
+        ("kind = 'line'\nramp_s = 1e-40", "Line from start to end: speed = 0.5 m/s, ramp_s ="),
+        ("kind = 'circle'\nperiod_s = 1e-300", "Circle: radius = 1.0 m, period_s = 1e-300 s"),
+        ("kind = 'lemniscate'\nperiod_s = 5e-324", "Lemniscate: amplitude = [1.0, 0.5] m"),
+        ("kind = 'sequence'\nramp_s = 1e-40", "TrajectorySequence: ramp_s = 1e-40 s asks"),
+        ("kind = 'square'\ncorners = [[-1e308, 0], [1e308, 0], [0, 1]]", "too long to compute"),
+    ],
+)
+def test_a_trajectory_whose_derivatives_overflow_is_refused(
+    tmp_path: Path, table: str, fragment: str
+) -> None:
+    # Was: ZeroDivisionError or OverflowError evaluating it, or NaN positions.
+    _refused(_write(tmp_path, f"[trajectory]\n{table}\n"), fragment)

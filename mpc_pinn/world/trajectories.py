@@ -146,7 +146,32 @@ def _profile_duration(length: float | np.ndarray, speed: float, ramp_s: float) -
     return length / speed + ramp_s
 
 
+#: Largest snap (m/s⁴) a trajectory may ask for: far below the largest float, so that the
+#: flatness reference's products of derivatives (thrust, body rates, torques) stay finite.
+_MAX_SNAP = 1e100
+
+
+def _check_snap(what: str, log10_snap: float, given: str) -> None:
+    """Refuse a trajectory whose snap (m/s⁴) is absurd.
+
+    Args:
+        what: The trajectory, for the message.
+        log10_snap: log10 of the snap's scale (e.g. radius · ω⁴), summed from the logarithms
+            of its factors: the product itself may underflow or overflow (a ramp of 1e-300 s).
+        given: The arguments that set it, for the message (e.g. ``"period_s = 1e-30 s"``).
+    """
+    if log10_snap > math.log10(_MAX_SNAP):
+        raise ConfigError(
+            f"{what}: {given} asks for a snap of about 1e{log10_snap:.0f} m/s⁴, more than "
+            f"{_MAX_SNAP:.0e}: a longer period or ramp is needed"
+        )
+
+
 def _check_profile(length: float, speed: float, ramp_s: float, what: str) -> None:
+    if not math.isfinite(length):  # corners or ends near ±1e308: their distance overflows
+        raise ConfigError(f"{what} is too long to compute ({length} m)")
+    given = f"speed = {speed!r} m/s, ramp_s = {ramp_s!r} s"
+    _check_snap(what, math.log10(speed) - 3 * math.log10(ramp_s), given)  # v / r³
     # Each ramp covers speed·ramp_s/2, so the cruise phase needs length >= speed·ramp_s.
     if length < speed * ramp_s:
         raise ConfigError(
@@ -325,6 +350,8 @@ class Circle(Trajectory):
         self.radius = _positive(radius, "Circle.radius", "m")
         self.period_s = _positive(period_s, "Circle.period_s", "s")
         self.omega = 2.0 * math.pi / self.period_s
+        snap = math.log10(self.radius) + 4 * math.log10(self.omega)  # r ω⁴
+        _check_snap("Circle", snap, f"radius = {radius!r} m, period_s = {period_s!r} s")
 
     def __repr__(self) -> str:
         return (
@@ -444,6 +471,10 @@ class Lemniscate(Trajectory):
         self.period_s = _positive(period_s, "Lemniscate.period_s", "s")
         self.center = _vector(center, 2, "Lemniscate.center")
         self.omega = 2.0 * math.pi / self.period_s
+        size = float(np.max(np.abs(self.amplitude)))
+        if size > 0:  # A (2ω)⁴ of the faster axis
+            given = f"amplitude = {self.amplitude.tolist()} m, period_s = {period_s!r} s"
+            _check_snap("Lemniscate", math.log10(size) + 4 * math.log10(2 * self.omega), given)
 
     def __repr__(self) -> str:
         return (
@@ -501,6 +532,8 @@ class TrajectorySequence(Trajectory):
                 f"TrajectorySequence.segments must be a non-empty list of tables, got {segments!r}"
             )
         self.ramp_s = _positive(ramp_s, "TrajectorySequence.ramp_s", "s")
+        # The time warp's own snap at unit speed; the segments' motion multiplies it.
+        _check_snap("TrajectorySequence", -3 * math.log10(self.ramp_s), f"ramp_s = {ramp_s!r} s")
         self.segments: list[Trajectory] = []
         spans = []
         for i, seg in enumerate(segments):
