@@ -165,3 +165,10 @@ def test_a_trajectory_whose_derivatives_overflow_is_refused(
 ) -> None:
     # Was: ZeroDivisionError or OverflowError evaluating it, or NaN positions.
     _refused(_write(tmp_path, f"[trajectory]\n{table}\n"), fragment)
+
+
+def test_a_scenario_file_that_is_not_utf8_is_refused(tmp_path: Path) -> None:
+    # Was: UnicodeDecodeError from reading the file.
+    path = tmp_path / "latin1.toml"
+    path.write_bytes("description = 'café'\n".encode("latin-1"))
+    _refused(path, "not valid TOML: not UTF-8 text (invalid continuation byte at byte 18)")

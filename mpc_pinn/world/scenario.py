@@ -485,9 +485,15 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file (a path, or the name of a shipped one)."""
     path = resolve_scenario_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))  # TOML is UTF-8, whatever the locale
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{path}: not valid TOML: not UTF-8 text ({err.reason} at byte {err.start})"
+        ) from None
+    except OSError as err:  # no permission to read it, a file removed since it was found
+        raise ConfigError(f"{path}: cannot be read: {err.strerror or err}") from None
     stem = path.name.removesuffix(".toml")
     return scenario_from_dict(data, source=str(path), default_name=stem)
 
