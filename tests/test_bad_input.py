@@ -172,3 +172,20 @@ def test_a_scenario_file_that_is_not_utf8_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "latin1.toml"
     path.write_bytes("description = 'café'\n".encode("latin-1"))
     _refused(path, "not valid TOML: not UTF-8 text (invalid continuation byte at byte 18)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Command lines: refused before anything flies
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.usefixtures("no_flight")
+def test_an_output_folder_that_cannot_be_made_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was: FileExistsError / NotADirectoryError from mkdir.
+    file = _write(tmp_path, "", "file.txt")
+    _cli(["fly", "square_calm", "--out", str(file)], capsys,
+         f"output folder {str(file)!r} cannot be made: a file is in the way")  # fmt: skip
+    _cli(["fly", "square_calm", "--out", str(file / "sub")], capsys,
+         f"output folder {str(file / 'sub')!r} cannot be made: Not a directory")  # fmt: skip

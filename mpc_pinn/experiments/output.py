@@ -30,8 +30,12 @@ def fresh_dir(stem: str, root: str | Path = RUNS_DIR) -> Path:
             path.mkdir(parents=True)
             return path
         except FileExistsError:
+            if not path.is_dir():  # a file named like the folder, or root is a file
+                raise _unmakeable(path, None) from None
             i += 1
             path = base.with_name(f"{base.name}-{i}")
+        except OSError as err:  # no permission, a file on the way, a full disk
+            raise _unmakeable(path, err) from None
 
 
 def output_dir(out: str | Path | None, stem: str) -> Path:
@@ -39,8 +43,21 @@ def output_dir(out: str | Path | None, stem: str) -> Path:
     if out is None:
         return fresh_dir(stem)
     path = Path(out)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a file there or on the way, no permission, a full disk
+        raise _unmakeable(path, err) from None
     return path
+
+
+def _unmakeable(path: Path, err: OSError | None) -> ConfigError:
+    """The error for an output folder that cannot be made, naming it and why, in one line."""
+    why = (
+        "a file is in the way"
+        if err is None or isinstance(err, FileExistsError)
+        else (err.strerror or type(err).__name__)
+    )
+    return ConfigError(f"output folder {str(path)!r} cannot be made: {why}")
 
 
 def write_json(path: str | Path, payload: Any) -> Path:

@@ -1,0 +1,64 @@
+"""Test-suite configuration: hypothesis profiles, and a tripwire against flying.
+
+``default`` keeps a plain ``pytest`` run bounded and reproducible (derandomised: the same
+examples every run, no example database). ``thorough`` tries thousands of cases with fresh
+randomness and keeps the failures it finds in ``.hypothesis/`` (ignored by git)::
+
+    HYPOTHESIS_PROFILE=thorough python -m pytest tests/test_fuzz.py
+    python -m pytest tests/test_fuzz.py --hypothesis-profile=thorough
+
+Each property's budget is a share of the profile's ``max_examples`` (tests/test_fuzz.py).
+
+The tripwire (``no_flight``, :func:`tripwire`) makes a test of bad input fail fast, rather than
+fly for minutes, when the input is not refused before the first flight.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+from unittest import mock
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+_COMMON = {
+    "deadline": None,  # a case may build a simulator or a controller: tenths of a second
+    "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large],
+    "print_blob": True,  # a failure prints the blob that replays it (@reproduce_failure)
+}
+settings.register_profile("default", max_examples=100, derandomize=True, database=None, **_COMMON)
+settings.register_profile("thorough", max_examples=2500, derandomize=False, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+class Flew(BaseException):
+    """Raised by the ``no_flight`` tripwire where a command would start flying.
+
+    A BaseException, so that no handler of the package's (a sweep records a run's error and
+    goes on) takes it for a failed run.
+    """
+
+
+@contextmanager
+def tripwire() -> Iterator[None]:
+    """Within it, the first physics step, a Dask cluster or a process pool raises Flew."""
+
+    def flew(*args: Any, **kwargs: Any) -> Any:
+        raise Flew
+
+    with (
+        mock.patch("mpc_pinn.world.simulator.QuadSim.step", flew),
+        mock.patch("mpc_pinn.experiments.sweep._run_on_dask", flew),
+        mock.patch("mpc_pinn.experiments.continual._run_jobs", flew),
+    ):
+        yield
+
+
+@pytest.fixture
+def no_flight() -> Iterator[None]:
+    """A test of input refused before anything flies: flying raises Flew (a failure)."""
+    with tripwire():
+        yield
