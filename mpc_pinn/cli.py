@@ -54,8 +54,15 @@ def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
     return [override_scenario(load_scenario(s), duration_s)[0] for s in scenarios]
 
 
-def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | None, ...]:
-    if not text:
+#: The most seeds ``--seeds`` may name: a range is listed seed by seed, and "0-99999999999" (a
+#: typo) would fill the memory before anything could refuse it.
+MAX_SEEDS = 10_000
+
+
+def _seeds(
+    text: str | None, default: tuple[int | None, ...], option: str = "--seeds"
+) -> tuple[int | None, ...]:
+    if text is None:  # not given; an empty text is a mistake, refused below
         return default
     seeds: list[int] = []
     for part in text.split(","):
@@ -64,16 +71,35 @@ def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | Non
             lo, hi = (int(first), int(last)) if dash else (int(part), int(part))
         except ValueError:
             raise ConfigError(
-                f"--seeds takes comma-separated integers or ranges (0-9), got {text!r}"
+                f"{option} takes comma-separated integers or ranges (0-9), got {text!r}"
             ) from None
         if lo > hi:
-            raise ConfigError(f"--seeds range {part!r} runs backwards")
+            raise ConfigError(f"{option} range {part!r} runs backwards")
+        if len(seeds) + hi - lo + 1 > MAX_SEEDS:
+            raise ConfigError(f"{option} names more than {MAX_SEEDS} seeds: {text!r}")
         seeds += range(lo, hi + 1)
     if not seeds or min(seeds) < 0:
-        raise ConfigError(f"--seeds must name seeds >= 0, got {text!r}")
+        raise ConfigError(f"{option} must name seeds >= 0, got {text!r}")
     if len(set(seeds)) < len(seeds):
-        raise ConfigError(f"--seeds names a seed twice: {text!r}")
+        raise ConfigError(f"{option} names a seed twice: {text!r}")
     return tuple(seeds)
+
+
+def _names(text: str | None, default: Sequence[str] | None, option: str) -> list[str] | None:
+    """Comma-separated names (``--controllers``, ``--arms``), or ``default`` when not given.
+
+    An empty text or an empty name (``pid,,dob``) is refused, not read as the default, and so
+    is a name given twice (``pid,pid`` would fly every run of it twice).
+    """
+    if text is None:
+        return None if default is None else list(default)
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise ConfigError(f"{option} takes comma-separated names, got {text!r}")
+    twice = next((n for n in names if names.count(n) > 1), None)
+    if twice is not None:
+        raise ConfigError(f"{option} names {twice!r} twice: {text!r}")
+    return names
 
 
 def _seed_text(seeds: tuple[int | None, ...]) -> str:
@@ -159,7 +185,7 @@ def _compare(args: argparse.Namespace) -> int:
 
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     seeds = _seeds(args.seeds, ()) or None
-    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
     n_runs = len(scenarios) * len(controllers) * (len(seeds) if seeds else 1)
     bar = _progress_bar(n_runs, "compare", args.quiet, unit="run")
 
@@ -295,14 +321,14 @@ def _sweep(args: argparse.Namespace) -> int:
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     for name in scenarios:
         check_scenario(load_scenario(name))
-    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
     seeds = _seeds(args.seeds, tuple(range(10)))
     fixed, swept = parse_sweep_sets(args.set or [])
     out = output_dir(args.out, "sweep")
     logs = out / "logs" if args.save_logs else None
     tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, args.duration, logs)
     planned = {t.variant for t in tasks}
-    for base in [args.baseline, *(args.also.split(",") if args.also else [])]:
+    for base in [args.baseline, *(_names(args.also, (), "--also") or [])]:
         if base not in planned:  # found now, not after every run has flown
             raise ConfigError(f"--baseline/--also {base!r} is not a variant of this sweep: "
                               f"{sorted(planned)}")  # fmt: skip
@@ -321,7 +347,7 @@ def _sweep(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-    lines, _ = report(out, args.baseline, tuple(args.also.split(",")) if args.also else ())
+    lines, _ = report(out, args.baseline, tuple(_names(args.also, (), "--also") or ()))
     print("\n".join(lines))
     errors = int((table["status"] != "ok").sum())
     print(
@@ -334,8 +360,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.sweep_report import report
 
-    lines, path = report(args.folder, args.baseline, tuple(args.also.split(",")) if args.also
-                         else ())  # fmt: skip
+    lines, path = report(args.folder, args.baseline, tuple(_names(args.also, (), "--also") or ()))
     print("\n".join(lines))
     print(f"wrote {path}")
     return 0
@@ -445,7 +470,7 @@ def _lagcheck(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.studies import DETERMINISTIC
 
     say = _say(args)
-    controllers = args.controllers.split(",") if args.controllers else list(CONTROLLERS)
+    controllers = _names(args.controllers, CONTROLLERS, "--controllers")
     scenarios = args.scenarios or list(lagcheck.SCENARIOS)
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
@@ -595,12 +620,10 @@ def _continual(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.sweep import parse_sweep_sets
 
     seeds = _seeds(args.seeds, (10, 11, 12))
-    stream_seeds = _seeds(args.stream_seeds, ()) or None
+    stream_seeds = _seeds(args.stream_seeds, (), "--stream-seeds") or None
     fixed, swept = parse_sweep_sets(args.set or [])
-    loop_arms = [] if args.no_loop else (args.arms.split(",") if args.arms else None)
-    stream_arms = [] if args.no_stream else (
-        args.stream_arms.split(",") if args.stream_arms else None
-    )  # fmt: skip
+    loop_arms = [] if args.no_loop else _names(args.arms, None, "--arms")
+    stream_arms = [] if args.no_stream else _names(args.stream_arms, None, "--stream-arms")
     result, out = study.continual(
         args.scenario, seeds, args.out,
         tuple(study.LOOP_ARMS) if loop_arms is None else loop_arms,

@@ -189,3 +189,25 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
          f"output folder {str(file)!r} cannot be made: a file is in the way")  # fmt: skip
     _cli(["fly", "square_calm", "--out", str(file / "sub")], capsys,
          f"output folder {str(file / 'sub')!r} cannot be made: Not a directory")  # fmt: skip
+
+
+@pytest.mark.usefixtures("no_flight")
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["compare", "--seeds", ""], "--seeds takes comma-separated integers or ranges"),
+        (["compare", "--seeds", "0-99999999999"], "--seeds names more than 10000 seeds"),
+        (["continual", "--stream-seeds", "x"], "--stream-seeds takes comma-separated integers"),
+        (["compare", "--controllers", ""], "--controllers takes comma-separated names, got ''"),
+        (["lagcheck", "--controllers", "pid,,dob"], "--controllers takes comma-separated names"),
+        (["continual", "--arms", ""], "--arms takes comma-separated names, got ''"),
+        (["sweep", "--also", ","], "--also takes comma-separated names, got ','"),
+        (["lagcheck", "--controllers", "pid,pid"], "--controllers names 'pid' twice: 'pid,pid'"),
+    ],
+)
+def test_an_empty_or_repeated_list_is_refused_not_taken_for_the_default(
+    argv: list[str], fragment: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was: "" flew the defaults (all controllers, all arms, the scenario's seed), "pid,pid"
+    # flew pid twice, and a typed range of 1e11 seeds was listed until the memory ran out.
+    _cli(argv, capsys, fragment)
