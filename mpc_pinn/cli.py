@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -221,9 +222,9 @@ def _cadence(args: argparse.Namespace) -> int:
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
     scenarios = args.scenarios or DEFAULT_SCENARIOS
     workers = 0 if args.workers is None else args.workers
+    out = output_dir(args.out, "cadence")  # before the flights: a bad --out is refused now
     rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
                                  seeds=seeds, note=_note, workers=workers)  # fmt: skip
-    out = output_dir(args.out, "cadence")
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
                         workers=workers)  # fmt: skip
     write_json(out / "cadence.json", {"provenance": record, "runs": rows})
@@ -259,9 +260,9 @@ def _variant_study(
     from mpc_pinn.experiments.provenance import provenance
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
+    out = output_dir(args.out, name)  # before the flights: a bad --out is refused now
     rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
                          deterministic=True, note=_note, workers=args.workers)  # fmt: skip
-    out = output_dir(args.out, name)
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
                         deterministic=studies.DETERMINISTIC, workers=args.workers)  # fmt: skip
     write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
@@ -285,8 +286,6 @@ def _ablation(args: argparse.Namespace) -> int:
 
 
 def _tune_observers(args: argparse.Namespace) -> int:
-    import math
-
     from mpc_pinn.experiments import studies
     from mpc_pinn.world.scenario import load_scenario
 
@@ -381,7 +380,10 @@ def _bench(args: argparse.Namespace) -> int:
     for note in notes:
         _note(note)
     overrides = _overrides(args)
-    controllers = args.controllers.split(",")
+    controllers = _names(args.controllers, (), "--controllers") or []
+    tau_s = None if args.motor_tau_ms is None else 1e-3 * args.motor_tau_ms
+    if tau_s is not None and not (math.isfinite(tau_s) and tau_s > 0):  # before any flight
+        raise ConfigError(f"--motor-tau-ms must be a finite number > 0, got {args.motor_tau_ms!r}")
     out = output_dir(args.out, "bench")
     result: dict[str, Any] = {
         "scenario": args.scenario,
@@ -389,10 +391,7 @@ def _bench(args: argparse.Namespace) -> int:
         "controllers": bench_controllers(controllers, sc, progress=say, overrides=overrides),
     }
     rows = dict(result["controllers"])
-    if args.motor_tau_ms is not None:
-        tau_s = 1e-3 * args.motor_tau_ms
-        if not tau_s > 0:
-            raise ConfigError(f"--motor-tau-ms must be > 0, got {args.motor_tau_ms!r}")
+    if tau_s is not None:
         result["motor_states"] = bench_controllers(
             controllers, sc, progress=say, overrides=overrides, motor_tau_s=tau_s
         )
@@ -457,10 +456,14 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _floats(text: str, option: str) -> list[float]:
+    """Comma-separated finite numbers >= 0 (``--plant-tau-ms``, ``--factors``)."""
     try:
-        return [float(v) for v in text.split(",")]
+        values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise ConfigError(f"{option} takes comma-separated numbers, got {text!r}") from None
+        values = []
+    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise ConfigError(f"{option} takes comma-separated finite numbers >= 0, got {text!r}")
+    return values
 
 
 def _lagcheck(args: argparse.Namespace) -> int:
@@ -475,6 +478,7 @@ def _lagcheck(args: argparse.Namespace) -> int:
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
     overrides = _overrides(args)
+    out = output_dir(args.out, "lagcheck")  # before the flights: a bad --out is refused now
 
     def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
         say(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag {1e3 * plant:g} ms, "
@@ -487,7 +491,6 @@ def _lagcheck(args: argparse.Namespace) -> int:
     print("\n".join(lagcheck.table(rows)))
     crashed = sum(r["crashed"] for r in rows)
     print(f"{crashed} of {len(rows)} runs crashed")
-    out = output_dir(args.out, "lagcheck")
     record = provenance(deterministic=DETERMINISTIC, overrides=overrides, duration_s=args.duration,
                         scenarios_flown=scenarios)  # fmt: skip
     write_json(out / "lagcheck.json", {"provenance": record, "runs": rows})
@@ -507,18 +510,21 @@ def _train(args: argparse.Namespace) -> int:
     set_torch_threads(1)
     out = output_dir(args.out, "train")
     structures = ["full", "residual"] if args.structure == "both" else [args.structure]
-    _say(args)(
-        f"flying the offline data: line, circle, square, lemniscate ({args.flight_s:g} s each)"
-    )
-    data = offline_flights(args.flight_s, args.seed)
-    histories = {}
-    for structure in structures:
-        config = TrainConfig(
+    configs = {  # built before the data flights, so that a bad value is refused first
+        structure: TrainConfig(
             structure=structure,
             max_iterations=args.max_iterations,
             seed=args.seed,
             activation=args.activation,
         )
+        for structure in structures
+    }
+    _say(args)(
+        f"flying the offline data: line, circle, square, lemniscate ({args.flight_s:g} s each)"
+    )
+    data = offline_flights(args.flight_s, args.seed)
+    histories = {}
+    for structure, config in configs.items():
         bar = _progress_bar(config.max_iterations, f"train {structure}", args.quiet)
 
         def progress(it: int, n: int, rec: dict[str, float], bar: Any = bar) -> None:

@@ -195,6 +195,40 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
 @pytest.mark.parametrize(
     ("argv", "fragment"),
     [
+        (["bench", "--motor-tau-ms", "0"], "--motor-tau-ms must be a finite number > 0, got 0.0"),
+        (["lagcheck", "--plant-tau-ms", "0,-30"],
+         "--plant-tau-ms takes comma-separated finite numbers >= 0, got '0,-30'"),
+        (["lagcheck", "--factors", "inf"], "--factors takes comma-separated finite numbers"),
+        (["lagcheck", "--duration", "1e-9"], "--duration must be at least one control step"),
+        (["lagcheck", "--out", "<file>"], "cannot be made: a file is in the way"),
+        (["cadence", "square_calm", "--out", "<file>"], "cannot be made: a file is in the way"),
+        (["ablation", "square_calm", "--out", "<file>"], "cannot be made: a file is in the way"),
+        (["train", "--max-iterations", "0"], "TrainConfig.max_iterations must be >= 1, got 0"),
+        (["estimate", "--online-s", "nan"], "online_s = nan s: duration_s must be > 0 s"),
+        (["estimate", "--flight-s", "1e-9"], "flight_s = 1e-09 s: duration_s must cover"),
+        (["modelcheck", "--samples", "0"], "modelcheck needs at least one sample (--samples)"),
+        (["modelcheck", "--seed", "-1"], "modelcheck's --seed must be >= 0, got -1"),
+        (["sweep", "square_calm", "--workers", "0", "--duration", "-1"],
+         "--duration must be at least one control step"),
+        (["continual", "square_calm", "--stream-min", "1e9"],
+         "--stream-min 1000000000.0 of 60 s is more than 1e+07 control steps"),
+        (["continual", "square_calm", "--minute-s", "1e-3"],
+         "--minute-s must be at least one control step"),
+    ],
+)  # fmt: skip
+def test_a_bad_option_is_refused_before_the_first_flight(
+    argv: list[str], fragment: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Was: the flights started (minutes of them, or all of bench's) before the check, or none
+    # came at all (modelcheck printed a table of zeros; a negative seed was numpy's ValueError).
+    file = _write(tmp_path, "", "file.txt")
+    _cli([str(file) if a == "<file>" else a for a in argv], capsys, fragment)
+
+
+@pytest.mark.usefixtures("no_flight")
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
         (["compare", "--seeds", ""], "--seeds takes comma-separated integers or ranges"),
         (["compare", "--seeds", "0-99999999999"], "--seeds names more than 10000 seeds"),
         (["continual", "--stream-seeds", "x"], "--stream-seeds takes comma-separated integers"),

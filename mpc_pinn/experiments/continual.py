@@ -80,7 +80,7 @@ from mpc_pinn.experiments.studies import DETERMINISTIC
 from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.tables import apply_overrides, has_key
-from mpc_pinn.world.scenario import Scenario, load_scenario
+from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario, load_scenario
 
 Progress = Callable[[str], None]
 
@@ -1271,6 +1271,13 @@ def continual(
     flown, notes = override_scenario(sc0, duration_s)
     for text in notes:
         say(text)
+    dt = flown.sim.dt
+    if minute_s < dt:  # minutes are binned control steps: a shorter one holds none
+        raise ConfigError(f"--minute-s must be at least one control step ({dt:.4g} s), got "
+                          f"{minute_s!r}")  # fmt: skip
+    if stream_arms and not stream_min * minute_s <= MAX_CONTROL_STEPS * dt:  # inf too
+        raise ConfigError(f"--stream-min {stream_min!r} of {minute_s:g} s is more than "
+                          f"{MAX_CONTROL_STEPS:.0e} control steps")  # fmt: skip
     loop_minutes = n_minutes(flown.duration_s, minute_s)
     stream_minutes = n_minutes(stream_min * minute_s, minute_s)
     if loop_arms and last_minutes > loop_minutes:

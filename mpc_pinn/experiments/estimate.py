@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from mpc_pinn.control.pid import PIDController
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.estimate_figures import (
     plot_errors,
     plot_summary_bars,
@@ -134,20 +135,27 @@ def run_estimate(
     nets = {s: load_checkpoint(p) for s, p in checkpoints.items()}
     base_cfg = learner or LearnerConfig(seed=seed)
 
-    say("flying still-air test flights (line, circle, square, lemniscate; unseen seeds)")
-    calm = {
-        kind: fly(
-            Scenario(
+    # Every scenario is built (and so checked) before the first flight: a bad flight_s or
+    # online_s is refused now, not after minutes of flying.
+    try:
+        calm_scenarios = {
+            kind: Scenario(
                 name=f"{kind}_calm",
                 duration_s=flight_s,
                 seed=1000 + seed + i,
                 metric_start_s=0.0,  # the test flights are data, not tracking runs
                 trajectory=TrajectoryConfig(kind),
-            ),
-            PIDController,
-        )
-        for i, kind in enumerate(OFFLINE_TRAJECTORIES)
-    }
+            )
+            for i, kind in enumerate(OFFLINE_TRAJECTORIES)
+        }
+    except ConfigError as err:
+        raise ConfigError(f"flight_s = {flight_s!r} s: {err}") from err
+    try:
+        online = {w: load_scenario(w).with_overrides(duration_s=online_s, seed=seed) for w in WINDS}
+    except ConfigError as err:  # else it would name the shipped file's duration_s
+        raise ConfigError(f"online_s = {online_s!r} s: {err}") from err
+    say("flying still-air test flights (line, circle, square, lemniscate; unseen seeds)")
+    calm = {kind: fly(sc, PIDController) for kind, sc in calm_scenarios.items()}
     calm_all = Dataset.concat(list(calm.values()))
     replay = offline_flights(flight_s, seed)  # the offline training flights seed the replay
     summary: dict[str, Any] = {"offline_one_step": {}, "runs": [], "checkpoints": {}}
@@ -162,7 +170,7 @@ def run_estimate(
         plot_training(histories, out / "training.png")
 
     for wind, label in WINDS.items():
-        sc = load_scenario(wind).with_overrides(duration_s=online_s, seed=seed)
+        sc = online[wind]
         say(f"flying the online set: {sc.name}, {online_s:g} s ({sc.n_steps} samples)")
         data = fly(sc, PIDController)
         floor = noise_floor(data, sc, nets["full"][0].params.mass, sc.sim.dt)

@@ -15,6 +15,7 @@ from typing import Any
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.output import override_scenario
 from mpc_pinn.experiments.registry import (
     CONTROLLERS,
     check_overrides,
@@ -98,12 +99,12 @@ def lag_check(
         One row per run: controller, scenario, plant_tau_s, nominal_tau_s, rmse_cm (position
         RMSE at t >= 2 s), max_cm, crashed, crash_reason, fallbacks, steps flown, wall_time_s.
     """
-    if not duration_s > 0:
-        raise ConfigError(f"lag check duration must be > 0 s, got {duration_s!r}")
     overrides = dict(overrides or {})
     check_overrides(overrides, controllers, "--set")
     pairs = grid(plant_taus_s, factors)
     loaded = {name: load_scenario(name) for name in scenarios}
+    for sc in loaded.values():  # a bad duration is refused as --duration, before any flight
+        override_scenario(sc, duration_s)
     settings = {
         (c, s): resolve_settings(c, sc, {**DETERMINISTIC, **overrides})
         for c in controllers

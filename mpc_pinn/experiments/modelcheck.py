@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.dynamics_casadi import casadi_function
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import make_state
@@ -50,6 +51,10 @@ def plant_model_gap(
     Returns:
         The gaps of the ``plant`` (semi-implicit Euler substeps) and ``rk4`` discrete steps.
     """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"modelcheck needs at least one sample (--samples), got {n!r}")
+    if seed < 0:  # numpy's generators take no negative seed
+        raise ConfigError(f"modelcheck's --seed must be >= 0, got {seed!r}")
     config = config or SimConfig()
     steps = {
         "plant": casadi_function(CRAZYFLIE, "plant", dt=config.dt, substeps=config.substeps),

@@ -156,8 +156,9 @@ def expand_grid(
 
     Raises:
         ConfigError: An unknown controller, a key no controller has, an empty value list, a
-            negative seed or a seed named twice, a missing scenario, or two scenario files
-            of one name (the table tells scenarios apart by name).
+            negative seed or a seed named twice, a missing scenario, two scenario files of one
+            name (the table tells scenarios apart by name), or a duration a scenario cannot
+            be flown for.
     """
     sweep_values = {k: list(v) for k, v in (sweep_values or {}).items()}
     fixed = dict(fixed or {})
@@ -181,6 +182,12 @@ def expand_grid(
                 f"scenarios {stems[stem]!r} and {given!r} share the name {stem!r}: the table "
                 "could not tell their runs apart (rename one)"
             )
+    if duration_s is not None:  # a bad --duration is refused now, not by every run
+        from mpc_pinn.experiments.output import override_scenario
+        from mpc_pinn.world.scenario import load_scenario
+
+        for sc in scenarios:
+            override_scenario(load_scenario(sc), duration_s)
     tasks = []
     checked: set[tuple[str, str]] = set()
     for scenario, seed, controller in itertools.product(scenarios, seeds, controllers):
