@@ -214,6 +214,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
          "--stream-min 1000000000.0 of 60 s is more than 1e+07 control steps"),
         (["continual", "square_calm", "--minute-s", "1e-3"],
          "--minute-s must be at least one control step"),
+        (["continual", "--no-loop", "--workers", "-1"], "--workers must be >= 0, got -1"),
     ],
 )  # fmt: skip
 def test_a_bad_option_is_refused_before_the_first_flight(

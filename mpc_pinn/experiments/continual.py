@@ -1267,6 +1267,8 @@ def continual(
         raise ConfigError(f"--probe-every-s must be >= 0 s (0: no probes), got {probe_every_s!r}")
     if not (isinstance(last_minutes, int) and last_minutes >= 1):
         raise ConfigError(f"--last-minutes must be an integer >= 1, got {last_minutes!r}")
+    if workers is not None and workers < 0:  # the stream's pool would raise ValueError, late
+        raise ConfigError(f"--workers must be >= 0, got {workers}")
     sc0 = load_scenario(scenario)
     flown, notes = override_scenario(sc0, duration_s)
     for text in notes:
