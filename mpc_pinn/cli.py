@@ -216,15 +216,16 @@ def _cadence(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
     scenarios = args.scenarios or DEFAULT_SCENARIOS
     workers = 0 if args.workers is None else args.workers
-    out = output_dir(args.out, "cadence")  # before the flights: a bad --out is refused now
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
                                  seeds=seeds, note=_note, workers=workers)  # fmt: skip
+    out = output_dir(args.out, "cadence")
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
                         workers=workers)  # fmt: skip
     write_json(out / "cadence.json", {"provenance": record, "runs": rows})
@@ -256,13 +257,14 @@ def _variant_study(
     the mean ± sd table; return the rows and the scenario names.
     """  # noqa: D205
     from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
-    out = output_dir(args.out, name)  # before the flights: a bad --out is refused now
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
                          deterministic=True, note=_note, workers=args.workers)  # fmt: skip
+    out = output_dir(args.out, name)
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
                         deterministic=studies.DETERMINISTIC, workers=args.workers)  # fmt: skip
     write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
@@ -468,7 +470,7 @@ def _floats(text: str, option: str) -> list[float]:
 
 def _lagcheck(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import lagcheck
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
     from mpc_pinn.experiments.studies import DETERMINISTIC
 
@@ -478,7 +480,7 @@ def _lagcheck(args: argparse.Namespace) -> int:
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
     overrides = _overrides(args)
-    out = output_dir(args.out, "lagcheck")  # before the flights: a bad --out is refused now
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
 
     def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
         say(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag {1e3 * plant:g} ms, "
@@ -491,6 +493,7 @@ def _lagcheck(args: argparse.Namespace) -> int:
     print("\n".join(lagcheck.table(rows)))
     crashed = sum(r["crashed"] for r in rows)
     print(f"{crashed} of {len(rows)} runs crashed")
+    out = output_dir(args.out, "lagcheck")
     record = provenance(deterministic=DETERMINISTIC, overrides=overrides, duration_s=args.duration,
                         scenarios_flown=scenarios)  # fmt: skip
     write_json(out / "lagcheck.json", {"provenance": record, "runs": rows})
@@ -508,9 +511,8 @@ def _train(args: argparse.Namespace) -> int:
     from mpc_pinn.learning.training import TrainConfig, train_offline
 
     set_torch_threads(1)
-    out = output_dir(args.out, "train")
     structures = ["full", "residual"] if args.structure == "both" else [args.structure]
-    configs = {  # built before the data flights, so that a bad value is refused first
+    configs = {  # built before the folder and the data flights: a bad value is refused first
         structure: TrainConfig(
             structure=structure,
             max_iterations=args.max_iterations,
@@ -519,6 +521,7 @@ def _train(args: argparse.Namespace) -> int:
         )
         for structure in structures
     }
+    out = output_dir(args.out, "train")
     _say(args)(
         f"flying the offline data: line, circle, square, lemniscate ({args.flight_s:g} s each)"
     )

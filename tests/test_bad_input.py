@@ -16,6 +16,13 @@ from mpc_pinn.errors import ConfigError
 BIG = 10**400  # a TOML integer Python's reader accepts, beyond a float and 64 bits
 
 
+@pytest.fixture
+def in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Run from ``tmp_path``: a command's fresh ``runs/`` folder lands there, not in the repo."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
 def _write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
     path = tmp_path / name
     path.write_text(text)
@@ -179,7 +186,7 @@ def test_a_scenario_file_that_is_not_utf8_is_refused(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.usefixtures("no_flight")
+@pytest.mark.usefixtures("no_flight", "in_tmp")
 def test_an_output_folder_that_cannot_be_made_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -191,7 +198,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
          f"output folder {str(file / 'sub')!r} cannot be made: Not a directory")  # fmt: skip
 
 
-@pytest.mark.usefixtures("no_flight")
+@pytest.mark.usefixtures("no_flight", "in_tmp")
 @pytest.mark.parametrize(
     ("argv", "fragment"),
     [
@@ -224,9 +231,11 @@ def test_a_bad_option_is_refused_before_the_first_flight(
     # came at all (modelcheck printed a table of zeros; a negative seed was numpy's ValueError).
     file = _write(tmp_path, "", "file.txt")
     _cli([str(file) if a == "<file>" else a for a in argv], capsys, fragment)
+    if argv[0] not in ("estimate", "sweep"):  # these two make their folder first (--out)
+        assert [p.name for p in tmp_path.iterdir()] == ["file.txt"]  # no folder left behind
 
 
-@pytest.mark.usefixtures("no_flight")
+@pytest.mark.usefixtures("no_flight", "in_tmp")
 @pytest.mark.parametrize(
     ("argv", "fragment"),
     [

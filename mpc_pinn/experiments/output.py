@@ -50,6 +50,22 @@ def output_dir(out: str | Path | None, stem: str) -> Path:
     return path
 
 
+def check_output_dir(out: str | Path | None) -> None:
+    """Refuse, without making it, an output folder that cannot be made (a file there or on the way).
+
+    For commands that make their folder only after minutes of flying: a bad ``--out`` is
+    refused before the first flight, and a refused command leaves no empty folder behind.
+    """
+    if out is None:
+        return
+    path = Path(out)
+    for existing in (path, *path.parents):
+        if existing.exists():
+            if not existing.is_dir():
+                raise _unmakeable(path, None)
+            return
+
+
 def _unmakeable(path: Path, err: OSError | None) -> ConfigError:
     """The error for an output folder that cannot be made, naming it and why, in one line."""
     why = (
