@@ -222,6 +222,8 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
         (["continual", "square_calm", "--minute-s", "1e-3"],
          "--minute-s must be at least one control step"),
         (["continual", "--no-loop", "--workers", "-1"], "--workers must be >= 0, got -1"),
+        (["continual", "--stream-min", "1e-9"], "leaves a last flight of 6e-08 s, shorter than"),
+        (["continual", "--duration", "59.99", "--stream-min", "1"], "last flight of 0.01 s"),
     ],
 )  # fmt: skip
 def test_a_bad_option_is_refused_before_the_first_flight(

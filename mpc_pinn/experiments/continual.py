@@ -1280,6 +1280,12 @@ def continual(
     if stream_arms and not stream_min * minute_s <= MAX_CONTROL_STEPS * dt:  # inf too
         raise ConfigError(f"--stream-min {stream_min!r} of {minute_s:g} s is more than "
                           f"{MAX_CONTROL_STEPS:.0e} control steps")  # fmt: skip
+    if stream_arms:  # each flight of the stream, the last (shorter) one too, is a run
+        last = stream_plan(scenario, 0, stream_min * minute_s, flown.duration_s).durations[-1]
+        if last < dt:
+            raise ConfigError(f"--stream-min {stream_min!r} of {minute_s:g} s in flights of "
+                              f"{flown.duration_s:g} s leaves a last flight of {last:.3g} s, "
+                              f"shorter than a control step ({dt:.4g} s)")  # fmt: skip
     loop_minutes = n_minutes(flown.duration_s, minute_s)
     stream_minutes = n_minutes(stream_min * minute_s, minute_s)
     if loop_arms and last_minutes > loop_minutes:
