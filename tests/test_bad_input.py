@@ -257,3 +257,58 @@ def test_an_empty_or_repeated_list_is_refused_not_taken_for_the_default(
     # Was: "" flew the defaults (all controllers, all arms, the scenario's seed), "pid,pid"
     # flew pid twice, and a typed range of 1e11 seeds was listed until the memory ran out.
     _cli(argv, capsys, fragment)
+
+
+# ---------------------------------------------------------------------------------------------
+# Found, not fixed here: in modules being edited elsewhere (tests/test_fuzz.py KNOWN_ELSEWHERE);
+# each test fails (strict) once its bug is fixed, so that the exemption goes with it
+# ---------------------------------------------------------------------------------------------
+
+ELSEWHERE = (
+    "in a module edited elsewhere (issue 14): fix there, then drop its KNOWN_ELSEWHERE entry"
+)
+
+
+@pytest.mark.xfail(raises=OverflowError, strict=True, reason=f"SimConfig, {ELSEWHERE}")
+def test_a_control_rate_near_zero_is_refused() -> None:
+    from mpc_pinn.world.simulator import SimConfig
+
+    with pytest.raises(ConfigError, match="control_hz"):
+        SimConfig(control_hz=5e-324)  # physics_hz / control_hz = inf, then round(inf)
+
+
+@pytest.mark.xfail(raises=OverflowError, strict=True, reason=f"KalmanEstimator, {ELSEWHERE}")
+def test_an_estimator_noise_whose_square_overflows_is_refused() -> None:
+    from mpc_pinn.experiments.runner import check_scenario
+    from mpc_pinn.world.scenario import scenario_from_dict
+
+    sc = scenario_from_dict(
+        {"sensors": {"kind": "full"}, "estimator": {"kind": "kalman", "accel_noise": 1e308}},
+        source="test.toml",
+    )
+    with pytest.raises(ConfigError, match="accel_noise"):
+        check_scenario(sc)  # accel_noise ** 2 overflows
+
+
+@pytest.mark.xfail(strict=True, reason=f"MPCWeights / LTVQP, {ELSEWHERE}")
+def test_mpc_weights_near_the_largest_float_are_refused() -> None:
+    from mpc_pinn.experiments.registry import make_controller, resolve_settings
+    from mpc_pinn.vehicle.params import CRAZYFLIE
+    from mpc_pinn.world.trajectories import Hover
+
+    settings = resolve_settings("nominal", overrides={"mpc.weights.terminal_scale": 4e307})
+    with pytest.raises(ConfigError, match="terminal_scale"):  # is OSQP's OSQPException
+        make_controller("nominal", Hover(), CRAZYFLIE, 1 / 48, settings)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="MPCConfig, in a module edited elsewhere (issue 14): fix there, then drop the "
+    "model_substeps skip of tests/test_fuzz.py's _cheap",
+)
+def test_a_huge_number_of_model_substeps_is_refused() -> None:
+    from mpc_pinn.experiments.registry import resolve_settings
+
+    # Accepted, and then building the MPC's model never ends (50 substeps took 43 s to compile).
+    with pytest.raises(ConfigError, match="model_substeps"):
+        resolve_settings("nominal", overrides={"mpc.model_substeps": 10**6})
