@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import signal
 import sys
 import threading
@@ -57,8 +58,15 @@ def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
     return [override_scenario(load_scenario(s), duration_s)[0] for s in scenarios]
 
 
-def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | None, ...]:
-    if not text:
+#: The most seeds ``--seeds`` may name: a range is listed seed by seed, and "0-99999999999" (a
+#: typo) would fill the memory before anything could refuse it.
+MAX_SEEDS = 10_000
+
+
+def _seeds(
+    text: str | None, default: tuple[int | None, ...], option: str = "--seeds"
+) -> tuple[int | None, ...]:
+    if text is None:  # not given; an empty text is a mistake, refused below
         return default
     seeds: list[int] = []
     for part in text.split(","):
@@ -67,16 +75,35 @@ def _seeds(text: str | None, default: tuple[int | None, ...]) -> tuple[int | Non
             lo, hi = (int(first), int(last)) if dash else (int(part), int(part))
         except ValueError:
             raise ConfigError(
-                f"--seeds takes comma-separated integers or ranges (0-9), got {text!r}"
+                f"{option} takes comma-separated integers or ranges (0-9), got {text!r}"
             ) from None
         if lo > hi:
-            raise ConfigError(f"--seeds range {part!r} runs backwards")
+            raise ConfigError(f"{option} range {part!r} runs backwards")
+        if len(seeds) + hi - lo + 1 > MAX_SEEDS:
+            raise ConfigError(f"{option} names more than {MAX_SEEDS} seeds: {text!r}")
         seeds += range(lo, hi + 1)
     if not seeds or min(seeds) < 0:
-        raise ConfigError(f"--seeds must name seeds >= 0, got {text!r}")
+        raise ConfigError(f"{option} must name seeds >= 0, got {text!r}")
     if len(set(seeds)) < len(seeds):
-        raise ConfigError(f"--seeds names a seed twice: {text!r}")
+        raise ConfigError(f"{option} names a seed twice: {text!r}")
     return tuple(seeds)
+
+
+def _names(text: str | None, default: Sequence[str] | None, option: str) -> list[str] | None:
+    """Comma-separated names (``--controllers``, ``--arms``), or ``default`` when not given.
+
+    An empty text or an empty name (``pid,,dob``) is refused, not read as the default, and so
+    is a name given twice (``pid,pid`` would fly every run of it twice).
+    """
+    if text is None:
+        return None if default is None else list(default)
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise ConfigError(f"{option} takes comma-separated names, got {text!r}")
+    twice = next((n for n in names if names.count(n) > 1), None)
+    if twice is not None:
+        raise ConfigError(f"{option} names {twice!r} twice: {text!r}")
+    return names
 
 
 def _seed_text(seeds: tuple[int | None, ...]) -> str:
@@ -169,7 +196,7 @@ def _compare(args: argparse.Namespace) -> int:
 
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     seeds = _seeds(args.seeds, ()) or None
-    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
     n_runs = len(scenarios) * len(controllers) * (len(seeds) if seeds else 1)
     bar = _progress_bar(n_runs, "compare", args.quiet, unit="run")
 
@@ -204,12 +231,13 @@ def _cadence(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
     scenarios = args.scenarios or DEFAULT_SCENARIOS
     workers = 0 if args.workers is None else args.workers
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
                                  seeds=seeds, note=_note, workers=workers)  # fmt: skip
     out = output_dir(args.out, "cadence")
@@ -244,10 +272,11 @@ def _variant_study(
     the mean ± sd table; return the rows and the scenario names.
     """  # noqa: D205
     from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
     seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
                          deterministic=True, note=_note, workers=args.workers)  # fmt: skip
     out = output_dir(args.out, name)
@@ -274,8 +303,6 @@ def _ablation(args: argparse.Namespace) -> int:
 
 
 def _tune_observers(args: argparse.Namespace) -> int:
-    import math
-
     from mpc_pinn.experiments import studies
     from mpc_pinn.world.scenario import load_scenario
 
@@ -310,14 +337,14 @@ def _sweep(args: argparse.Namespace) -> int:
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     for name in scenarios:
         check_scenario(load_scenario(name))
-    controllers = args.controllers.split(",") if args.controllers else list(DEFAULT_CONTROLLERS)
+    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
     seeds = _seeds(args.seeds, tuple(range(10)))
     fixed, swept = parse_sweep_sets(args.set or [])
     out = output_dir(args.out, "sweep")
     logs = out / "logs" if args.save_logs else None
     tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, args.duration, logs)
     planned = {t.variant for t in tasks}
-    for base in [args.baseline, *(args.also.split(",") if args.also else [])]:
+    for base in [args.baseline, *(_names(args.also, (), "--also") or [])]:
         if base not in planned:  # found now, not after every run has flown
             raise ConfigError(f"--baseline/--also {base!r} is not a variant of this sweep: "
                               f"{sorted(planned)}")  # fmt: skip
@@ -354,7 +381,7 @@ def _sweep(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     (out / "summary.json").unlink(missing_ok=True)  # an interrupted start's, now finished
-    lines, _ = report(out, args.baseline, tuple(args.also.split(",")) if args.also else ())
+    lines, _ = report(out, args.baseline, tuple(_names(args.also, (), "--also") or ()))
     print("\n".join(lines))
     errors = int((table["status"] != "ok").sum())
     print(
@@ -367,8 +394,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.sweep_report import report
 
-    lines, path = report(args.folder, args.baseline, tuple(args.also.split(",")) if args.also
-                         else ())  # fmt: skip
+    lines, path = report(args.folder, args.baseline, tuple(_names(args.also, (), "--also") or ()))
     print("\n".join(lines))
     print(f"wrote {path}")
     return 0
@@ -389,7 +415,10 @@ def _bench(args: argparse.Namespace) -> int:
     for note in notes:
         _note(note)
     overrides = _overrides(args)
-    controllers = args.controllers.split(",")
+    controllers = _names(args.controllers, (), "--controllers") or []
+    tau_s = None if args.motor_tau_ms is None else 1e-3 * args.motor_tau_ms
+    if tau_s is not None and not (math.isfinite(tau_s) and tau_s > 0):  # before any flight
+        raise ConfigError(f"--motor-tau-ms must be a finite number > 0, got {args.motor_tau_ms!r}")
     out = output_dir(args.out, "bench")
     result: dict[str, Any] = {
         "scenario": args.scenario,
@@ -397,10 +426,7 @@ def _bench(args: argparse.Namespace) -> int:
         "controllers": bench_controllers(controllers, sc, progress=say, overrides=overrides),
     }
     rows = dict(result["controllers"])
-    if args.motor_tau_ms is not None:
-        tau_s = 1e-3 * args.motor_tau_ms
-        if not tau_s > 0:
-            raise ConfigError(f"--motor-tau-ms must be > 0, got {args.motor_tau_ms!r}")
+    if tau_s is not None:
         result["motor_states"] = bench_controllers(
             controllers, sc, progress=say, overrides=overrides, motor_tau_s=tau_s
         )
@@ -512,24 +538,29 @@ def _soak(args: argparse.Namespace) -> int:
 
 
 def _floats(text: str, option: str) -> list[float]:
+    """Comma-separated finite numbers >= 0 (``--plant-tau-ms``, ``--factors``)."""
     try:
-        return [float(v) for v in text.split(",")]
+        values = [float(v) for v in text.split(",")]
     except ValueError:
-        raise ConfigError(f"{option} takes comma-separated numbers, got {text!r}") from None
+        values = []
+    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise ConfigError(f"{option} takes comma-separated finite numbers >= 0, got {text!r}")
+    return values
 
 
 def _lagcheck(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import lagcheck
-    from mpc_pinn.experiments.output import output_dir, write_json
+    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
     from mpc_pinn.experiments.studies import DETERMINISTIC
 
     say = _say(args)
-    controllers = args.controllers.split(",") if args.controllers else list(CONTROLLERS)
+    controllers = _names(args.controllers, CONTROLLERS, "--controllers")
     scenarios = args.scenarios or list(lagcheck.SCENARIOS)
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
     overrides = _overrides(args)
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
 
     def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
         say(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag {1e3 * plant:g} ms, "
@@ -560,20 +591,23 @@ def _train(args: argparse.Namespace) -> int:
     from mpc_pinn.learning.training import TrainConfig, train_offline
 
     set_torch_threads(1)
-    out = output_dir(args.out, "train")
     structures = ["full", "residual"] if args.structure == "both" else [args.structure]
-    _say(args)(
-        f"flying the offline data: line, circle, square, lemniscate ({args.flight_s:g} s each)"
-    )
-    data = offline_flights(args.flight_s, args.seed)
-    histories = {}
-    for structure in structures:
-        config = TrainConfig(
+    configs = {  # built before the folder and the data flights: a bad value is refused first
+        structure: TrainConfig(
             structure=structure,
             max_iterations=args.max_iterations,
             seed=args.seed,
             activation=args.activation,
         )
+        for structure in structures
+    }
+    out = output_dir(args.out, "train")
+    _say(args)(
+        f"flying the offline data: line, circle, square, lemniscate ({args.flight_s:g} s each)"
+    )
+    data = offline_flights(args.flight_s, args.seed)
+    histories = {}
+    for structure, config in configs.items():
         bar = _progress_bar(config.max_iterations, f"train {structure}", args.quiet)
 
         def progress(it: int, n: int, rec: dict[str, float], bar: Any = bar) -> None:
@@ -688,12 +722,10 @@ def _continual(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.sweep import parse_sweep_sets
 
     seeds = _seeds(args.seeds, (10, 11, 12))
-    stream_seeds = _seeds(args.stream_seeds, ()) or None
+    stream_seeds = _seeds(args.stream_seeds, (), "--stream-seeds") or None
     fixed, swept = parse_sweep_sets(args.set or [])
-    loop_arms = [] if args.no_loop else (args.arms.split(",") if args.arms else None)
-    stream_arms = [] if args.no_stream else (
-        args.stream_arms.split(",") if args.stream_arms else None
-    )  # fmt: skip
+    loop_arms = [] if args.no_loop else _names(args.arms, None, "--arms")
+    stream_arms = [] if args.no_stream else _names(args.stream_arms, None, "--stream-arms")
     result, out = study.continual(
         args.scenario, seeds, args.out,
         tuple(study.LOOP_ARMS) if loop_arms is None else loop_arms,

@@ -120,6 +120,10 @@ class EstimatorConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
+        for name in ("accel_noise", "disturbance_walk", "disturbance_init"):
+            value = getattr(self, name)
+            if value > 1e100:  # squared (and to the 5th power of h) in the filter's covariances
+                raise ConfigError(f"EstimatorConfig.{name} must be at most 1e100, got {value!r}")
         for name in ("compensate_latency", "disturbance"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(

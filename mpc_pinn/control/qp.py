@@ -49,6 +49,10 @@ log = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
 _INF = 1e20
+#: Largest cost weight taken: beyond it the QP's Hessian overflows OSQP's setup.
+MAX_WEIGHT = 1e12
+#: Most model substeps per control step taken (the plant takes 5).
+MAX_MODEL_SUBSTEPS = 50
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,13 @@ class MPCWeights:
             if len(value) != 3 or not all(math.isfinite(v) and v >= 0 for v in value):
                 raise ConfigError(
                     f"MPCWeights.{name} must be three finite values >= 0, got {value}"
+                )
+        for name in ("pos", "vel", "att", "rate", "thrust", "thrust_rate", "terminal_scale"):
+            value = getattr(self, name)
+            if (max(value) if isinstance(value, tuple) else value) > MAX_WEIGHT:
+                raise ConfigError(
+                    f"MPCWeights.{name} must be at most {MAX_WEIGHT:g}, got {value} (a weight "
+                    "that large overflows the QP's numbers)"
                 )
         if not (math.isfinite(self.thrust) and self.thrust > 0):
             raise ConfigError(
@@ -159,10 +170,18 @@ class MPCConfig:
             raise ConfigError(
                 f"MPCConfig.integrator must be 'plant' or 'rk4', got {self.integrator!r}"
             )
-        if self.model_substeps < 1:
-            raise ConfigError(f"MPCConfig.model_substeps must be >= 1, got {self.model_substeps}")
-        if self.floor_z is not None and not math.isfinite(self.floor_z):
-            raise ConfigError(f"MPCConfig.floor_z must be finite or None, got {self.floor_z!r}")
+        if not 1 <= self.model_substeps <= MAX_MODEL_SUBSTEPS:
+            raise ConfigError(
+                f"MPCConfig.model_substeps must be in [1, {MAX_MODEL_SUBSTEPS}], got "
+                f"{self.model_substeps} (the model's CasADi graph grows with them: 50 took 43 s "
+                "to build)"
+            )
+        if self.floor_z is not None and not (
+            math.isfinite(self.floor_z) and abs(self.floor_z) <= 1e6
+        ):  # near 1e308 OSQP's setup overflows
+            raise ConfigError(
+                f"MPCConfig.floor_z must be within ±1e6 m, or None, got {self.floor_z!r}"
+            )
 
 
 #: :attr:`QPSolution.status` of a QP refused before OSQP saw it: non-finite numbers.

@@ -81,7 +81,7 @@ from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelle
 from mpc_pinn.files import atomic_path
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.tables import apply_overrides, has_key
-from mpc_pinn.world.scenario import Scenario, load_scenario
+from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario, load_scenario
 
 Progress = Callable[[str], None]
 
@@ -1270,10 +1270,25 @@ def continual(
         raise ConfigError(f"--probe-every-s must be >= 0 s (0: no probes), got {probe_every_s!r}")
     if not (isinstance(last_minutes, int) and last_minutes >= 1):
         raise ConfigError(f"--last-minutes must be an integer >= 1, got {last_minutes!r}")
+    if workers is not None and workers < 0:  # the stream's pool would raise ValueError, late
+        raise ConfigError(f"--workers must be >= 0, got {workers}")
     sc0 = load_scenario(scenario)
     flown, notes = override_scenario(sc0, duration_s)
     for text in notes:
         say(text)
+    dt = flown.sim.dt
+    if minute_s < dt:  # minutes are binned control steps: a shorter one holds none
+        raise ConfigError(f"--minute-s must be at least one control step ({dt:.4g} s), got "
+                          f"{minute_s!r}")  # fmt: skip
+    if stream_arms and not stream_min * minute_s <= MAX_CONTROL_STEPS * dt:  # inf too
+        raise ConfigError(f"--stream-min {stream_min!r} of {minute_s:g} s is more than "
+                          f"{MAX_CONTROL_STEPS:.0e} control steps")  # fmt: skip
+    if stream_arms:  # each flight of the stream, the last (shorter) one too, is a run
+        last = stream_plan(scenario, 0, stream_min * minute_s, flown.duration_s).durations[-1]
+        if last < dt:
+            raise ConfigError(f"--stream-min {stream_min!r} of {minute_s:g} s in flights of "
+                              f"{flown.duration_s:g} s leaves a last flight of {last:.3g} s, "
+                              f"shorter than a control step ({dt:.4g} s)")  # fmt: skip
     loop_minutes = n_minutes(flown.duration_s, minute_s)
     stream_minutes = n_minutes(stream_min * minute_s, minute_s)
     if loop_arms and last_minutes > loop_minutes:

@@ -14,7 +14,7 @@ from typing import Any
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.provenance import jsonable
 from mpc_pinn.files import write_text
-from mpc_pinn.world.scenario import Scenario
+from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario
 
 #: Folder that fresh run folders are made in, relative to the working directory.
 RUNS_DIR = Path("runs")
@@ -30,8 +30,12 @@ def fresh_dir(stem: str, root: str | Path = RUNS_DIR) -> Path:
             path.mkdir(parents=True)
             return path
         except FileExistsError:
+            if not path.is_dir():  # a file named like the folder, or root is a file
+                raise _unmakeable(path, None) from None
             i += 1
             path = base.with_name(f"{base.name}-{i}")
+        except OSError as err:  # no permission, a file on the way, a full disk
+            raise _unmakeable(path, err) from None
 
 
 def output_dir(out: str | Path | None, stem: str) -> Path:
@@ -39,8 +43,37 @@ def output_dir(out: str | Path | None, stem: str) -> Path:
     if out is None:
         return fresh_dir(stem)
     path = Path(out)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a file there or on the way, no permission, a full disk
+        raise _unmakeable(path, err) from None
     return path
+
+
+def check_output_dir(out: str | Path | None) -> None:
+    """Refuse, without making it, an output folder that cannot be made (a file there or on the way).
+
+    For commands that make their folder only after minutes of flying: a bad ``--out`` is
+    refused before the first flight, and a refused command leaves no empty folder behind.
+    """
+    if out is None:
+        return
+    path = Path(out)
+    for existing in (path, *path.parents):
+        if existing.exists():
+            if not existing.is_dir():
+                raise _unmakeable(path, None)
+            return
+
+
+def _unmakeable(path: Path, err: OSError | None) -> ConfigError:
+    """The error for an output folder that cannot be made, naming it and why, in one line."""
+    why = (
+        "a file is in the way"
+        if err is None or isinstance(err, FileExistsError)
+        else (err.strerror or type(err).__name__)
+    )
+    return ConfigError(f"output folder {str(path)!r} cannot be made: {why}")
 
 
 def write_json(path: str | Path, payload: Any) -> Path:
@@ -67,6 +100,12 @@ def override_scenario(
             raise ConfigError(
                 f"--duration must be at least one control step ({scenario.sim.dt:.4g} s), "
                 f"got {duration_s!r}"
+            )
+        longest = MAX_CONTROL_STEPS * scenario.sim.dt
+        if duration_s > longest:  # said here as --duration, not as the file's duration_s
+            raise ConfigError(
+                f"--duration must be at most {MAX_CONTROL_STEPS:.0e} control steps "
+                f"({longest:.4g} s), got {duration_s!r}"
             )
         changes["duration_s"] = duration_s
         if scenario.metric_start_s >= duration_s:

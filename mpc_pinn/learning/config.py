@@ -164,7 +164,8 @@ class LearnerConfig:
             "physics_weight", "replacement_rate", "max_speed", "max_step_change",
         ):  # fmt: skip
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
+            # An int is finite, and math.isfinite would overflow on one beyond a float's range.
+            if not (value >= 0 and (isinstance(value, int) or math.isfinite(value))):
                 raise ConfigError(f"LearnerConfig.{name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.worker_hang_s) and self.worker_hang_s > 0):
             raise ConfigError(
@@ -174,6 +175,8 @@ class LearnerConfig:
             raise ConfigError(f"LearnerConfig.decay must be in [0, 1), got {self.decay!r}")
         if self.maturity < 1:
             raise ConfigError(f"LearnerConfig.maturity must be >= 1, got {self.maturity}")
+        if self.seed < 0:  # numpy's generators take no negative seed
+            raise ConfigError(f"LearnerConfig.seed must be >= 0, got {self.seed}")
         if self.latency_steps < 0:
             raise ConfigError(f"LearnerConfig.latency_steps must be >= 0, got {self.latency_steps}")
         if not (math.isfinite(self.lr) and self.lr > 0):

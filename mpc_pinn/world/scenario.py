@@ -107,6 +107,12 @@ from mpc_pinn.world.wind import (
 
 Vec3 = tuple[float, float, float]
 
+#: The most control steps a run may take. The runner keeps every step in memory (the log's
+#: states, estimate, measurement, reference and commands: about 0.7 kB a step), so ten million
+#: steps (58 h at 48 Hz) are some 7 GB; a longer run is a typo, refused at load rather than
+#: by a MemoryError (or an overflow, for a duration near 1e308 s) when the run starts.
+MAX_CONTROL_STEPS = 10_000_000
+
 
 @dataclass(frozen=True)
 class DrydenConfig:
@@ -315,6 +321,13 @@ class Scenario:
                 f"duration_s{where} must cover at least one control step "
                 f"({self.sim.dt:.4g} s), got {self.duration_s!r}"
             )
+        steps = self.duration_s * self.sim.control_hz  # inf for a duration near 1e308 s
+        if not steps <= MAX_CONTROL_STEPS:
+            raise ConfigError(
+                f"duration_s{where} must be at most {MAX_CONTROL_STEPS:.0e} control steps "
+                f"({MAX_CONTROL_STEPS / self.sim.control_hz:.4g} s at {self.sim.control_hz:g} Hz), "
+                f"got {self.duration_s!r}"
+            )
         if self.seed < 0:
             raise ConfigError(f"seed{where} must be >= 0, got {self.seed!r}")
         if not (0 <= self.metric_start_s < self.duration_s):
@@ -498,9 +511,15 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file (a path, or the name of a shipped one)."""
     path = resolve_scenario_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))  # TOML is UTF-8, whatever the locale
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{path}: not valid TOML: not UTF-8 text ({err.reason} at byte {err.start})"
+        ) from None
+    except OSError as err:  # no permission to read it, a file removed since it was found
+        raise ConfigError(f"{path}: cannot be read: {err.strerror or err}") from None
     stem = path.name.removesuffix(".toml")
     return scenario_from_dict(data, source=str(path), default_name=stem)
 
@@ -574,7 +593,7 @@ def _events(raw: Any, source: str) -> tuple[Event, ...]:
     out = []
     for i, table in enumerate(raw):
         kind = table.get("kind")
-        if kind not in EVENT_KINDS:
+        if not isinstance(kind, str) or kind not in EVENT_KINDS:  # a list or table: unhashable
             raise ConfigError(
                 f"{source}: events[{i}].kind must be one of {list(EVENT_KINDS)}, got {kind!r}"
             )

@@ -98,6 +98,10 @@ class SensorConfig:
             )
         if not (math.isfinite(self.dropout) and 0.0 <= self.dropout < 1.0):
             raise ConfigError(f"SensorConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in _NOISE_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, int | float) and value > 1e100:  # squared by the estimator
+                raise ConfigError(f"SensorConfig.{name} must be at most 1e100, got {value!r}")
         if self.kind == "perfect":
             # A perfect sensor with noise is a contradiction; refuse it rather than ignore it.
             for name in (*_NOISE_FIELDS, "latency_steps", "dropout"):
@@ -138,8 +142,8 @@ def sample_interval_steps(config: SensorConfig, physics_hz: float) -> int:
         raise ConfigError(f"physics rate must be finite and > 0 Hz, got {physics_hz!r}")
     if config.rate_hz is None:
         return 1
-    ratio = physics_hz / config.rate_hz
-    n = round(ratio)
+    ratio = physics_hz / config.rate_hz  # inf for a rate below ~1e-308 Hz
+    n = round(ratio) if math.isfinite(ratio) else 0
     if n < 1 or abs(ratio - n) > 1e-9 * ratio:
         raise ConfigError(
             f"SensorConfig.rate_hz ({config.rate_hz!r} Hz) must divide the physics rate "

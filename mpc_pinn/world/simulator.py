@@ -138,6 +138,13 @@ class SimConfig:
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"SimConfig.{name} must be finite and > 0 Hz, got {value!r}")
         ratio = self.physics_hz / self.control_hz
+        # 10⁴: a 480 kHz physics at 48 Hz control; at 1e30 Hz a run would never end its first
+        # control step, and round(inf) overflows.
+        if not math.isfinite(ratio) or ratio > 10_000:
+            raise ConfigError(
+                f"SimConfig.physics_hz ({self.physics_hz}) must be at most 10000 × control_hz "
+                f"({self.control_hz})"
+            )
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ConfigError(
                 f"SimConfig.physics_hz ({self.physics_hz}) must be an integer multiple of "
