@@ -31,6 +31,18 @@ def check_real(name: str, value: Any, lo: float, hi: float, *, upper_open: bool 
     return value
 
 
+def check_event(owner: str, kind: str, expected: str, at_s: Any) -> None:
+    """An ``[[events]]`` table's common fields: its ``kind`` is ``expected``, ``at_s`` a time.
+
+    Raises:
+        ConfigError: Naming ``owner`` (the event's class) and the bad field.
+    """
+    if kind != expected:
+        raise ConfigError(f"{owner}.kind must be {expected!r}, got {kind!r}")
+    if not (isinstance(at_s, numbers.Real) and math.isfinite(at_s) and at_s >= 0):
+        raise ConfigError(f"{owner}.at_s must be finite and >= 0 s, got {at_s!r}")
+
+
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C (SIGINT) or SIGTERM during long work, with what was finished before it.
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpc_pinn.errors import ConfigError
+from mpc_pinn.errors import ConfigError, check_event
 from mpc_pinn.vehicle.params import CrazyflieParams
 
 Vec3 = tuple[float, float, float]
@@ -216,10 +216,7 @@ class MassEvent:
     kind: str = "mass"
 
     def __post_init__(self) -> None:
-        if self.kind != "mass":
-            raise ConfigError(f"MassEvent.kind must be 'mass', got {self.kind!r}")
-        if not (math.isfinite(self.at_s) and self.at_s >= 0):
-            raise ConfigError(f"MassEvent.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        check_event("MassEvent", self.kind, "mass", self.at_s)
         _positive("MassEvent", "mass_factor", self.mass_factor)
 
 
@@ -237,10 +234,7 @@ class MotorFault:
     kind: str = "motor"
 
     def __post_init__(self) -> None:
-        if self.kind != "motor":
-            raise ConfigError(f"MotorFault.kind must be 'motor', got {self.kind!r}")
-        if not (math.isfinite(self.at_s) and self.at_s >= 0):
-            raise ConfigError(f"MotorFault.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        check_event("MotorFault", self.kind, "motor", self.at_s)
         if isinstance(self.motor, bool) or self.motor not in range(4):
             raise ConfigError(f"MotorFault.motor must be 0, 1, 2 or 3, got {self.motor!r}")
         if not (math.isfinite(self.thrust_factor) and 0 <= self.thrust_factor <= 1):

@@ -76,7 +76,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.errors import ConfigError, InputError, check_event
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
@@ -221,10 +221,7 @@ class WindEvent:
     kind: str = "wind"
 
     def __post_init__(self) -> None:
-        if self.kind != "wind":
-            raise ConfigError(f"WindEvent.kind must be 'wind', got {self.kind!r}")
-        if not (math.isfinite(self.at_s) and self.at_s >= 0):
-            raise ConfigError(f"WindEvent.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        check_event("WindEvent", self.kind, "wind", self.at_s)
 
 
 #: ``[[events]]`` kinds and the event each builds.

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.errors import ConfigError, InputError, check_event
 from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_state, quat_exp, quat_mul
 
 #: Sensor kinds (``SensorConfig.kind``).
@@ -207,10 +207,7 @@ class SensorFault:
     kind: str = "sensor"
 
     def __post_init__(self) -> None:
-        if self.kind != "sensor":
-            raise ConfigError(f"SensorFault.kind must be 'sensor', got {self.kind!r}")
-        if not (math.isfinite(self.at_s) and self.at_s >= 0):
-            raise ConfigError(f"SensorFault.at_s must be finite and >= 0 s, got {self.at_s!r}")
+        check_event("SensorFault", self.kind, "sensor", self.at_s)
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(
                 f"SensorFault.duration_s must be finite and > 0 s, got {self.duration_s!r}"
