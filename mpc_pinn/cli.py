@@ -511,7 +511,11 @@ def _soak(args: argparse.Namespace) -> int:
         extra = "".join(f"  {k} {v}" for k, v in shown.items() if not k.startswith("_"))
         say(f"minute {row['minute']}: RSS {row['rss_mb']:.0f} MB{extra}")
 
-    rows, summary = soak(sc, args.controller, overrides, on_minute)
+    interrupted: Interrupted | None = None
+    try:
+        rows, summary = soak(sc, args.controller, overrides, on_minute)
+    except Interrupted as err:  # the minutes flown are written and shown
+        interrupted, (rows, summary) = err, err.partial
     write_json(out / "soak.json", {
         "provenance": provenance(scenario=sc, overrides=overrides), "controller": args.controller,
         "minutes": rows, "summary": summary,
@@ -527,14 +531,15 @@ def _soak(args: argparse.Namespace) -> int:
               + f"{r.get('updates', 0):>9d}{r['rss_mb']:>9.0f}"
               + f"{r.get('replay', 0):>9d}{100 * r['pos_rmse_m']:>9.2f}")  # fmt: skip
     mb_min = summary["log_bytes_per_step"] * 60 * sc.sim.control_hz / 2**20
+    capacity = rows[-1].get("replay_capacity", "-") if rows else "-"
     print(
         f"outcome {summary['outcome']}; the log's own arrays add {mb_min:.1f} MB a minute as "
-        f"they are written; learner replay capacity {rows[-1].get('replay_capacity', '-')}; "
+        f"they are written; learner replay capacity {capacity}; "
         f"guard fallbacks {summary.get('model_fallbacks', '-')}, QP fallbacks "
         f"{summary['fallbacks']}"
     )
     print(f"wrote {out / 'soak.json'}")
-    return 0
+    return 0 if interrupted is None else interrupted.exit_status
 
 
 def _floats(text: str, option: str) -> list[float]:

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import os
 import resource
+import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
 from mpc_pinn.control.controller import Controller
+from mpc_pinn.errors import Interrupted
 from mpc_pinn.experiments.log import OBSERVE_KEY, Log
 from mpc_pinn.experiments.metrics import position_error, summarize
 from mpc_pinn.experiments.registry import controller_class, resolve_settings
@@ -36,7 +38,8 @@ def rss_mb() -> float:
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # bytes on macOS, else kB
+        return peak / (2**20 if sys.platform == "darwin" else 2**10)
 
 
 def log_bytes_per_step(log: Log) -> int:
@@ -65,6 +68,10 @@ def soak(
 
     Returns:
         The per-minute rows, and the run's summary.
+
+    Raises:
+        Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the (rows, summary) of the minutes
+            flown, the summary marked ``interrupted``.
     """
     settings = resolve_settings(controller, scenario, overrides)
     built: list[Controller] = []
@@ -91,7 +98,11 @@ def soak(
         if on_minute is not None:
             on_minute(row)
 
-    log = run(scenario, factory, progress=progress)
+    interrupted: Interrupted | None = None
+    try:
+        log = run(scenario, factory, progress=progress)
+    except Interrupted as err:  # the minutes flown are read as a finished run's
+        interrupted, log = err, err.partial
     summary = summarize(log)
     err = position_error(log)
     step_ms = 1e3 * log.step_time_s
@@ -106,6 +117,8 @@ def soak(
         row["update_ms_p50"], row["update_ms_p99"], row["update_ms_max"] = _pcts(update_ms)
         row["pos_rmse_m"] = float(np.sqrt(np.mean(err[lo + 1 : hi + 1] ** 2)))
     summary["log_bytes_per_step"] = log_bytes_per_step(log)
+    if interrupted is not None:
+        raise Interrupted(interrupted.signal_name, (rows, summary)) from interrupted
     return rows, summary
 
 
