@@ -70,10 +70,7 @@ def test_importing_the_package_leaves_the_users_matplotlib_backend_alone() -> No
         "import mpc_pinn.experiments.continual\n"
         "print(matplotlib.get_backend())"
     )
-    env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "svg"
+    assert _python_without_mplbackend(code).strip() == "svg"
 
 
 def test_the_command_line_draws_into_files_not_windows() -> None:
@@ -85,7 +82,12 @@ def test_the_command_line_draws_into_files_not_windows() -> None:
         "main(['modelcheck'])\n"
         "print(dict.__getitem__(matplotlib.rcParams, 'backend'))"
     )
+    assert _python_without_mplbackend(code).strip().splitlines()[-1].lower() == "agg"
+
+
+def _python_without_mplbackend(code: str) -> str:
+    """Run ``code`` in a fresh interpreter with no MPLBACKEND set; its standard output."""
     env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1].lower() == "agg"
+    return out.stdout

@@ -121,6 +121,8 @@ class _PINNMixin:
         self._error_counts = dict.fromkeys(_PREDICTION_ERRORS, 0)
         guard = self.settings.guard
         self.guard = ModelGuard(guard) if guard.enabled else None
+        # (x, the network's and the nominal model's next states) of the step just planned.
+        self._predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._info["on_nominal"] = 0.0  # type: ignore[attr-defined]
         # The learner last, so that a settings error above leaves no worker running.
         if self.learn:
@@ -201,9 +203,13 @@ class _PINNMixin:
         assert self.guard is not None
         if not self.guard.trusted():
             return
-        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
-        live = self.pinn.network_step(transition.x, self._network_input(thrust))
-        nominal = self.pinn.nominal.step(transition.x, thrust)
+        predicted, self._predicted = self._predicted, None
+        if predicted is not None and predicted[0] is transition.x:
+            live, nominal = predicted[1:]  # model_correction's, for the estimator, this step
+        else:
+            thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+            live = self.pinn.network_step(transition.x, self._network_input(thrust))
+            nominal = self.pinn.nominal.step(transition.x, thrust)
         reason = self.guard.check(live[VEL], nominal[VEL], transition.x_next[VEL])
         if reason:
             self._distrust(transition.t, reason)
@@ -217,7 +223,10 @@ class _PINNMixin:
         """
         thrust = u if self.motor is None else self.motor.mean_last(u)
         inputs = self._network_input(thrust)
-        change = self.pinn.step(x, inputs) - self.pinn.nominal.step(x, thrust)
+        live, nominal = self.pinn.step(x, inputs), self.pinn.nominal.step(x, thrust)
+        if not self.pinn.nominal_only:  # the step the guard judges once it is measured
+            self._predicted = (x, live, nominal)
+        change = live - nominal
         accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
         return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
 
