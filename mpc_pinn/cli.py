@@ -18,13 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from mpc_pinn.errors import ConfigError, Interrupted, MpcPinnError
+from mpc_pinn.experiments.defaults import (
+    ALL_CONTROLLERS,
+    COMPARE_SCENARIOS,
+    STUDY_SCENARIOS,
+    SWEEP_SEEDS,
+    TUNING_SEEDS,
+)
 from mpc_pinn.experiments.registry import CONTROLLERS
 from mpc_pinn.world.catalog import shipped_scenarios
-
-DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
-#: ``compare``'s default: the ideal wind scenarios and their realistic twins.
-COMPARE_SCENARIOS = ("square_wind", "lemniscate_wind", "square_real", "lemniscate_real")
-
 
 # ---------------------------------------------------------------------------------------------
 # Shared pieces
@@ -50,12 +52,26 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     return dict(parse_assignment(text) for text in (getattr(args, "set", None) or []))
 
 
-def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
-    """The scenarios as flown (with ``--duration``), for the provenance of a study."""
-    from mpc_pinn.experiments.output import override_scenario
+def _scenario(
+    name: str, duration_s: float | None = None, seed: int | None = None, realtime: bool = False
+) -> tuple[Any, list[str]]:
+    """The scenario as the command line flies it, its changes' errors naming the options."""
+    from mpc_pinn.experiments.fly import scenario_for
     from mpc_pinn.world.scenario import load_scenario
 
-    return [override_scenario(load_scenario(s), duration_s)[0] for s in scenarios]
+    scenario = load_scenario(name)
+    try:
+        return scenario_for(scenario, duration_s=duration_s, seed=seed, realtime=realtime or None)
+    except ConfigError as err:
+        option = "--duration" if "duration" in str(err) else "--seed"
+        raise ConfigError(f"{option}: {err}") from None
+
+
+def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
+    """The scenarios as flown (with ``--duration``), for the provenance of a study."""
+    from mpc_pinn.experiments.fly import scenario_for
+
+    return [scenario_for(s, duration_s=duration_s)[0] for s in scenarios]
 
 
 #: The most seeds ``--seeds`` may name: a range is listed seed by seed, and "0-99999999999" (a
@@ -130,20 +146,14 @@ def _progress_bar(total: int, desc: str, quiet: bool, **kwargs: Any) -> Any:
 
 
 def _fly(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.metrics import summarize
-    from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
-    from mpc_pinn.experiments.plots import save_run_plots
-    from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
-    from mpc_pinn.experiments.runner import run
-    from mpc_pinn.world.scenario import load_scenario
+    from mpc_pinn.experiments.fly import fly, save_flight, settings_for
+    from mpc_pinn.experiments.output import check_output_dir, output_dir
 
-    scenario, notes = override_scenario(load_scenario(args.scenario), args.duration, args.seed)
+    scenario, notes = _scenario(args.scenario, args.duration, args.seed, args.realtime)
     for note in notes:
         _note(note)
     overrides = _overrides(args)
-    check_overrides(overrides, [args.controller], "--set")
-    settings = resolve_settings(args.controller, scenario, overrides)
+    settings = settings_for(args.controller, scenario, overrides, "--set")
     out = output_dir(args.out, f"{scenario.name}_{args.controller}")
     bar = _progress_bar(
         scenario.n_steps, f"{scenario.name}/{args.controller}", args.quiet, unit="step"
@@ -151,19 +161,14 @@ def _fly(args: argparse.Namespace) -> int:
     progress = None if bar is None else (lambda k, n, t: bar.update(k - bar.n))
     interrupted: Interrupted | None = None
     try:
-        log = run(scenario, controller_factory(args.controller, settings), progress=progress)
+        log = fly(scenario, args.controller, settings=settings, progress=progress)
     except Interrupted as err:  # the steps flown are saved as a run would be
         interrupted, log = err, err.partial
     finally:
         if bar is not None:
             bar.close()
-    log_path = log.save(out / "log.npz")
-    summary = summarize(log)
-    summary["log_file"] = str(log_path)
-    summary["plots"] = [] if args.no_plots else [str(p) for p in save_run_plots(log, out)]
-    summary["scenario_file"] = scenario.source
-    record = provenance(scenario=scenario, controller_config=settings, overrides=overrides)
-    write_json(out / "summary.json", {"provenance": record, **summary})
+    summary = save_flight(log, out, plots=not args.no_plots, overrides=overrides)
+    log_path = Path(summary["log_file"])
     status = f"CRASHED ({log.crash_reason})" if log.crashed else "ok"
     if interrupted is not None:
         status = f"INTERRUPTED ({interrupted.signal_name}) at t = {log.sim_time_s:.2f} s"
@@ -192,11 +197,11 @@ def _learner_line(summary: dict[str, Any]) -> str:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.compare import DEFAULT_CONTROLLERS, compare, seed_table, table
+    from mpc_pinn.experiments.compare import compare, seed_table, table
 
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     seeds = _seeds(args.seeds, ()) or None
-    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
+    controllers = _names(args.controllers, ALL_CONTROLLERS, "--controllers")
     n_runs = len(scenarios) * len(controllers) * (len(seeds) if seeds else 1)
     bar = _progress_bar(n_runs, "compare", args.quiet, unit="run")
 
@@ -208,7 +213,7 @@ def _compare(args: argparse.Namespace) -> int:
     try:
         rows, out = compare(
             scenarios, controllers, args.out, args.duration, progress, _overrides(args), _note,
-            seeds, args.workers, args.scheduler,
+            seeds, args.workers, args.scheduler, args.realtime,
         )  # fmt: skip
     except Interrupted as err:
         done, out = err.partial
@@ -234,8 +239,8 @@ def _cadence(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
-    seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
-    scenarios = args.scenarios or DEFAULT_SCENARIOS
+    seeds = _seeds(args.seeds, TUNING_SEEDS)
+    scenarios = args.scenarios or STUDY_SCENARIOS
     workers = 0 if args.workers is None else args.workers
     check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
@@ -268,20 +273,20 @@ def _cadence(args: argparse.Namespace) -> int:
 def _variant_study(
     args: argparse.Namespace, variants: Sequence[Any], scenarios: Sequence[str], name: str
 ) -> tuple[list[dict[str, Any]], list[str]]:
-    """Fly ``variants`` deterministically over the tuning seeds; write ``NAME.json``, print
+    """Fly ``variants`` over the tuning seeds; write ``NAME.json``, print
     the mean ± sd table; return the rows and the scenario names.
     """  # noqa: D205
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
 
-    seeds = _seeds(args.seeds, studies.TUNING_SEEDS)
+    seeds = _seeds(args.seeds, TUNING_SEEDS)
     check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
     rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
-                         deterministic=True, note=_note, workers=args.workers)  # fmt: skip
+                         realtime=args.realtime, note=_note, workers=args.workers)  # fmt: skip
     out = output_dir(args.out, name)
     record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
-                        deterministic=studies.DETERMINISTIC, workers=args.workers)  # fmt: skip
+                        realtime=args.realtime, workers=args.workers)  # fmt: skip
     write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
     means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
     names = list(dict.fromkeys(r["scenario"] for r in rows))
@@ -297,7 +302,7 @@ def _variant_study(
 def _ablation(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import studies
 
-    scenarios = args.scenarios or DEFAULT_SCENARIOS
+    scenarios = args.scenarios or STUDY_SCENARIOS
     _variant_study(args, studies.ablation_variants(), scenarios, "ablation")
     return 0
 
@@ -325,70 +330,68 @@ def _tune_observers(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.compare import DEFAULT_CONTROLLERS
-    from mpc_pinn.experiments.output import output_dir
-    from mpc_pinn.experiments.runner import check_scenario
-    from mpc_pinn.experiments.sweep import expand_grid, parse_sweep_sets, sweep
-    from mpc_pinn.experiments.sweep_report import report
-    from mpc_pinn.world.scenario import load_scenario
+    from mpc_pinn.experiments.sweep import parse_sweep_sets, run_sweep
 
     if args.resume and not args.out:
         raise ConfigError("--resume needs the --out folder of the sweep to finish")
-    scenarios = args.scenarios or list(COMPARE_SCENARIOS)
-    for name in scenarios:
-        check_scenario(load_scenario(name))
-    controllers = _names(args.controllers, DEFAULT_CONTROLLERS, "--controllers")
-    seeds = _seeds(args.seeds, tuple(range(10)))
+    if args.retry_errors and not args.resume:
+        raise ConfigError("--retry-errors reruns the failed runs of a sweep: it needs --resume")
     fixed, swept = parse_sweep_sets(args.set or [])
-    out = output_dir(args.out, "sweep")
-    logs = out / "logs" if args.save_logs else None
-    tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, args.duration, logs)
-    planned = {t.variant for t in tasks}
-    for base in [args.baseline, *(_names(args.also, (), "--also") or [])]:
-        if base not in planned:  # found now, not after every run has flown
-            raise ConfigError(f"--baseline/--also {base!r} is not a variant of this sweep: "
-                              f"{sorted(planned)}")  # fmt: skip
-    grid = {"scenarios": scenarios, "controllers": controllers, "seeds": list(seeds),
-            "fixed": fixed, "swept": swept, "duration_s": args.duration}  # fmt: skip
-    bar = _progress_bar(len(tasks), f"sweep of {len(tasks)} runs", args.quiet, unit="run")
+    scenarios = args.scenarios or COMPARE_SCENARIOS
+    for name in scenarios:  # a bad --duration is refused naming the option
+        _scenario(name, args.duration)
+    also = tuple(_names(args.also, (), "--also") or ())
+    bar = _progress_bar(0, "sweep", args.quiet, unit="run")
 
     def progress(done: int, total: int, row: dict[str, Any]) -> None:
         if bar is not None:
+            bar.total = total
             bar.update(done - bar.n)
             bar.set_postfix_str(f"{row['scenario']} / {row['variant']} seed {row['seed']}")
 
     try:
-        table = sweep(tasks, out, args.scheduler, args.workers, args.resume, progress,
-                      grid=grid, retry_errors=args.retry_errors)  # fmt: skip
+        result = run_sweep(
+            scenarios,
+            _names(args.controllers, ALL_CONTROLLERS, "--controllers"),
+            _seeds(args.seeds, SWEEP_SEEDS),
+            args.out,
+            fixed=fixed, swept=swept, duration_s=args.duration, realtime=args.realtime,
+            save_logs=args.save_logs, workers=args.workers, scheduler=args.scheduler,
+            resume=args.resume, retry_errors=args.retry_errors, progress=progress,
+            baselines=(args.baseline, *also),
+        )  # fmt: skip
     except Interrupted as err:
         import shlex
 
         from mpc_pinn.experiments.output import write_json
 
-        finished = 0 if err.partial is None else len(err.partial)
+        out, frame = err.partial.folder, err.partial.frame
+        finished = 0 if frame is None else len(frame)
         resume = list(args.command)
         resume += [] if args.out else ["--out", str(out)]
         resume += [] if "--resume" in resume else ["--resume"]
+        planned = err.partial.planned
         write_json(out / "summary.json", {"interrupted": True, "signal": err.signal_name,
-                                          "finished": finished, "planned": len(tasks),
+                                          "finished": finished, "planned": planned,
                                           "resume": shlex.join(resume)})  # fmt: skip
         print(
-            f"sweep: interrupted ({err.signal_name}) after {finished} of {len(tasks)} runs; "
-            f"the finished ones are in {out / 'results'}; to finish: {shlex.join(resume)}"
+            f"sweep: interrupted ({err.signal_name}) after {finished} of {planned} runs; the "
+            "finished "
+            f"ones are in {out / 'results'}; to finish: {shlex.join(resume)}"
         )
         return err.exit_status
     finally:
         if bar is not None:
             bar.close()
+    out = result.folder
     (out / "summary.json").unlink(missing_ok=True)  # an interrupted start's, now finished
-    lines, _ = report(out, args.baseline, tuple(_names(args.also, (), "--also") or ()))
-    print("\n".join(lines))
-    errors = int((table["status"] != "ok").sum())
+    print("\n".join(result.report(args.baseline, also)))
     print(
         f"wrote {out / 'results'}, {out / 'report.md'} and plots in {out}"
-        + (f"; {errors} run(s) failed (their errors are in the table)" if errors else "")
-    )
-    return 1 if errors else 0
+        + (f"; {result.errors} run(s) failed (their errors are in the table)" if result.errors
+           else "")
+    )  # fmt: skip
+    return 1 if result.errors else 0
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -406,12 +409,11 @@ def _bench(args: argparse.Namespace) -> int:
         bench_linearization,
         bench_qp_backends,
     )
-    from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+    from mpc_pinn.experiments.output import output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.world.scenario import load_scenario
 
     say = _say(args)
-    sc, notes = override_scenario(load_scenario(args.scenario), args.duration)
+    sc, notes = _scenario(args.scenario, args.duration, realtime=args.realtime)
     for note in notes:
         _note(note)
     overrides = _overrides(args)
@@ -491,14 +493,13 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _soak(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+    from mpc_pinn.experiments.output import output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
     from mpc_pinn.experiments.soak import soak
-    from mpc_pinn.world.scenario import load_scenario
 
     if not (args.minutes > 0):
         raise ConfigError(f"--minutes must be > 0, got {args.minutes!r}")
-    sc, notes = override_scenario(load_scenario(args.scenario), 60.0 * args.minutes, args.seed)
+    sc, notes = _scenario(args.scenario, 60.0 * args.minutes, args.seed, args.realtime)
     for note in notes:
         _note(note)
     overrides = _overrides(args)
@@ -557,11 +558,12 @@ def _lagcheck(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import lagcheck
     from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
     from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.experiments.studies import DETERMINISTIC
 
     say = _say(args)
     controllers = _names(args.controllers, CONTROLLERS, "--controllers")
     scenarios = args.scenarios or list(lagcheck.SCENARIOS)
+    for name in scenarios:  # a bad --duration is refused naming the option
+        _scenario(name, args.duration)
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
     overrides = _overrides(args)
@@ -574,12 +576,12 @@ def _lagcheck(args: argparse.Namespace) -> int:
     rows = lagcheck.lag_check(controllers, scenarios, taus_s, factors, args.duration, overrides,
                               on_run)  # fmt: skip
     print(f"position RMSE and max after {lagcheck.METRIC_START_S:g} s, {args.duration:g} s "
-          "flights, deterministic settings")  # fmt: skip
+          "flights")  # fmt: skip
     print("\n".join(lagcheck.table(rows)))
     crashed = sum(r["crashed"] for r in rows)
     print(f"{crashed} of {len(rows)} runs crashed")
     out = output_dir(args.out, "lagcheck")
-    record = provenance(deterministic=DETERMINISTIC, overrides=overrides, duration_s=args.duration,
+    record = provenance(overrides=overrides, duration_s=args.duration,
                         scenarios_flown=scenarios)  # fmt: skip
     write_json(out / "lagcheck.json", {"provenance": record, "runs": rows})
     print(f"wrote {out / 'lagcheck.json'}")
@@ -770,6 +772,15 @@ def _add_set(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _add_realtime(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--realtime", action="store_true",
+        help="emulate a real-time controller: each QP capped at 10 ms of wall time, learner "
+        "latency from measured update times (the digits then depend on the machine's load; "
+        "default: deadlines in simulated terms, the same digits anywhere)",
+    )  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpc-pinn``."""
     parser = argparse.ArgumentParser(
@@ -791,6 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_ = sub.add_parser("compare", parents=[common],
                           help="every controller on the wind scenarios, ideal and realistic "
                           "(the main job)")  # fmt: skip
+    _add_realtime(cmp_)
     cmp_.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
                       f"{', '.join(COMPARE_SCENARIOS)}); shipped: {known}")  # fmt: skip
     cmp_.add_argument("--seeds", help="fly each scenario with these seeds, e.g. 0-9 or 0,3,5, "
@@ -811,8 +823,10 @@ def build_parser() -> argparse.ArgumentParser:
         ("ablation", _ablation, "the PINN-MPCs' and the observer's design choices"),
     ):
         study = sub.add_parser(name, parents=[common], help=f"{text}, over tuning seeds")
+        if name != "cadence":  # cadence always emulates real time: latency is what it weighs
+            _add_realtime(study)
         study.add_argument("scenarios", nargs="*",
-                           help=f"default: {' and '.join(DEFAULT_SCENARIOS)}")  # fmt: skip
+                           help=f"default: {' and '.join(STUDY_SCENARIOS)}")  # fmt: skip
         study.add_argument("--out", help=f"output folder (default: a fresh runs/{name}-TIMESTAMP)")
         study.add_argument("--duration", type=float, help="override each scenario's duration, s")
         study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
@@ -832,6 +846,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", parents=[common],
                         help="scenarios x controllers x seeds x setting values on Dask, with "
                         "confidence intervals and paired differences")  # fmt: skip
+    _add_realtime(sw)
     sw.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
                     f"{', '.join(COMPARE_SCENARIOS)})")  # fmt: skip
     sw.add_argument("--seeds", help="seeds: a-b, a,b,c or both (default: 0-9)")
@@ -874,6 +889,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="dob's observer gain and offset-free's disturbance walk, "
                           "over tuning seeds, on the realistic and ideal wind scenarios",
                           )  # fmt: skip
+    _add_realtime(tune)
     tune.add_argument("scenarios", nargs="*", help="default: square_real, lemniscate_real, "
                       "square_wind, lemniscate_wind")  # fmt: skip
     tune.add_argument("--out", help="output folder (default: a fresh runs/tune-observers-…)")
@@ -884,6 +900,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.set_defaults(func=_tune_observers)
 
     fly = sub.add_parser("fly", parents=[common], help="fly one scenario with one controller")
+    _add_realtime(fly)
     fly.add_argument("scenario", nargs="?", default="square_wind",
                      help=f"scenario TOML file, or a shipped name ({known}); "
                      "default square_wind")  # fmt: skip
@@ -899,6 +916,7 @@ def build_parser() -> argparse.ArgumentParser:
     soak = sub.add_parser("soak", parents=[common],
                           help="a long flight with learning on, minute by minute: step and "
                           "update times, memory, buffers")  # fmt: skip
+    _add_realtime(soak)
     soak.add_argument("scenario", nargs="?", default="endurance",
                       help="scenario file or name (default: endurance)")  # fmt: skip
     soak.add_argument("--minutes", type=float, default=10.0, help="flight length (default: 10)")
@@ -910,6 +928,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", parents=[common],
                            help="time the controllers' steps in closed loop, and the QP and "
                            "linearisation back-ends")  # fmt: skip
+    _add_realtime(bench)
     bench.add_argument("--out", help="output folder (default: a fresh runs/bench-TIMESTAMP)")
     bench.add_argument("--scenario", default="lemniscate_wind")
     bench.add_argument("--duration", type=float, default=12.0,

@@ -134,11 +134,12 @@ def test_a_run_too_long_or_too_finely_stepped_is_refused(tmp_path: Path) -> None
         _write(tmp_path, "[sim]\nphysics_hz = 1e30\n[wind.dryden]\nw20 = 3.0\n"),
         "[sim] SimConfig.physics_hz (1e+30) must be at most 10000 × control_hz",
     )
-    from mpc_pinn.experiments.output import override_scenario
-    from mpc_pinn.world.scenario import load_scenario
+    from mpc_pinn.experiments.fly import scenario_for
 
-    with pytest.raises(ConfigError, match=r"--duration must be at most 1e\+07 control steps"):
-        override_scenario(load_scenario("square_calm"), duration_s=1e9)
+    with pytest.raises(
+        ConfigError, match=r"duration_s must be from one control step .* to 1e\+07 steps"
+    ):
+        scenario_for("square_calm", duration_s=1e9)
 
 
 def test_a_sensor_rate_or_turbulence_that_overflows_is_refused(tmp_path: Path) -> None:
@@ -207,7 +208,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
         (["lagcheck", "--plant-tau-ms", "0,-30"],
          "--plant-tau-ms takes comma-separated finite numbers >= 0, got '0,-30'"),
         (["lagcheck", "--factors", "inf"], "--factors takes comma-separated finite numbers"),
-        (["lagcheck", "--duration", "1e-9"], "--duration must be at least one control step"),
+        (["lagcheck", "--duration", "1e-9"], "--duration: duration_s must be from one control"),
         (["lagcheck", "--out", "<file>"], "cannot be made: a file is in the way"),
         (["cadence", "square_calm", "--out", "<file>"], "cannot be made: a file is in the way"),
         (["ablation", "square_calm", "--out", "<file>"], "cannot be made: a file is in the way"),
@@ -217,7 +218,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
         (["modelcheck", "--samples", "0"], "modelcheck needs at least one sample (--samples)"),
         (["modelcheck", "--seed", "-1"], "modelcheck's --seed must be >= 0, got -1"),
         (["sweep", "square_calm", "--workers", "0", "--duration", "-1"],
-         "--duration must be at least one control step"),
+         "--duration: duration_s must be from one control step"),
         (["continual", "square_calm", "--stream-min", "1e9"],
          "--stream-min 1000000000.0 of 60 s is more than 1e+07 control steps"),
         (["continual", "square_calm", "--minute-s", "1e-3"],

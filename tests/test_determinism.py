@@ -1,8 +1,8 @@
 """Determinism: one scenario, settings and seed give one flight, wherever it is flown.
 
-In deterministic mode (no wall-time cap on a solve, a fixed learner latency) a learning
-controller's summary is the same in this process, in a Dask worker and in another process, in
-every column but those that time the run on the wall clock.
+By default (no wall-time cap on a solve, a fixed learner latency) a learning controller's
+summary is the same in this process, in a Dask worker and in another process, in every column
+but those that time the run on the wall clock; the wall clock enters only where asked for.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mpc_pinn.experiments.metrics import summarize
-from mpc_pinn.experiments.registry import controller_factory, resolve_settings
-from mpc_pinn.experiments.runner import run
-from mpc_pinn.experiments.studies import DETERMINISTIC
+import pytest
+
+import mpc_pinn as mp
+from mpc_pinn.experiments.registry import wall_clock
 from mpc_pinn.experiments.sweep import expand_grid, sweep, wall_clock_columns
-from mpc_pinn.world.scenario import load_scenario
+from mpc_pinn.world.catalog import shipped_scenarios
 
 SCENARIO, CONTROLLER, SEED, DURATION_S = "square_real", "pinn-online-dob", 3, 2.5
 
@@ -43,25 +43,23 @@ def _comparable(summary: dict[str, Any], timed: set[str]) -> dict[str, Any]:
 def test_a_deterministic_learning_flight_is_the_same_here_in_a_dask_worker_and_elsewhere(
     tmp_path: Path,
 ) -> None:
-    sc = load_scenario(SCENARIO).with_overrides(duration_s=DURATION_S, seed=SEED)
-    settings = resolve_settings(CONTROLLER, sc, DETERMINISTIC)
-    here = summarize(run(sc, controller_factory(CONTROLLER, settings)))
+    log = mp.fly(SCENARIO, CONTROLLER, seed=SEED, duration_s=DURATION_S)
+    assert log.provenance["wall_clock"] == []
+    here = log.summary()
     timed = set(wall_clock_columns(list(here))) | {"wall_time_s", "realtime_factor"}
     assert here["learner_updates"] > 0 and here["learner_accepted"] > 0  # it did learn
 
     # A Dask worker: the sweep engine's row of the same task.
-    tasks = expand_grid([SCENARIO], [CONTROLLER], [SEED], fixed=DETERMINISTIC,
-                        duration_s=DURATION_S)  # fmt: skip
+    tasks = expand_grid([SCENARIO], [CONTROLLER], [SEED], duration_s=DURATION_S)
     row = sweep(tasks, tmp_path / "dask", workers=1).iloc[0].to_dict()
     assert row["status"] == "ok"
     in_worker = {k: row[k] for k in here if k in row}
 
     # Another process: the command line's summary.json.
-    sets = [arg for key, value in DETERMINISTIC.items() for arg in ("--set", f"{key}={value}")]
     proc = subprocess.run(
         [sys.executable, "-m", "mpc_pinn.cli", "fly", SCENARIO, "--controller", CONTROLLER,
          "--seed", str(SEED), "--duration", str(DURATION_S), "--no-plots", "-q",
-         "--out", str(tmp_path / "cli"), *sets],
+         "--out", str(tmp_path / "cli")],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -97,15 +95,33 @@ def test_a_retrained_checkpoint_is_another_network_that_tracks_like_the_shipped_
     net, info = train_offline(offline_flights(5.0, seed=1), config)
     assert max(info["val_errors"]["vel_max_err_mps"]) < 5e-3  # m/s, held out
     path = save_checkpoint(net, tmp_path / "retrained.pt", info)
-    sc = load_scenario("lemniscate_wind").with_overrides(duration_s=6.0, seed=10)
     rmse = {}
     for label, name, extra in (
         ("shipped", "pinn-offline", {"pinn.checkpoint": str(shipped_checkpoint("residual"))}),
         ("retrained", "pinn-offline", {"pinn.checkpoint": str(path)}),
         ("nominal", "nominal", {}),
     ):
-        settings = resolve_settings(name, sc, {**DETERMINISTIC, **extra})
-        rmse[label] = summarize(run(sc, controller_factory(name, settings)))["pos_rmse_m"]
+        log = mp.fly("lemniscate_wind", name, seed=10, duration_s=6.0, overrides=extra)
+        rmse[label] = log.summary()["pos_rmse_m"]
     gap = abs(rmse["nominal"] - rmse["shipped"])
     assert gap > 1e-3  # the network matters here (m)
     assert abs(rmse["retrained"] - rmse["shipped"]) < gap / 3, rmse
+
+
+@pytest.mark.parametrize("scenario", shipped_scenarios())
+def test_no_default_flight_reads_the_wall_clock(scenario: str) -> None:
+    """Every controller on every shipped scenario: no QP time cap, no measured latency."""
+    sc = mp.load_scenario(scenario)
+    for name in mp.controllers():
+        assert wall_clock(mp.settings_for(name, sc)) == [], (scenario, name)
+
+
+def test_realtime_is_asked_for_and_recorded() -> None:
+    sc, _ = mp.scenario_for("square_real", realtime=True)
+    timed = {name: wall_clock(mp.settings_for(name, sc)) for name in mp.controllers()}
+    assert timed["pid"] == []  # nothing of its own reads the clock
+    assert timed["nominal"] == ["mpc.osqp.time_limit_s=0.01"]
+    assert timed["pinn-online"] == ["mpc.osqp.time_limit_s=0.01", "learner.latency_steps=0"]
+    log = mp.fly("square_calm", "nominal", duration_s=0.5, realtime=True)
+    assert log.provenance["wall_clock"] == ["mpc.osqp.time_limit_s=0.01"]
+    assert log.provenance["scenario"]["sim"]["realtime"] is True

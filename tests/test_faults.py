@@ -121,14 +121,13 @@ def test_infeasible_constraints_fly_on_the_pid_fallback() -> None:
 # Learner faults
 # ---------------------------------------------------------------------------------------------
 #: Deterministic learning: a fixed latency, no wall-time cap on a solve.
-DETERMINISTIC = {"mpc.osqp.time_limit_s": 0.0, "learner.latency_steps": 1}
 
 
 def _fly(name: str, scenario: str, duration_s: float, overrides=None, wrap=None):
     """Fly controller ``name`` (optionally subclassed by ``wrap``); its log and summary."""
     sc = load_scenario(scenario).with_overrides(duration_s=duration_s)
     cls = controller_class(name)
-    settings = resolve_settings(name, sc, {**DETERMINISTIC, **(overrides or {})})
+    settings = resolve_settings(name, sc, dict(overrides or {}))
     log = run(sc, partial(wrap(cls) if wrap else cls, settings=settings))
     return log, summarize(log)
 
@@ -242,7 +241,7 @@ def _with(scenario: str, duration_s: float, **changes):
 
 
 def _fly_scenario(name: str, sc):
-    settings = resolve_settings(name, sc, DETERMINISTIC)
+    settings = resolve_settings(name, sc)
     log = run(sc, partial(controller_class(name), settings=settings))
     return log, summarize(log)
 
@@ -311,7 +310,7 @@ def test_a_sensor_dropout_is_flown_through_on_the_estimators_prediction(mode: st
 # ---------------------------------------------------------------------------------------------
 def test_the_soak_reads_each_period_and_the_learners_buffers_stay_within_capacity() -> None:
     sc = load_scenario("endurance").with_overrides(duration_s=7.0)
-    rows, summary = soak(sc, "pinn-online-dob", DETERMINISTIC, period_s=2.0)
+    rows, summary = soak(sc, "pinn-online-dob", period_s=2.0)
     assert [r["minute"] for r in rows] == [1, 2, 3, 4]  # 2, 4, 6 and the last 1 s
     assert all(0 < r["replay"] <= r["replay_capacity"] for r in rows)
     assert all(r["pending_windows"] < 10 and r["recent"] <= 8 for r in rows)

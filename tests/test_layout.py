@@ -58,8 +58,8 @@ def test_no_layer_imports_one_above_it() -> None:
     wrong = []
     for path in _modules():
         name = _name(path)
-        if name.startswith("mpc_pinn.sims"):
-            continue
+        if name.startswith("mpc_pinn.sims") or name == "mpc_pinn.__init__":
+            continue  # the package root is the public face: lazy names from every layer
         mine = _layer(name)
         for target in _imports(path):
             if target.startswith("mpc_pinn.sims"):
@@ -67,6 +67,11 @@ def test_no_layer_imports_one_above_it() -> None:
             if _layer(target) > mine:
                 wrong.append(f"{name} imports {target}")
     assert not wrong, wrong
+    # Nothing inside the package reaches the public face's lazy names (they sit above all).
+    for path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module == "mpc_pinn":
+                assert {a.name for a in node.names} <= {"__version__"}, path
     # The check sees lazy imports too: the command line imports experiments inside functions.
     assert any(t.startswith("mpc_pinn.experiments.") for t in _imports(PACKAGE / "cli.py"))
 
@@ -91,6 +96,17 @@ def test_the_command_line_loads_neither_torch_nor_pybullet() -> None:
     assert out.strip() == "[]"
 
 
+def test_importing_the_package_loads_no_heavy_library() -> None:
+    out = _run("""
+        import sys
+        import mpc_pinn as mp
+        mp.fly, mp.sweep, mp.load_scenario  # the public names resolve lazily
+        heavy = ("torch", "pybullet", "casadi", "matplotlib", "pandas", "dask")
+        print(sorted(m for m in heavy if m in sys.modules))
+    """)
+    assert out.strip() == "[]"
+
+
 def test_importing_every_module_but_building_no_simulator_loads_no_pybullet() -> None:
     out = _run("""
         import importlib, pkgutil, sys
@@ -111,13 +127,10 @@ def test_importing_every_module_but_building_no_simulator_loads_no_pybullet() ->
 def test_flying_pid_or_nominal_never_imports_torch(controller: str) -> None:
     out = _run(f"""
         import sys
-        from mpc_pinn.experiments.registry import CONTROLLERS, controller_factory, resolve_settings
-        from mpc_pinn.experiments.runner import run
-        from mpc_pinn.world.scenario import load_scenario
-        for name in CONTROLLERS:  # checking settings for every controller needs no torch
-            resolve_settings(name)
-        sc = load_scenario("square_wind").with_overrides(duration_s=0.5, metric_start_s=0.0)
-        log = run(sc, controller_factory("{controller}"))
+        import mpc_pinn as mp
+        for name in mp.controllers():  # checking settings for every controller needs no torch
+            mp.settings_for(name, mp.load_scenario("square_real"))
+        log = mp.fly("square_wind", "{controller}", duration_s=0.5)
         print(log.n_steps, "torch" in sys.modules)
     """)
     assert out.split() == ["24", "False"]

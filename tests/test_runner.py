@@ -232,17 +232,17 @@ def test_study_flies_each_variant_with_its_arguments() -> None:
     from mpc_pinn.world.trajectories import Hover
 
     none = Variant("none", "pinn-online", {"pinn.jacobian": "none"}, {"jacobian": "none"})
-    settings = none.settings(deterministic=True)
+    settings = none.settings()
     assert settings.pinn.jacobian is Jacobian.NONE and settings.learner.latency_steps == 1
     assert settings.mpc.osqp.time_limit_s == 0.0
     ctl = controller_factory("pinn-online", settings)(Hover(), CRAZYFLIE, 1 / 48)
     assert ctl.model.jacobian is Jacobian.NONE
-    own = Variant("own", "dob", {"mpc.horizon": 15}).settings(deterministic=True)
+    own = Variant("own", "dob", {"mpc.horizon": 15}).settings()
     assert own.mpc.horizon == 15 and own.mpc.osqp.time_limit_s == 0.0  # all but the limit kept
     with pytest.raises(ConfigError, match=r"has a setting 'mpc\.horizn'"):
         study([Variant("typo", "dob", {"mpc.horizn": 15})], ["square_wind"], duration_s=1.0)
     variants = [Variant("whole", "pinn-online", {"pinn.jacobian": "network"}), none, none]
-    rows = study(variants, ["square_wind"], seeds=[5], duration_s=3.0, deterministic=True)
+    rows = study(variants, ["square_wind"], seeds=[5], duration_s=3.0)
     assert [(r["variant"], r["seed"]) for r in rows] == [("whole", 5), ("none", 5), ("none", 5)]
     assert rows[1]["jacobian"] == "none" and all(r["updates"] >= 3 for r in rows)
     # Deterministic: the same variant twice flies the same; another variant does not.

@@ -9,7 +9,7 @@ import pytest
 
 from mpc_pinn.cli import main
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.output import override_scenario
+from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, resolve_settings
 from mpc_pinn.learning.config import Mode
 from mpc_pinn.tables import parse_assignment, valid_keys
@@ -122,13 +122,13 @@ def test_bad_scenario_tables_are_refused_naming_file_and_key(tables: dict, messa
 
 def test_a_duration_shorter_than_the_metric_start_is_handled_and_said() -> None:
     sc = load_scenario("square_wind")
-    short, notes = override_scenario(sc, duration_s=1.0)
+    short, notes = scenario_for(sc, duration_s=1.0)
     assert short.duration_s == 1.0 and short.metric_start_s == 0.0
-    assert len(notes) == 1 and "--duration 1 s" in notes[0] and "t = 0" in notes[0]
-    same, notes = override_scenario(sc, duration_s=5.0)
+    assert len(notes) == 1 and "a duration of 1 s" in notes[0] and "t = 0" in notes[0]
+    same, notes = scenario_for(sc, duration_s=5.0)
     assert same.metric_start_s == sc.metric_start_s and not notes
-    with pytest.raises(ConfigError, match=r"--duration must be at least one control step"):
-        override_scenario(sc, duration_s=0.001)
+    with pytest.raises(ConfigError, match=r"duration_s must be from one control step"):
+        scenario_for(sc, duration_s=0.001)
 
 
 def test_cli_set_reaches_the_flown_controller_and_its_provenance(

@@ -109,8 +109,10 @@ class OSQPSettings:
         eps_abs: Absolute tolerance.
         eps_rel: Relative tolerance.
         max_iter: Iteration cap per solve.
-        time_limit_s: Wall-time cap per solve, s (0 = none); hitting it is a failed solve. The
-            default leaves half the 1/48 s control period to the rest of the step.
+        time_limit_s: Wall-time cap per solve, s (0 = none, the default); hitting it is a
+            failed solve. A wall-clock cap makes the flight depend on the host's load, so it is
+            set only where a run emulates real time (``[sim] realtime``, ``--realtime``:
+            :data:`~mpc_pinn.experiments.registry.REALTIME`).
         polish: Polish the solution (an extra factorisation; off for speed).
         adaptive_rho: Let OSQP adapt its step size (may refactorise).
         warm_start: Start each solve from the previous solution.
@@ -120,7 +122,7 @@ class OSQPSettings:
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     max_iter: int = 400
-    time_limit_s: float = 0.01
+    time_limit_s: float = 0.0
     polish: bool = False
     adaptive_rho: bool = False
     warm_start: bool = True

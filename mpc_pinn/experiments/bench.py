@@ -22,9 +22,10 @@ from mpc_pinn.control.mpc import MPCController, MPCSettings
 from mpc_pinn.control.prediction import MotorStateModel
 from mpc_pinn.control.qp import LTVQP
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.fly import fly
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY
-from mpc_pinn.experiments.metrics import control_period_ms, summarize
-from mpc_pinn.experiments.registry import check_overrides, controller_factory, resolve_settings
+from mpc_pinn.experiments.metrics import control_period_ms
+from mpc_pinn.experiments.registry import check_overrides, resolve_settings
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
@@ -76,9 +77,8 @@ def bench_controllers(
         if progress:
             told = f", motor states at {1e3 * motor_tau_s:g} ms" if motor_tau_s else ""
             progress(f"flying {sc.name} with {name} ({sc.n_steps} steps{told})")
-        factory = controller_factory(name, settings[name])
-        log = run(sc, factory) if params is None else run(sc, factory, params=params)
-        s = summarize(log)
+        log = fly(sc, name, settings=settings[name], params=params)
+        s = log.summary()
         entry: dict[str, Any] = {
             "steps": log.n_steps,
             "motor_tau_s": motor_tau_s,

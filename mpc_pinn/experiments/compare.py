@@ -18,9 +18,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mpc_pinn.errors import Interrupted, MpcPinnError
+from mpc_pinn.experiments.defaults import ALL_CONTROLLERS, COMPARE_SCENARIOS
+from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error, summarize
-from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+from mpc_pinn.experiments.output import output_dir, write_json
 from mpc_pinn.experiments.plots import save_figure
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
@@ -30,17 +32,10 @@ from mpc_pinn.files import write_text
 from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import load_scenario
 
-DEFAULT_SCENARIOS = ("square_wind", "lemniscate_wind")
-DEFAULT_CONTROLLERS = (
-    "pid", "nominal", "dob", "oracle", "offset-free",
-    "pinn-offline", "pinn-online", "pinn-online-adam", "pinn-online-kf", "pinn-online-dob",
-    "pinn-offline-dob",
-)  # fmt: skip
-
 
 def compare(
-    scenarios: Sequence[str] = DEFAULT_SCENARIOS,
-    controllers: Sequence[str] = DEFAULT_CONTROLLERS,
+    scenarios: Sequence[str] = COMPARE_SCENARIOS,
+    controllers: Sequence[str] = ALL_CONTROLLERS,
     out_dir: str | Path | None = None,
     duration_s: float | None = None,
     progress: SweepProgress | None = None,
@@ -49,6 +44,7 @@ def compare(
     seeds: Sequence[int] | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
+    realtime: bool = False,
 ) -> tuple[list[dict[str, Any]], Path]:
     """Fly every (scenario, seed, controller); write logs, summary.json, report.md and plots.
 
@@ -71,6 +67,8 @@ def compare(
         workers: Worker processes of the local cluster (default one per core; 0: one run
             after another in this process).
         scheduler: Address of a running Dask scheduler instead of a local cluster.
+        realtime: Emulate real time (wall-clock QP caps and learner latency): the table then
+            depends on the host's load.
 
     Returns:
         One summary row per run (with its ``controller_config``) and the output folder.
@@ -87,7 +85,7 @@ def compare(
         base = load_scenario(s)
         check_scenario(base)
         for seed in seeds if seeds is not None else (None,):
-            sc, notes = override_scenario(base, duration_s, seed)
+            sc, notes = scenario_for(base, duration_s=duration_s, seed=seed, realtime=realtime)
             loaded.append(sc)
             for note in notes if seed is None or seed == seeds[0] else ():
                 if say:
@@ -107,7 +105,14 @@ def compare(
             cls = entry(name).settings_class()
             own = sorted((k, v) for k, v in overrides.items() if has_key(cls, k))
             tasks[(sc.name, sc.seed, name)] = Task(
-                str(source), name, sc.seed, tuple(own), (), duration_s, str(engine / "logs")
+                str(source),
+                name,
+                sc.seed,
+                tuple(own),
+                (),
+                duration_s,
+                str(engine / "logs"),
+                realtime=realtime,
             )
     try:
         table = sweep(list(tasks.values()), engine, scheduler, workers, progress=progress,

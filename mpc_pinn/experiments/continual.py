@@ -4,14 +4,14 @@ Continual backprop (CBP) against plain Adam, against a frozen model and against 
 network at every regime change, measured per minute where it matters:
 
 * **Closed loop** (:func:`loop_study`): the arms (:data:`LOOP_ARMS`) fly the scenario
-  (``endurance`` by default) on the sweep engine, deterministically
-  (:data:`~mpc_pinn.experiments.studies.DETERMINISTIC`), with ``record_prediction_error`` on
-  and every log kept. From the logs, per minute: tracking RMSE (position error after the
-  scenario's metric start, m) and the RMS one-step velocity-prediction error (m/s) of the
-  network in use and of the frozen starting network, against the estimated next state and, as
-  a diagnostic, on the plant's true states; the live / frozen ratio over the last minutes with
-  a bootstrap CI over seeds; the learner's acceptance counts from the run summaries. The
-  learner cannot be probed from a sweep's rows or logs, so plasticity is measured in the stream.
+  (``endurance`` by default) on the sweep engine, deterministically (the default settings), with
+  ``record_prediction_error`` on and every log kept. From the logs, per minute: tracking RMSE
+  (position error after the scenario's metric start, m) and the RMS one-step velocity-prediction
+  error (m/s) of the network in use and of the frozen starting network, against the estimated next
+  state and, as a diagnostic, on the plant's true states; the live / frozen ratio over the last
+  minutes with a bootstrap CI over seeds; the learner's acceptance counts from the run summaries.
+  The learner cannot be probed from a sweep's rows or logs, so plasticity is measured in the
+  stream.
 * **Stream** (:func:`stream_study`): the estimator alone, no MPC. A long stream (30 min by
   default) of the scenario flown again and again with different seeds by a non-learning
   controller (``dob``), so the regime changes every minute, streamed prequentially through an
@@ -64,9 +64,10 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, MpcPinnError
+from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error
-from mpc_pinn.experiments.output import output_dir, override_scenario, write_json
+from mpc_pinn.experiments.output import output_dir, write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import (
     check_overrides,
@@ -76,7 +77,6 @@ from mpc_pinn.experiments.registry import (
 )
 from mpc_pinn.experiments.runner import check_scenario, run
 from mpc_pinn.experiments.stats import bootstrap_mean_ci, paired
-from mpc_pinn.experiments.studies import DETERMINISTIC
 from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
 from mpc_pinn.files import atomic_path
 from mpc_pinn.learning.config import LearnerConfig
@@ -358,7 +358,7 @@ def _loop_variants(
         own = [k for k in swept if has_key(cls, k)]
         for values in _grid(own, swept):
             extra = {"learner.reset_at_s": resets} if arm.reset else {}
-            wanted = {**DETERMINISTIC, **fixed, **values, **arm.overrides, **extra}
+            wanted = {**fixed, **values, **arm.overrides, **extra}
             overrides = {k: v for k, v in wanted.items() if has_key(cls, k)}
             out.append(_LoopVariant(_label(name, values), name, arm.controller, overrides, values))
     return out
@@ -397,7 +397,7 @@ def loop_study(
     fixed, swept = dict(fixed or {}), {k: list(v) for k, v in (swept or {}).items()}
     sc0 = load_scenario(scenario)
     check_scenario(sc0)
-    flown, _ = override_scenario(sc0, duration_s)
+    flown, _ = scenario_for(sc0, duration_s=duration_s)
     minutes = n_minutes(flown.duration_s, minute_s)
     controllers = [LOOP_ARMS[a].controller for a in arms]
     check_overrides({**fixed, **{k: v[0] for k, v in swept.items()}}, controllers, "--set")
@@ -693,9 +693,9 @@ def fly_segment(
     Raises:
         MpcPinnError: The flight crashed (a stream needs every sample).
     """
-    sc, _ = override_scenario(load_scenario(scenario), duration_s, seed)
+    sc, _ = scenario_for(scenario, duration_s=duration_s, seed=seed)
     cls = controller_class(controller)
-    wanted = {**DETERMINISTIC, **(overrides or {})}
+    wanted = dict(overrides or {})
     settings_cls = entry(controller).settings_class()
     settings = resolve_settings(
         controller, sc, {k: v for k, v in wanted.items() if has_key(settings_cls, k)}
@@ -1020,7 +1020,7 @@ def stream_study(
     sc0 = load_scenario(scenario)
     check_scenario(sc0)
     flight_s = float(flight_s or sc0.duration_s)
-    override_scenario(sc0, flight_s)  # refuses a bad flight length
+    scenario_for(sc0, duration_s=flight_s)  # refuses a bad flight length
     stream_s = float(stream_min) * minute_s
     minutes = n_minutes(stream_s, minute_s)
     base = stream_learner_config(sc0, fixed)
@@ -1273,7 +1273,7 @@ def continual(
     if workers is not None and workers < 0:  # the stream's pool would raise ValueError, late
         raise ConfigError(f"--workers must be >= 0, got {workers}")
     sc0 = load_scenario(scenario)
-    flown, notes = override_scenario(sc0, duration_s)
+    flown, notes = scenario_for(sc0, duration_s=duration_s)
     for text in notes:
         say(text)
     dt = flown.sim.dt
@@ -1320,7 +1320,7 @@ def continual(
                                         stream_fixed, stream_swept, probe_every_s,
                                         stream_controller, progress, resume)  # fmt: skip
     record = provenance(scenario=flown, seeds=list(seeds), stream_seeds=list(stream_seeds),
-                        deterministic=DETERMINISTIC, loop_arms=loop_arms,
+                        loop_arms=loop_arms,
                         stream_arms=stream_arms, fixed=fixed, swept=swept, minute_s=minute_s,
                         last_minutes=last_minutes, stream_min=stream_min, workers=workers,
                         stream_controller=stream_controller,

@@ -3,8 +3,8 @@
 The grid flies each controller on each scenario for each plant motor time constant τ_p
 (the scenario's ``[sim] motor_tau_s``) and each factor κ on the constant the controller is told
 (its nominal ``params.motor_tau_s = κ τ_p``: κ = 1 right, 0.7 and 1.3 thirty per cent off).
-For τ_p = 0 every factor gives the same run, which is flown once. Runs are deterministic
-(:data:`~mpc_pinn.experiments.studies.DETERMINISTIC` where a controller has those keys).
+For τ_p = 0 every factor gives the same run, which is flown once. Runs are deterministic (the
+default settings).
 """
 
 from __future__ import annotations
@@ -14,16 +14,12 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.metrics import summarize
-from mpc_pinn.experiments.output import override_scenario
+from mpc_pinn.experiments.fly import fly, scenario_for
 from mpc_pinn.experiments.registry import (
     CONTROLLERS,
     check_overrides,
-    controller_factory,
     resolve_settings,
 )
-from mpc_pinn.experiments.runner import run
-from mpc_pinn.experiments.studies import DETERMINISTIC
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
@@ -89,8 +85,8 @@ def lag_check(
         plant_taus_s: Plant motor time constants, s.
         factors: Factors on the plant's constant the controllers are told.
         duration_s: Length of every flight, s.
-        overrides: Extra controller settings by dotted key (``--set``), on top of the
-            deterministic ones; each must exist in at least one of the controllers.
+        overrides: Controller settings by dotted key (``--set``); each must exist in at
+            least one of the controllers.
         on_run: Called before each run (progress).
         params: Nominal parameters the controllers get, their ``motor_tau_s`` replaced by the
             grid's (default: each scenario's nominal parameters, ``[model]``).
@@ -104,11 +100,9 @@ def lag_check(
     pairs = grid(plant_taus_s, factors)
     loaded = {name: load_scenario(name) for name in scenarios}
     for sc in loaded.values():  # a bad duration is refused as --duration, before any flight
-        override_scenario(sc, duration_s)
+        scenario_for(sc, duration_s=duration_s)
     settings = {
-        (c, s): resolve_settings(c, sc, {**DETERMINISTIC, **overrides})
-        for c in controllers
-        for s, sc in loaded.items()
+        (c, s): resolve_settings(c, sc, overrides) for c in controllers for s, sc in loaded.items()
     }
     runs = [(c, s, p) for c in controllers for s in scenarios for p in pairs]
     rows = []
@@ -118,8 +112,7 @@ def lag_check(
         sc = lagged(loaded[sc_name], plant_tau, duration_s)
         base = params or sc.nominal_params()
         told = dataclasses.replace(base, motor_tau_s=nominal_tau)
-        log = run(sc, controller_factory(name, settings[(name, sc_name)]), params=told)
-        s = summarize(log)
+        s = fly(sc, name, settings=settings[(name, sc_name)], params=told).summary()
         rows.append(
             {
                 "controller": name,

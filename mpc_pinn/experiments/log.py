@@ -101,6 +101,16 @@ class Log:
         """Simulated time flown, s."""
         return self.n_steps * self.dt
 
+    def summary(self) -> dict[str, Any]:
+        """The run's numbers: tracking, timing, fallbacks, the controller's counts.
+
+        :func:`~mpc_pinn.experiments.metrics.summarize` of this log (what ``summary.json``
+        holds).
+        """
+        from mpc_pinn.experiments.metrics import summarize
+
+        return summarize(self)
+
     def save(self, path: str | Path) -> Path:
         """Write the log as a compressed ``.npz`` (arrays + JSON metadata); returns the path.
 

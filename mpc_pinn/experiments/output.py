@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.provenance import jsonable
 from mpc_pinn.files import write_text
-from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario
 
 #: Folder that fresh run folders are made in, relative to the working directory.
 RUNS_DIR = Path("runs")
@@ -83,40 +81,3 @@ def write_json(path: str | Path, payload: Any) -> Path:
     interrupted write never leaves half a file.
     """
     return write_text(path, json.dumps(jsonable(payload), indent=1) + "\n")
-
-
-def override_scenario(
-    scenario: Scenario, duration_s: float | None = None, seed: int | None = None
-) -> tuple[Scenario, list[str]]:
-    """The scenario with the command line's duration and seed, and notes of what changed.
-
-    A duration no longer than the scenario's ``metric_start_s`` moves the metric start to 0
-    (tracking is then measured over the whole flight) and says so.
-    """
-    notes: list[str] = []
-    changes: dict[str, Any] = {}
-    if duration_s is not None:
-        if not (math.isfinite(duration_s) and duration_s >= scenario.sim.dt):
-            raise ConfigError(
-                f"--duration must be at least one control step ({scenario.sim.dt:.4g} s), "
-                f"got {duration_s!r}"
-            )
-        longest = MAX_CONTROL_STEPS * scenario.sim.dt
-        if duration_s > longest:  # said here as --duration, not as the file's duration_s
-            raise ConfigError(
-                f"--duration must be at most {MAX_CONTROL_STEPS:.0e} control steps "
-                f"({longest:.4g} s), got {duration_s!r}"
-            )
-        changes["duration_s"] = duration_s
-        if scenario.metric_start_s >= duration_s:
-            changes["metric_start_s"] = 0.0
-            notes.append(
-                f"{scenario.name}: --duration {duration_s:g} s is not longer than the "
-                f"scenario's metric start ({scenario.metric_start_s:g} s); tracking metrics "
-                "count from t = 0"
-            )
-    if seed is not None:
-        if seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {seed}")
-        changes["seed"] = seed
-    return (scenario.with_overrides(**changes) if changes else scenario), notes

@@ -6,7 +6,8 @@ modules (none imports torch), and flying ``pid`` or ``nominal`` never imports to
 
 Settings come, in this order, from the controller's defaults, the scenario's ``[controller]``
 table (keys a controller does not have are skipped for it), its ``[controllers.NAME]`` table
-(every key must exist), and ``--set KEY=VALUE`` (:func:`resolve_settings`).
+(every key must exist), :data:`REALTIME` where the scenario emulates real time
+(``[sim] realtime``), and the caller's overrides (``--set KEY=VALUE``; :func:`resolve_settings`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import importlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import partial
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.errors import ConfigError
@@ -90,6 +92,42 @@ CONTROLLERS: dict[str, Entry] = {
 }  # fmt: skip
 
 
+#: The settings a flight that emulates real time (``[sim] realtime = true``) flies with, where
+#: the controller has them: each QP capped at 10 ms of wall time (half the 1/48 s control period,
+#: leaving the rest of the step its share), and an emulated learner's networks delivered as many
+#: control steps late as their training took wall time. Without it every deadline is simulated
+#: (no QP time cap; a learner's network one control step after its update), and a flight gives
+#: the same digits under any load.
+REALTIME: Mapping[str, Any] = MappingProxyType(
+    {"mpc.osqp.time_limit_s": 0.01, "learner.latency_steps": 0}
+)
+
+
+def wall_clock(settings: Any) -> list[str]:
+    """The settings of ``settings`` that make a flight read the wall clock (empty: none).
+
+    For the provenance: a flight whose list is empty repeats bit for bit on one machine and
+    gives the same digits under any load.
+    """
+    out = []
+    mpc = getattr(settings, "mpc", None)
+    if mpc is not None and mpc.osqp.time_limit_s > 0:
+        out.append(f"mpc.osqp.time_limit_s={mpc.osqp.time_limit_s:g}")
+    learner = getattr(settings, "learner", None)
+    if learner is not None:
+        mode = str(learner.mode)
+        if mode in ("thread", "process"):
+            out.append(f"learner.mode={mode}")
+        elif mode == "emulated" and learner.latency_steps == 0:
+            out.append("learner.latency_steps=0")
+    return out
+
+
+def names() -> list[str]:
+    """The registered controllers' names, in registry order."""
+    return list(CONTROLLERS)
+
+
 def entry(name: str) -> Entry:
     """The registered controller ``name``, or a ConfigError listing the names."""
     try:
@@ -157,6 +195,9 @@ def resolve_settings(
                 settings = apply_overrides(settings, flatten(table), table_source)
             else:  # checked too, so a bad table is refused whichever controller flies
                 apply_overrides(entry(other).settings_class()(), flatten(table), table_source)
+        if scenario.sim.realtime:
+            mine = {k: v for k, v in REALTIME.items() if has_key(cls, k)}
+            settings = apply_overrides(settings, mine, f"{where} [sim] realtime")
     if overrides:
         mine = {k: v for k, v in overrides.items() if has_key(cls, k)}
         settings = apply_overrides(settings, mine, source)

@@ -14,6 +14,7 @@ from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimato
 from mpc_pinn.errors import ConfigError, InputError, Interrupted
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log, LogBuilder
 from mpc_pinn.experiments.provenance import provenance
+from mpc_pinn.experiments.registry import wall_clock
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import check_input, check_state
@@ -72,7 +73,10 @@ def run(
     x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
     controller = controller_factory(traj, params, dt)
     record = provenance(
-        scenario=scenario, controller=controller.name, controller_config=controller.settings
+        scenario=scenario,
+        controller=controller.name,
+        controller_config=controller.settings,
+        wall_clock=wall_clock(controller.settings),
     )
     x0 = initial_state(scenario, params)
     info_keys = tuple(controller.step_info())

@@ -23,10 +23,9 @@ import numpy as np
 
 from mpc_pinn.control.controller import Controller
 from mpc_pinn.errors import Interrupted
+from mpc_pinn.experiments.fly import fly, settings_for
 from mpc_pinn.experiments.log import OBSERVE_KEY, Log
 from mpc_pinn.experiments.metrics import position_error, summarize
-from mpc_pinn.experiments.registry import controller_class, resolve_settings
-from mpc_pinn.experiments.runner import run
 from mpc_pinn.world.scenario import Scenario
 
 MinuteFn = Callable[[dict[str, Any]], None]
@@ -73,12 +72,8 @@ def soak(
         Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the (rows, summary) of the minutes
             flown, the summary marked ``interrupted``.
     """
-    settings = resolve_settings(controller, scenario, overrides)
+    settings = settings_for(controller, scenario, overrides, "--set")
     built: list[Controller] = []
-
-    def factory(*args: Any) -> Controller:
-        built.append(controller_class(controller)(*args, settings=settings))
-        return built[0]
 
     per_min = round(period_s * scenario.sim.control_hz)
     rows: list[dict[str, Any]] = []
@@ -100,7 +95,7 @@ def soak(
 
     interrupted: Interrupted | None = None
     try:
-        log = run(scenario, factory, progress=progress)
+        log = fly(scenario, controller, settings=settings, progress=progress, on_build=built.append)
     except Interrupted as err:  # the minutes flown are read as a finished run's
         interrupted, log = err, err.partial
     summary = summarize(log)

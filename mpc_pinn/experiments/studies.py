@@ -16,18 +16,14 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import MpcPinnError
-from mpc_pinn.experiments.compare import DEFAULT_SCENARIOS
-from mpc_pinn.experiments.output import override_scenario
+from mpc_pinn.experiments.defaults import STUDY_SCENARIOS
+from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario
 from mpc_pinn.experiments.sweep import Task, sweep
 from mpc_pinn.learning.config import Jacobian
 from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import Scenario, load_scenario
-
-#: Settings that make two runs of one configuration alike on a busy machine: no wall-clock limit
-#: on the QP, and a learner latency of one control step instead of the measured update time.
-DETERMINISTIC = {"mpc.osqp.time_limit_s": 0.0, "learner.latency_steps": 1}
 
 
 @dataclass(frozen=True)
@@ -46,21 +42,20 @@ class Variant:
     overrides: Mapping[str, Any] = field(default_factory=dict)
     info: Mapping[str, Any] = field(default_factory=dict)
 
-    def settings(self, scenario: Scenario | None = None, deterministic: bool = False) -> Any:
-        """The variant's resolved settings (``deterministic``: plus :data:`DETERMINISTIC`)."""
-        extra = DETERMINISTIC if deterministic else {}
+    def settings(self, scenario: Scenario | None = None) -> Any:
+        """The variant's resolved settings on ``scenario`` (its tables, ``[sim] realtime``)."""
         return resolve_settings(
-            self.controller, scenario, {**extra, **self.overrides}, f"variant {self.label!r}"
+            self.controller, scenario, dict(self.overrides), f"variant {self.label!r}"
         )
 
 
 def study(
     variants: Sequence[Variant],
-    scenarios: Sequence[str] = DEFAULT_SCENARIOS,
+    scenarios: Sequence[str] = STUDY_SCENARIOS,
     seeds: Sequence[int | None] = (None,),
     duration_s: float | None = None,
     progress: Callable[[str], None] | None = None,
-    deterministic: bool = False,
+    realtime: bool = False,
     note: Callable[[str], None] | None = None,
     workers: int | None = None,
     out_dir: str | Path | None = None,
@@ -70,8 +65,9 @@ def study(
     The runs are tasks of the sweep engine (:func:`~mpc_pinn.experiments.sweep.sweep`), in
     parallel on a local Dask cluster by default (``workers``: its size; 0: one after another
     in this process). ``progress`` gets a line per finished run; ``note`` what ``duration_s``
-    changed in a scenario. ``out_dir`` keeps the engine's results table (default: a temporary
-    folder).
+    changed in a scenario; ``realtime`` emulates real time (wall-clock QP caps and learner
+    latency: the rows then depend on the host's load). ``out_dir`` keeps the engine's results
+    table (default: a temporary folder).
 
     Returns:
         One row per run: scenario, seed, variant, controller, the variant's ``info``, RMSE and
@@ -81,7 +77,7 @@ def study(
     rows = []
     for v in variants:  # every variant's settings are checked before the first flight
         check_overrides(v.overrides, [v.controller], f"variant {v.label!r}")
-        v.settings(deterministic=deterministic)
+        v.settings()
     for name in scenarios:
         check_scenario(load_scenario(name))
     runs = [(name, seed) for name in scenarios for seed in seeds]
@@ -89,16 +85,16 @@ def study(
     tasks: list[Task] = []
     meta: dict[str, tuple[Scenario, Variant, Any]] = {}
     for name, seed in runs:
-        sc, notes = override_scenario(load_scenario(name), duration_s, seed)
+        sc, notes = scenario_for(name, duration_s=duration_s, seed=seed, realtime=realtime)
         for text in notes if note and sc.name not in noted else ():
             note(text)
         noted.add(sc.name)
         for j, v in enumerate(variants):
-            settings = v.settings(sc, deterministic)
-            wanted = {**(DETERMINISTIC if deterministic else {}), **v.overrides}
+            settings = v.settings(sc)
             cls = entry(v.controller).settings_class()
-            own = tuple(sorted((k, val) for k, val in wanted.items() if has_key(cls, k)))
-            task = Task(name, v.controller, sc.seed, own, (), duration_s, None, v.label, j)
+            own = tuple(sorted((k, val) for k, val in v.overrides.items() if has_key(cls, k)))
+            task = Task(name, v.controller, sc.seed, own, (), duration_s, None, v.label, j,
+                        realtime=realtime)  # fmt: skip
             tasks.append(task)
             meta[task.task_id] = (sc, v, settings)
 
@@ -156,7 +152,7 @@ CADENCES = ((100, 200), (50, 100), (25, 50), (10, 20))
 
 
 def cadence_study(
-    scenarios: Sequence[str] = DEFAULT_SCENARIOS,
+    scenarios: Sequence[str] = STUDY_SCENARIOS,
     cadences: Sequence[tuple[int, int]] = CADENCES,
     controller: str = "pinn-online",
     duration_s: float | None = None,
@@ -167,10 +163,11 @@ def cadence_study(
 ) -> list[dict[str, Any]]:
     """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run.
 
-    Every other learner setting is the controller's default. The learner's latency is the
-    measured update time (a long update spans several control steps), so these runs are not
-    deterministic, and they fly one after another by default (``workers=0``): beside another
-    run, every update would take longer and the study would measure the neighbour.
+    Every other learner setting is the controller's default. The study emulates real time:
+    the learner's latency is the measured update time (a long update spans several control
+    steps, the cadence's cost), so these runs depend on the host, and they fly one after
+    another by default (``workers=0``): beside another run, every update would take longer and
+    the study would measure the neighbour.
     """
     hz = load_scenario(scenarios[0]).sim.control_hz if scenarios else 48.0
     variants = [
@@ -186,7 +183,8 @@ def cadence_study(
         )
         for samples, iterations in cadences
     ]
-    return study(variants, scenarios, seeds, duration_s, progress, note=note, workers=workers)
+    return study(variants, scenarios, seeds, duration_s, progress, realtime=True, note=note,
+                 workers=workers)  # fmt: skip
 
 
 #: Learning rates of the study, for ``pinn-online`` and the hybrid; the first is the paper's.
@@ -194,10 +192,6 @@ LEARNING_RATES = (2e-3, 5e-4, 2e-4, 1e-4)
 
 #: Observer gains per step of the study, for every controller with the observer.
 OBSERVER_GAINS = (0.3, 0.5, 0.7, 0.9, 1.0)
-
-#: Seeds the design choices are made on: not the shipped scenarios' seed 0 that ``compare``
-#: reports, so the reported runs are not the ones the choices were tuned on.
-TUNING_SEEDS = (1, 2, 3)
 
 
 def ablation_variants() -> list[Variant]:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.errors import ConfigError, Interrupted
 from mpc_pinn.experiments import ONE_THREAD_ENV
+from mpc_pinn.experiments.defaults import ALL_CONTROLLERS, COMPARE_SCENARIOS, SWEEP_SEEDS
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
@@ -75,6 +76,8 @@ class Task:
             twice, to see that it flies the same).
         scenario_sha: A hash of the scenario file's text (:func:`scenario_digest`), so that a
             sweep resumed after the file changed is refused rather than mixed.
+        realtime: Emulate real time (``[sim] realtime``): wall-clock QP caps and learner
+            latency, so the run depends on the host's load.
     """
 
     scenario: str
@@ -87,6 +90,7 @@ class Task:
     label: str = ""
     replicate: int = 0
     scenario_sha: str = ""
+    realtime: bool = False
 
     @property
     def variant(self) -> str:
@@ -117,7 +121,8 @@ class Task:
         """A hash of everything that decides the run (not where its log goes)."""
         key = json.dumps(
             [self.scenario, self.controller, self.seed, jsonable(self.overrides),
-             self.duration_s, self.label, self.replicate, self.scenario_sha],
+             self.duration_s, self.label, self.replicate, self.scenario_sha,
+             *(["realtime"] if self.realtime else [])],
             sort_keys=True,
         )  # fmt: skip
         return hashlib.sha256(key.encode()).hexdigest()[:16]
@@ -183,11 +188,10 @@ def expand_grid(
                 "could not tell their runs apart (rename one)"
             )
     if duration_s is not None:  # a bad --duration is refused now, not by every run
-        from mpc_pinn.experiments.output import override_scenario
-        from mpc_pinn.world.scenario import load_scenario
+        from mpc_pinn.experiments.fly import scenario_for
 
         for sc in scenarios:
-            override_scenario(load_scenario(sc), duration_s)
+            scenario_for(sc, duration_s=duration_s)
     tasks = []
     checked: set[tuple[str, str]] = set()
     for scenario, seed, controller in itertools.product(scenarios, seeds, controllers):
@@ -224,11 +228,7 @@ def run_task(task: Task) -> dict[str, Any]:
     Imports inside, so that a Dask worker loads the simulator and the controllers it needs only
     when it first runs a task (and keeps them for the next).
     """
-    from mpc_pinn.experiments.metrics import summarize
-    from mpc_pinn.experiments.output import override_scenario
-    from mpc_pinn.experiments.registry import controller_factory, resolve_settings
-    from mpc_pinn.experiments.runner import run
-    from mpc_pinn.world.scenario import load_scenario
+    from mpc_pinn.experiments.fly import fly, scenario_for, settings_for
 
     row = _base_row(task)
     tic = time.perf_counter()
@@ -237,11 +237,13 @@ def run_task(task: Task) -> dict[str, Any]:
             import torch
 
             torch.set_num_threads(1)
-        sc, _ = override_scenario(load_scenario(task.scenario), task.duration_s, task.seed)
-        settings = resolve_settings(task.controller, sc, dict(task.overrides), "sweep")
-        result = run(sc, controller_factory(task.controller, settings))
-        summary = summarize(result)
-        record = provenance(scenario=sc, controller=task.controller, controller_config=settings)
+        sc, _ = scenario_for(
+            task.scenario, seed=task.seed, duration_s=task.duration_s, realtime=task.realtime
+        )
+        settings = settings_for(task.controller, sc, dict(task.overrides), "sweep")
+        result = fly(sc, task.controller, settings=settings)
+        summary = result.summary()
+        record = result.provenance
         row["git_commit"], row["git_dirty"] = record["git_commit"], record["git_dirty"]
         # What decides the numbers: code, libraries, scenario, settings (not when, where or
         # by which command line the run was made).
@@ -515,6 +517,109 @@ def sweep(
         collector.write()  # whatever finished before an error is kept
     table.compact()
     return table.read()
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """A finished sweep: its folder and its results table.
+
+    Attributes:
+        folder: The sweep folder (``results/``, ``grid.json``, ``provenance.json``).
+        frame: One row per run (:meth:`ResultTable.read`).
+        planned: The runs of the grid (more than the rows if the sweep was interrupted).
+    """
+
+    folder: Path
+    frame: pd.DataFrame
+    planned: int
+
+    @property
+    def errors(self) -> int:
+        """Runs that raised (their errors are in the table)."""
+        return int((self.frame["status"] != "ok").sum()) if len(self.frame) else 0
+
+    def report(self, baseline: str = "nominal", also: Sequence[str] = ()) -> list[str]:
+        """Write ``report.md``, the statistics tables and figures; the report's lines."""
+        from mpc_pinn.experiments.sweep_report import report
+
+        lines, _ = report(self.folder, baseline, tuple(also))
+        return lines
+
+
+def run_sweep(
+    scenarios: Sequence[str] = COMPARE_SCENARIOS,
+    controllers: Sequence[str] = ALL_CONTROLLERS,
+    seeds: Sequence[int] = SWEEP_SEEDS,
+    out: str | Path | None = None,
+    *,
+    fixed: Mapping[str, Any] | None = None,
+    swept: Mapping[str, Sequence[Any]] | None = None,
+    duration_s: float | None = None,
+    realtime: bool = False,
+    save_logs: bool = False,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    retry_errors: bool = False,
+    progress: SweepProgress | None = None,
+    baselines: Sequence[str] = (),
+) -> SweepResult:
+    """Fly the grid scenarios × seeds × controllers × swept values on Dask; its table.
+
+    Everything is checked before the first run flies: the scenarios (with their estimators),
+    the controllers, every key and value, the seeds, the duration, and that each baseline
+    the caller will report against is a variant of the grid.
+
+    Args:
+        scenarios: Shipped scenario names or files.
+        controllers: Registry names.
+        seeds: Distinct seeds >= 0.
+        out: The sweep folder (default: a fresh ``runs/sweep-TIMESTAMP``).
+        fixed: Settings every controller that has the key flies with.
+        swept: Settings to sweep, key to values (a controller without the key flies once).
+        duration_s: Replaces every scenario's duration, s.
+        realtime: Emulate real time (wall-clock QP caps and learner latency).
+        save_logs: Also write every run's log under ``out/logs``.
+        workers: Worker processes of the local cluster (default one per core; 0: no Dask).
+        scheduler: Address of a running Dask scheduler instead of a local cluster.
+        resume: Finish the sweep in ``out``: run only the tasks without a row.
+        retry_errors: With ``resume``, rerun the runs that raised.
+        progress: Called after every finished run.
+        baselines: Variants the report will pair against (refused now if not in the grid).
+
+    Raises:
+        ConfigError: Bad input, naming it; nothing has flown then.
+        Interrupted: Ctrl-C or SIGTERM: the finished rows are kept (``resume`` finishes).
+    """
+    from mpc_pinn.experiments.output import check_output_dir, output_dir
+    from mpc_pinn.experiments.runner import check_scenario
+    from mpc_pinn.world.scenario import load_scenario
+
+    if resume and out is None:
+        raise ConfigError("resume needs the folder of the sweep to finish")
+    check_output_dir(out)
+    for name in scenarios:
+        check_scenario(load_scenario(name))
+    fixed, swept = dict(fixed or {}), {k: list(v) for k, v in (swept or {}).items()}
+    tasks = expand_grid(scenarios, controllers, seeds, swept, fixed, duration_s)
+    planned = {t.variant for t in tasks}
+    for base in baselines:
+        if base not in planned:  # found now, not after every run has flown
+            raise ConfigError(f"baseline {base!r} is not a variant of this sweep: "
+                              f"{sorted(planned)}")  # fmt: skip
+    grid = {"scenarios": list(scenarios), "controllers": list(controllers), "seeds": list(seeds),
+            "fixed": fixed, "swept": swept, "duration_s": duration_s,
+            "realtime": realtime}  # fmt: skip
+    folder = output_dir(out, "sweep")  # made once the grid is known to be good
+    logs = str(folder / "logs") if save_logs else None
+    tasks = [dataclasses.replace(t, realtime=realtime, log_dir=logs) for t in tasks]
+    try:
+        frame = sweep(tasks, folder, scheduler, workers, resume, progress, grid=grid,
+                      retry_errors=retry_errors)  # fmt: skip
+    except Interrupted as err:  # the caller learns the folder to resume, with the finished rows
+        err.partial = SweepResult(folder, err.partial, len(tasks))
+        raise
+    return SweepResult(folder, frame, len(tasks))
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -25,9 +25,10 @@ class Mode(StrEnum):
     SYNC = "sync"
     """Inside ``push``; an accepted network is handed out at the next ``poll``. Deterministic."""
     EMULATED = "emulated"
-    """Inside ``push``, but a network is handed out only as many pushes (control steps) later as
-    the update took wall time (or ``latency_steps``): a learner beside a real-time controller,
-    without the simulator's faster-than-real-time clock distorting its latency."""
+    """Inside ``push``, but a network is handed out ``latency_steps`` pushes (control steps)
+    later, or (``latency_steps = 0``) as many as the update took wall time: a learner beside a
+    real-time controller, without the simulator's faster-than-real-time clock distorting its
+    latency."""
     THREAD = "thread"
     """In a worker thread; ``push`` never waits. Shares the interpreter with the control loop."""
     PROCESS = "process"
@@ -110,8 +111,9 @@ class LearnerConfig:
         mode: Where training runs (:class:`Mode`): ``sync``, ``emulated``, ``thread`` or
             ``process``.
         latency_steps: ``emulated`` only: control steps between the push that completes a
-            batch and its network being handed out; 0 takes the update's measured wall time
-            over the control period (at least one step).
+            batch and its network being handed out (default 1: deterministic); 0 takes the
+            update's measured wall time over the control period (at least one step), which
+            depends on the host's load (``[sim] realtime`` sets it).
         torch_threads: Torch intra-op threads of the process that trains (set when the learner
             is built): one is fastest for a network this small and leaves the other core to
             the simulator and the QP.
@@ -147,7 +149,7 @@ class LearnerConfig:
     max_speed: float = 20.0
     max_step_change: float = 1.0
     mode: str = Mode.SYNC
-    latency_steps: int = 0
+    latency_steps: int = 1
     torch_threads: int = 1
     worker_hang_s: float = 30.0
     seed: int = 0

@@ -118,7 +118,11 @@ class SimConfig:
         gui: Open PyBullet's GUI instead of the headless DIRECT mode.
         thrust_rate_limit: Largest change of each motor's thrust, N/s (None: no limit).
         command_delay_steps: Physics steps from sending a command to the motors receiving it.
-
+        realtime: Emulate a controller that runs against the wall clock: each QP capped at a
+            wall-time limit and a learner's networks delivered as late as their training took
+            wall time (:data:`~mpc_pinn.experiments.registry.REALTIME`). Such a flight depends
+            on the host's speed and load; false (the default) keeps every deadline in simulated
+            terms, so a run gives the same digits on any machine.
     """
 
     physics_hz: float = 240.0
@@ -130,6 +134,7 @@ class SimConfig:
     gui: bool = False
     thrust_rate_limit: float | None = None
     command_delay_steps: int = 0
+    realtime: bool = False
     substeps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -166,6 +171,8 @@ class SimConfig:
             raise ConfigError(
                 f"SimConfig.command_delay_steps must be an integer >= 0, got {delay!r}"
             )
+        if not isinstance(self.realtime, bool):
+            raise ConfigError(f"SimConfig.realtime must be true or false, got {self.realtime!r}")
         object.__setattr__(self, "substeps", round(ratio))
 
     @property

@@ -1,0 +1,185 @@
+"""One way to fly: a scenario and a controller's name in, a flight's Log out.
+
+Every flight of the package goes through :func:`fly` (the command line, sweep tasks, the
+studies, soak, lagcheck, the notebooks), so the scenario's ``[controller]`` and
+``[controllers.NAME]`` tables, ``[sim] realtime`` and the caller's overrides are honoured in one
+place::
+
+    import mpc_pinn as mp
+
+    log = mp.fly("square_real", "pinn-online-dob", seed=3, overrides={"observer.gain": 0.2})
+    print(log.summary()["pos_rmse_m"])
+
+Settings resolve in this order: the controller's defaults, the scenario's tables,
+:data:`~mpc_pinn.experiments.registry.REALTIME` where the flight emulates real time, then
+``overrides`` (:func:`~mpc_pinn.experiments.registry.resolve_settings`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.defaults import FLY_CONTROLLER
+
+if TYPE_CHECKING:
+    from mpc_pinn.control.controller import Controller
+    from mpc_pinn.experiments.log import Log
+    from mpc_pinn.experiments.runner import ProgressFn
+    from mpc_pinn.vehicle.params import CrazyflieParams
+    from mpc_pinn.world.scenario import Scenario
+
+
+def scenario_for(
+    scenario: str | Path | Scenario,
+    *,
+    seed: int | None = None,
+    duration_s: float | None = None,
+    realtime: bool | None = None,
+) -> tuple[Scenario, list[str]]:
+    """The scenario as flown, with the caller's changes, and notes of what those changed.
+
+    Args:
+        scenario: A shipped scenario's name, a TOML file, or a loaded :class:`Scenario`.
+        seed: Replaces the scenario's seed (>= 0).
+        duration_s: Replaces its duration, s (at least one control step). A duration no
+            longer than the scenario's ``metric_start_s`` moves the metric start to 0 (tracking
+            is then measured over the whole flight), and a note says so.
+        realtime: Replaces ``[sim] realtime`` (None: keep the scenario's).
+
+    Raises:
+        ConfigError: A bad name, file, seed or duration, naming it.
+    """
+    from mpc_pinn.world.scenario import MAX_CONTROL_STEPS, Scenario, load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    notes: list[str] = []
+    changes: dict[str, Any] = {}
+    if duration_s is not None:
+        longest = MAX_CONTROL_STEPS * sc.sim.dt
+        if not (math.isfinite(duration_s) and sc.sim.dt <= duration_s <= longest):
+            raise ConfigError(
+                f"duration_s must be from one control step ({sc.sim.dt:.4g} s) to "
+                f"{MAX_CONTROL_STEPS:.0e} steps ({longest:.4g} s), got {duration_s!r}"
+            )
+        changes["duration_s"] = duration_s
+        if sc.metric_start_s >= duration_s:
+            changes["metric_start_s"] = 0.0
+            notes.append(
+                f"{sc.name}: a duration of {duration_s:g} s is not longer than the scenario's "
+                f"metric start ({sc.metric_start_s:g} s); tracking metrics count from t = 0"
+            )
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
+        changes["seed"] = seed
+    if realtime is not None and realtime != sc.sim.realtime:
+        changes["sim"] = dataclasses.replace(sc.sim, realtime=bool(realtime))
+    return (sc.with_overrides(**changes) if changes else sc), notes
+
+
+def settings_for(
+    controller: str,
+    scenario: Scenario | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    source: str = "overrides",
+) -> Any:
+    """The resolved settings ``controller`` flies ``scenario`` with.
+
+    An override key that the controller does not have is refused (naming the valid keys), as
+    is a bad value; ``source`` names where the overrides came from in the message.
+    """
+    from mpc_pinn.experiments.registry import check_overrides, resolve_settings
+
+    if overrides:
+        check_overrides(overrides, [controller], source)
+    return resolve_settings(controller, scenario, overrides, source)
+
+
+def fly(
+    scenario: str | Path | Scenario,
+    controller: str = FLY_CONTROLLER,
+    *,
+    seed: int | None = None,
+    duration_s: float | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    settings: Any = None,
+    realtime: bool | None = None,
+    params: CrazyflieParams | None = None,
+    progress: ProgressFn | None = None,
+    on_build: Callable[[Controller], None] | None = None,
+) -> Log:
+    """Fly ``scenario`` with the registered ``controller``; the flight's Log.
+
+    Args:
+        scenario: A shipped scenario's name, a TOML file, or a loaded :class:`Scenario`.
+        controller: A registry name (``mpc_pinn.controllers()`` lists them).
+        seed: Replaces the scenario's seed.
+        duration_s: Replaces the scenario's duration, s.
+        overrides: Dotted settings keys to values (``{"mpc.horizon": 30}``), applied after
+            the scenario's tables; every key must be one of the controller's.
+        settings: Resolved settings to fly with (the scenario's tables and ``overrides`` are
+            then not applied, :data:`~mpc_pinn.experiments.registry.REALTIME` is where the
+            flight emulates real time; :func:`settings_for` makes them).
+        realtime: Emulate real time (a wall-clock QP cap, measured learner latency);
+            None: the scenario's ``[sim] realtime`` (false unless the file says so).
+        params: The controllers' vehicle parameters, if not the scenario's ``[model]``.
+        progress: Called after every control step with (steps done, steps, sim time s).
+        on_build: Called with the controller once it is built (to watch its learner, say).
+
+    Returns:
+        The Log: true, measured and estimated states, commands, timing, and the controller's
+        summary; ``log.summary()`` has the run's metrics, ``log.provenance`` its inputs.
+
+    Raises:
+        ConfigError: A bad scenario, controller name, key or value, naming it.
+        Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the Log of the steps flown.
+    """
+    from mpc_pinn.experiments.registry import REALTIME, controller_factory
+    from mpc_pinn.experiments.runner import run
+    from mpc_pinn.tables import apply_overrides, has_key
+
+    sc, _ = scenario_for(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
+    if settings is None:
+        settings = settings_for(controller, sc, overrides)
+    elif overrides:
+        raise ConfigError("fly: give settings or overrides, not both")
+    elif sc.sim.realtime:
+        mine = {k: v for k, v in REALTIME.items() if has_key(type(settings), k)}
+        settings = apply_overrides(settings, mine, "realtime")
+    factory = controller_factory(controller, settings)
+    if on_build is not None:
+        build = factory
+
+        def factory(*args: Any) -> Controller:
+            built = build(*args)
+            on_build(built)
+            return built
+
+    return run(sc, factory, params=params, progress=progress)
+
+
+def save_flight(
+    log: Log, out: str | Path, plots: bool = True, **provenance_extra: Any
+) -> dict[str, Any]:
+    """Write a flight's ``log.npz``, figures and ``summary.json`` into ``out``; the summary.
+
+    The summary is :meth:`Log.summary` with the paths of the log and the figures, and the
+    log's provenance (``provenance_extra`` added to it, e.g. the caller's overrides).
+    """
+    from mpc_pinn.experiments.output import write_json
+    from mpc_pinn.experiments.plots import save_run_plots
+
+    out = Path(out)
+    log_path = log.save(out / "log.npz")
+    summary = log.summary()
+    summary["log_file"] = str(log_path)
+    summary["plots"] = [str(p) for p in save_run_plots(log, out)] if plots else []
+    summary["scenario_file"] = log.provenance.get("scenario", {}).get("source", "")
+    record = {**log.provenance, **provenance_extra}
+    write_json(out / "summary.json", {"provenance": record, **summary})
+    return summary
