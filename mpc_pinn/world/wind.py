@@ -25,8 +25,10 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import scipy.linalg
 
-from mpc_pinn.errors import ConfigError, InputError, MpcPinnError
+from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.tables import call_with_table, claim
+from mpc_pinn.world.checks import QueryClock, check_scalar, check_vector3
+from mpc_pinn.world.noise import NormalStream
 
 __all__ = [
     "DEFAULT_DRAG_COEFFS",
@@ -61,16 +63,11 @@ ROTOR_DRAG_COEFFS: tuple[float, float, float] = (9.1785e-7, 9.1785e-7, 10.311e-7
 # rad/s per rpm.
 _RPM = 2.0 * math.pi / 60.0
 
-# Slack for float rounding in query times, s.
-_TIME_TOL = 1e-12
 # A scheduled change at at_s takes effect from t >= at_s - this: a clock summing 1/240 s steps
 # reaches 1.0 s as 0.99999999999999 s.
 _EVENT_SLACK_S = 1e-9
 # Metres per foot: MIL-F-8785C gives heights and scale lengths in feet.
 _FT = 0.3048
-# Random normals are drawn in blocks of this many rows; the block size is fixed so that the
-# stream of samples is the same whatever the query pattern.
-_BLOCK = 512
 
 
 @runtime_checkable
@@ -97,85 +94,6 @@ class WindComponent(Protocol):
         ...
 
 
-# --------------------------------------------------------------------------------------------
-# Validation helpers
-
-
-def _scalar(
-    owner: str,
-    name: str,
-    value: object,
-    *,
-    minimum: float | None = None,
-    strict: bool = False,
-    unit: str = "",
-) -> float:
-    """Convert ``value`` to a finite float, optionally bounded below, or raise ConfigError."""
-    rule = ""
-    if minimum is not None:
-        rule = f" and {'>' if strict else '>='} {minimum:g}"
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        x = math.nan
-    ok = math.isfinite(x)
-    if ok and minimum is not None:
-        ok = x > minimum if strict else x >= minimum
-    if not ok:
-        raise ConfigError(f"{owner}: {name} must be finite{rule}{unit}, got {value!r}")
-    return x
-
-
-def _vector3(
-    owner: str,
-    name: str,
-    value: object,
-    *,
-    nonnegative: bool = False,
-    positive: bool = False,
-    unit: str = "",
-) -> np.ndarray:
-    """Convert ``value`` to exactly three finite floats (optionally signed), or raise."""
-    rule = " > 0" if positive else " >= 0" if nonnegative else ""
-    try:
-        v = np.array(value, dtype=float)  # a copy: the read-only flag must not reach the caller
-    except (TypeError, ValueError):
-        v = np.full(0, np.nan)
-    ok = v.shape == (3,) and bool(np.all(np.isfinite(v)))
-    if ok and positive:
-        ok = bool(np.all(v > 0.0))
-    elif ok and nonnegative:
-        ok = bool(np.all(v >= 0.0))
-    if not ok:
-        raise ConfigError(
-            f"{owner}: {name} must be exactly 3 finite values{rule}{unit}, got {value!r}"
-        )
-    v.setflags(write=False)
-    return v
-
-
-def _query_time(owner: str, t: float, previous: float | None) -> float:
-    """Check a query time is finite and not earlier than ``previous``; return it as a float."""
-    try:
-        x = float(t)
-    except (TypeError, ValueError):
-        x = math.nan
-    if not math.isfinite(x):
-        raise InputError(f"{owner}: t must be a finite time in s, got {t!r}")
-    if previous is not None and x < previous - _TIME_TOL:
-        raise InputError(
-            f"{owner}: t went backwards: t={x!r} s is earlier than the previous t={previous!r} s "
-            "(times must be non-decreasing after reset)"
-        )
-    return x
-
-
-def _require_nonnegative_time(owner: str, t: float) -> None:
-    """Stateful components start at t = 0; earlier times have no sample."""
-    if t < -_TIME_TOL:
-        raise InputError(f"{owner}: t must be >= 0 s (time since reset), got {t!r}")
-
-
 def _psd_factor(cov: np.ndarray) -> np.ndarray:
     """Return F with F Fᵀ = cov for a symmetric positive semi-definite ``cov``.
 
@@ -185,41 +103,6 @@ def _psd_factor(cov: np.ndarray) -> np.ndarray:
     sym = 0.5 * (cov + cov.T)
     eigval, eigvec = np.linalg.eigh(sym)
     return eigvec * np.sqrt(np.clip(eigval, 0.0, None))
-
-
-class _NormalStream:
-    """An endless sequence of i.i.d. zero-mean normal rows, read strictly in order.
-
-    Rows are ``factor @ z`` with z standard normal, so their covariance is factor factorᵀ. The
-    transform is applied to whole fixed-size blocks: per-query products of different sizes can
-    differ in the last bit, which would make samples depend on the query pattern.
-    """
-
-    def __init__(
-        self, rng: np.random.Generator, dim: int, factor: np.ndarray | None = None
-    ) -> None:
-        self._rng = rng
-        self._dim = dim
-        self._factor_t = None if factor is None else np.ascontiguousarray(factor.T)
-        self._buf = np.empty((0, dim))
-        self._pos = 0
-
-    def take(self, n: int) -> np.ndarray:
-        """Return the next ``n`` rows, shape (n, dim)."""
-        parts: list[np.ndarray] = []
-        while n > 0:
-            if self._pos == self._buf.shape[0]:
-                self._buf = self._rng.standard_normal((_BLOCK, self._dim))
-                if self._factor_t is not None:
-                    self._buf = self._buf @ self._factor_t
-                self._pos = 0
-            k = min(n, self._buf.shape[0] - self._pos)
-            parts.append(self._buf[self._pos : self._pos + k])
-            self._pos += k
-            n -= k
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate(parts) if parts else np.empty((0, self._dim))
 
 
 # --------------------------------------------------------------------------------------------
@@ -237,8 +120,8 @@ class ConstantWind:
     """
 
     def __init__(self, velocity: Sequence[float]) -> None:
-        self._v = _vector3("ConstantWind", "velocity", velocity, unit=" (m/s)")
-        self._last_t: float | None = None
+        self._v = check_vector3("ConstantWind", "velocity", velocity, unit=" (m/s)")
+        self._clock = QueryClock("ConstantWind.velocity")
 
     @property
     def wind_velocity(self) -> np.ndarray:
@@ -252,7 +135,7 @@ class ConstantWind:
             rng: Unused; accepted to satisfy :class:`WindComponent`.
         """
         del rng
-        self._last_t = None
+        self._clock.reset()
 
     def velocity(self, t: float) -> np.ndarray:
         """Wind velocity at time ``t``.
@@ -266,7 +149,7 @@ class ConstantWind:
         Raises:
             InputError: If ``t`` is not finite or goes backwards.
         """
-        self._last_t = _query_time("ConstantWind.velocity", t, self._last_t)
+        self._clock.check(t)
         return self._v.copy()
 
 
@@ -291,11 +174,11 @@ class ScheduledWind:
         changes: Sequence[tuple[float, Sequence[float]]] = (),
     ) -> None:
         owner = "ScheduledWind"
-        self._v0 = _vector3(owner, "velocity", velocity, unit=" (m/s)")
+        self._v0 = check_vector3(owner, "velocity", velocity, unit=" (m/s)")
         steps = [
             (
-                _scalar(owner, f"changes[{i}] time", at_s, unit=" (s)"),
-                _vector3(owner, f"changes[{i}] velocity", v, unit=" (m/s)"),
+                check_scalar(owner, f"changes[{i}] time", at_s, unit=" (s)"),
+                check_vector3(owner, f"changes[{i}] velocity", v, unit=" (m/s)"),
             )
             for i, (at_s, v) in enumerate(changes)
         ]
@@ -304,7 +187,7 @@ class ScheduledWind:
         self._values = [v for _, v in steps]
         self._next = 0
         self._v = self._v0
-        self._last_t: float | None = None
+        self._clock = QueryClock("ScheduledWind.velocity")
 
     def reset(self, rng: np.random.Generator) -> None:
         """Start a new episode at the initial velocity; ``rng`` is not used.
@@ -315,7 +198,7 @@ class ScheduledWind:
         del rng
         self._next = 0
         self._v = self._v0
-        self._last_t = None
+        self._clock.reset()
 
     def velocity(self, t: float) -> np.ndarray:
         """Wind velocity at time ``t``.
@@ -329,8 +212,7 @@ class ScheduledWind:
         Raises:
             InputError: If ``t`` is not finite or goes backwards.
         """
-        t = _query_time("ScheduledWind.velocity", t, self._last_t)
-        self._last_t = t
+        t = self._clock.check(t)
         while self._next < len(self._times) and t >= self._times[self._next]:
             self._v = self._values[self._next]
             self._next += 1
@@ -355,12 +237,12 @@ class Gust:
     """
 
     def __init__(self, start_s: float, duration_s: float, amplitude: Sequence[float]) -> None:
-        self._start = _scalar("Gust", "start_s", start_s, unit=" (s)")
-        self._duration = _scalar(
+        self._start = check_scalar("Gust", "start_s", start_s, unit=" (s)")
+        self._duration = check_scalar(
             "Gust", "duration_s", duration_s, minimum=0.0, strict=True, unit=" (s)"
         )
-        self._amp = _vector3("Gust", "amplitude", amplitude, unit=" (m/s)")
-        self._last_t: float | None = None
+        self._amp = check_vector3("Gust", "amplitude", amplitude, unit=" (m/s)")
+        self._clock = QueryClock("Gust.velocity")
 
     @property
     def start_s(self) -> float:
@@ -384,7 +266,7 @@ class Gust:
             rng: Unused; accepted to satisfy :class:`WindComponent`.
         """
         del rng
-        self._last_t = None
+        self._clock.reset()
 
     def velocity(self, t: float) -> np.ndarray:
         """Gust wind velocity at time ``t``.
@@ -398,8 +280,7 @@ class Gust:
         Raises:
             InputError: If ``t`` is not finite or goes backwards.
         """
-        t = _query_time("Gust.velocity", t, self._last_t)
-        self._last_t = t
+        t = self._clock.check(t)
         phase = (t - self._start) / self._duration
         if not 0.0 <= phase <= 1.0:
             return np.zeros(3)
@@ -499,12 +380,14 @@ class DrydenTurbulence:
         self, sigma: Sequence[float], length_scale: Sequence[float], airspeed: float, dt: float
     ) -> None:
         owner = "DrydenTurbulence"
-        self._sigma = _vector3(owner, "sigma", sigma, nonnegative=True, unit=" (m/s)")
-        self._length = _vector3(owner, "length_scale", length_scale, positive=True, unit=" (m)")
-        self._airspeed = _scalar(
+        self._sigma = check_vector3(owner, "sigma", sigma, nonnegative=True, unit=" (m/s)")
+        self._length = check_vector3(
+            owner, "length_scale", length_scale, positive=True, unit=" (m)"
+        )
+        self._airspeed = check_scalar(
             owner, "airspeed", airspeed, minimum=0.0, strict=True, unit=" (m/s)"
         )
-        self._dt = _scalar(owner, "dt", dt, minimum=0.0, strict=True, unit=" (s)")
+        self._dt = check_scalar(owner, "dt", dt, minimum=0.0, strict=True, unit=" (s)")
 
         # Stack the three channels (1 + 2 + 2 states) into one block-diagonal system so that a
         # step is a single small matrix product.
@@ -538,11 +421,11 @@ class DrydenTurbulence:
         self._c = scipy.linalg.block_diag(*outputs)  # (3, 5): state -> wind velocity, m/s
         self._nx = self._ad.shape[0]
 
-        self._stream: _NormalStream | None = None
+        self._stream: NormalStream | None = None
         self._x = np.zeros(self._nx)
         self._k = 0  # grid index of the current state (time k·dt)
         self._y = np.zeros(3)
-        self._last_t: float | None = None
+        self._clock = QueryClock("DrydenTurbulence.velocity", from_zero=True, needs_reset=True)
 
     @classmethod
     def mil_f_8785c(
@@ -572,8 +455,8 @@ class DrydenTurbulence:
             ConfigError: If a parameter is not finite or out of range.
         """
         owner = "DrydenTurbulence.mil_f_8785c"
-        w20 = _scalar(owner, "w20", w20, minimum=0.0, unit=" (m/s)")
-        alt = _scalar(owner, "altitude_m", altitude_m, minimum=0.0, unit=" (m)")
+        w20 = check_scalar(owner, "w20", w20, minimum=0.0, unit=" (m/s)")
+        alt = check_scalar(owner, "altitude_m", altitude_m, minimum=0.0, unit=" (m)")
         if alt > 1000.0 * _FT:
             raise ConfigError(
                 f"{owner}: altitude_m must be <= 304.8 m (the low-altitude model covers "
@@ -614,10 +497,10 @@ class DrydenTurbulence:
             rng: Generator owned by this component from now on.
         """
         self._x = self._stationary_factor @ rng.standard_normal(self._nx)
-        self._stream = _NormalStream(rng, self._nx, self._noise_factor)
+        self._stream = NormalStream(rng, self._nx, self._noise_factor)
         self._k = 0
         self._y = self._c @ self._x
-        self._last_t = None
+        self._clock.reset()
 
     def velocity(self, t: float) -> np.ndarray:
         """Turbulent wind velocity at the grid point nearest ``t``.
@@ -632,12 +515,9 @@ class DrydenTurbulence:
             InputError: If ``t`` is not finite, negative, or goes backwards.
             MpcPinnError: If called before :meth:`reset`.
         """
-        owner = "DrydenTurbulence.velocity"
-        if self._stream is None:
-            raise MpcPinnError(f"{owner}: call reset(rng) before velocity(t)")
-        t = _query_time(owner, t, self._last_t)
-        _require_nonnegative_time(owner, t)
-        self._last_t = t
+        t = self._clock.check(t)
+        stream = self._stream
+        assert stream is not None  # the clock refuses every query before the first reset
         target = math.floor(t / self._dt + 0.5)
         steps = target - self._k
         if steps > 0:
@@ -646,7 +526,7 @@ class DrydenTurbulence:
             # Chunked so a long jump does not allocate all its noise at once.
             while steps > 0:
                 n = min(steps, 1 << 16)
-                for row in self._stream.take(n):
+                for row in stream.take(n):
                     x = ad @ x + row
                 steps -= n
             self._x = x
@@ -745,13 +625,15 @@ class GaussianForce:
         mean_n: Sequence[float] = (0.0, 0.0, 0.0),
     ) -> None:
         owner = "GaussianForce"
-        self._sigma = _scalar(owner, "sigma_n", sigma_n, minimum=0.0, unit=" (N)")
-        self._period = _scalar(owner, "period_s", period_s, minimum=0.0, strict=True, unit=" (s)")
-        self._mean = _vector3(owner, "mean_n", mean_n, unit=" (N)")
-        self._stream: _NormalStream | None = None
+        self._sigma = check_scalar(owner, "sigma_n", sigma_n, minimum=0.0, unit=" (N)")
+        self._period = check_scalar(
+            owner, "period_s", period_s, minimum=0.0, strict=True, unit=" (s)"
+        )
+        self._mean = check_vector3(owner, "mean_n", mean_n, unit=" (N)")
+        self._stream: NormalStream | None = None
         self._k = -1  # period of the current force; -1: none drawn yet
         self._f = np.zeros(3)
-        self._last_t: float | None = None
+        self._clock = QueryClock("GaussianForce.force", from_zero=True, needs_reset=True)
 
     @property
     def sigma_n(self) -> float:
@@ -774,10 +656,10 @@ class GaussianForce:
         Args:
             rng: Generator owned by this component from now on.
         """
-        self._stream = _NormalStream(rng, 3)
+        self._stream = NormalStream(rng, 3)
         self._k = -1
         self._f = np.zeros(3)
-        self._last_t = None
+        self._clock.reset()
 
     def force(self, t: float) -> np.ndarray:
         """Disturbance force at time ``t``.
@@ -792,16 +674,13 @@ class GaussianForce:
             InputError: If ``t`` is not finite, negative, or goes backwards.
             MpcPinnError: If called before :meth:`reset`.
         """
-        owner = "GaussianForce.force"
-        if self._stream is None:
-            raise MpcPinnError(f"{owner}: call reset(rng) before force(t)")
-        t = _query_time(owner, t, self._last_t)
-        _require_nonnegative_time(owner, t)
-        self._last_t = t
+        t = self._clock.check(t)
+        stream = self._stream
+        assert stream is not None  # the clock refuses every query before the first reset
         k = math.floor(t / self._period + 1e-9)
         while k > self._k:
             n = min(k - self._k, 1 << 16)
-            z = self._stream.take(n)[-1]
+            z = stream.take(n)[-1]
             self._k += n
             if self._k == k:
                 self._f = self._mean + self._sigma * z
@@ -832,8 +711,10 @@ class LinearDrag:
     def __init__(
         self, coeffs: Sequence[float] = DEFAULT_DRAG_COEFFS, quadratic: float = 0.0
     ) -> None:
-        self._coeffs = _vector3("LinearDrag", "coeffs", coeffs, nonnegative=True, unit=" (N·s/m)")
-        self._quadratic = _scalar(
+        self._coeffs = check_vector3(
+            "LinearDrag", "coeffs", coeffs, nonnegative=True, unit=" (N·s/m)"
+        )
+        self._quadratic = check_scalar(
             "LinearDrag", "quadratic", quadratic, minimum=0.0, unit=" (N·s²/m²)"
         )
 
@@ -893,9 +774,9 @@ class RotorDrag:
     """
 
     def __init__(self, kf: float, coeffs: Sequence[float] = ROTOR_DRAG_COEFFS) -> None:
-        self._kf = _scalar("RotorDrag", "kf", kf, minimum=0.0, strict=True, unit=" (N/rpm²)")
+        self._kf = check_scalar("RotorDrag", "kf", kf, minimum=0.0, strict=True, unit=" (N/rpm²)")
         self._speed_per_sqrt_n = _RPM / math.sqrt(self._kf)  # ω = this · √F, rad/s per √N
-        self._coeffs = _vector3(
+        self._coeffs = check_vector3(
             "RotorDrag", "coeffs", coeffs, nonnegative=True, unit=" (N·s/m per rad/s)"
         )
 
