@@ -151,7 +151,7 @@ def test_a_sensor_rate_or_turbulence_that_overflows_is_refused(tmp_path: Path) -
         _write(tmp_path, "[wind.dryden]\nw20 = 3.0\nairspeed = 1e308\n"),
         "[wind.dryden] DrydenTurbulence: cannot discretise channel v",
     )
-    from mpc_pinn.world.wind import DrydenTurbulence
+    from mpc_pinn.world.dryden import DrydenTurbulence
 
     with pytest.raises(ConfigError, match="cannot discretise"):  # was a LinAlgError
         DrydenTurbulence((1.0, 1.0, 1.0), (10.0, 10.0, 10.0), 1.0, dt=1e-30)

@@ -10,12 +10,12 @@ import pytest
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CRAZYFLIE
+from mpc_pinn.world.dryden import DrydenTurbulence
 from mpc_pinn.world.wind import (
     DEFAULT_DRAG_COEFFS,
     ROTOR_DRAG_COEFFS,
     CompositeWind,
     ConstantWind,
-    DrydenTurbulence,
     GaussianForce,
     Gust,
     LinearDrag,

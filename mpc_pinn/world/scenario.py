@@ -80,6 +80,7 @@ from mpc_pinn.errors import ConfigError, InputError, check_event
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
+from mpc_pinn.world.dryden import DrydenTurbulence
 from mpc_pinn.world.plant import (
     BatterySag,
     GroundEffectConfig,
@@ -96,7 +97,6 @@ from mpc_pinn.world.wind import (
     ROTOR_DRAG_COEFFS,
     CompositeWind,
     ConstantWind,
-    DrydenTurbulence,
     GaussianForce,
     Gust,
     LinearDrag,
