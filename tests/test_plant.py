@@ -11,6 +11,7 @@ import pytest
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state
+from mpc_pinn.world.forces import GaussianForce
 from mpc_pinn.world.plant import (
     GROUND_EFFECT_COEFF,
     GROUND_EFFECT_H_CLIP_M,
@@ -23,7 +24,6 @@ from mpc_pinn.world.plant import (
     plant_params,
 )
 from mpc_pinn.world.simulator import QuadSim, SimConfig
-from mpc_pinn.world.wind import GaussianForce
 
 DT = 1.0 / 48.0
 H = 1.0 / 240.0

@@ -11,9 +11,9 @@ import pytest
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state
+from mpc_pinn.world.forces import LinearDrag, RotorDrag
 from mpc_pinn.world.plant import MassEvent, PlantConfig
 from mpc_pinn.world.scenario import WindEvent, load_scenario, shipped_scenarios
-from mpc_pinn.world.wind import LinearDrag, RotorDrag
 
 SHIPPED = list(shipped_scenarios())
 

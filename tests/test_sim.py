@@ -11,9 +11,10 @@ from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.experiments.modelcheck import plant_model_gap
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state, quat_to_rotmat
+from mpc_pinn.world.forces import LinearDrag, RotorDrag
 from mpc_pinn.world.plant import PlantConfig, ground_effect_ratio
 from mpc_pinn.world.simulator import QuadSim, SimConfig, pybullet_from_state, state_from_pybullet
-from mpc_pinn.world.wind import ConstantWind, LinearDrag, RotorDrag
+from mpc_pinn.world.wind import ConstantWind
 
 DT = 1.0 / 48.0
 H = 1.0 / 240.0

@@ -11,15 +11,17 @@ import pytest
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.world.dryden import DrydenTurbulence
-from mpc_pinn.world.wind import (
+from mpc_pinn.world.forces import (
     DEFAULT_DRAG_COEFFS,
     ROTOR_DRAG_COEFFS,
-    CompositeWind,
-    ConstantWind,
     GaussianForce,
-    Gust,
     LinearDrag,
     RotorDrag,
+)
+from mpc_pinn.world.wind import (
+    CompositeWind,
+    ConstantWind,
+    Gust,
     ScheduledWind,
     WindComponent,
 )

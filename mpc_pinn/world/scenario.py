@@ -81,6 +81,13 @@ from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
 from mpc_pinn.world.dryden import DrydenTurbulence
+from mpc_pinn.world.forces import (
+    DEFAULT_DRAG_COEFFS,
+    ROTOR_DRAG_COEFFS,
+    GaussianForce,
+    LinearDrag,
+    RotorDrag,
+)
 from mpc_pinn.world.plant import (
     BatterySag,
     GroundEffectConfig,
@@ -93,14 +100,9 @@ from mpc_pinn.world.sensors import SensorConfig, SensorFault, sample_interval_st
 from mpc_pinn.world.simulator import QuadSim, SimConfig
 from mpc_pinn.world.trajectories import TRAJECTORIES, Trajectory, make_trajectory
 from mpc_pinn.world.wind import (
-    DEFAULT_DRAG_COEFFS,
-    ROTOR_DRAG_COEFFS,
     CompositeWind,
     ConstantWind,
-    GaussianForce,
     Gust,
-    LinearDrag,
-    RotorDrag,
     ScheduledWind,
     make_wind_model,
 )
@@ -180,12 +182,12 @@ DRAG_KINDS = ("linear", "rotor")
 
 @dataclass(frozen=True)
 class DragConfig:
-    """Drag law turning airspeed into force (:mod:`mpc_pinn.world.wind`).
+    """Drag law turning airspeed into force (:mod:`mpc_pinn.world.forces`).
 
     Attributes:
         enabled: Apply drag at all (off reproduces a drag-free plant such as the paper's).
-        kind: ``"linear"`` (:class:`~mpc_pinn.world.wind.LinearDrag`: fixed coefficients) or
-            ``"rotor"`` (:class:`~mpc_pinn.world.wind.RotorDrag`: proportional to the summed
+        kind: ``"linear"`` (:class:`~mpc_pinn.world.forces.LinearDrag`: fixed coefficients) or
+            ``"rotor"`` (:class:`~mpc_pinn.world.forces.RotorDrag`: proportional to the summed
             rotor speed, as gym-pybullet-drones).
         coeffs: Linear body-frame drag coefficients, N·s/m (kind "linear").
         quadratic: Quadratic drag coefficient, N·s²/m² (kind "linear").

@@ -85,7 +85,7 @@ class WindVelocity(Protocol):
 
 
 class DragLaw(Protocol):
-    """Turns airspeed into force; see :class:`mpc_pinn.world.wind.LinearDrag`, ``RotorDrag``."""
+    """Turns airspeed into force; see :class:`mpc_pinn.world.forces.LinearDrag`, ``RotorDrag``."""
 
     def force(
         self, rotation: np.ndarray, airspeed_world: np.ndarray, thrusts: np.ndarray
@@ -94,7 +94,7 @@ class DragLaw(Protocol):
 
 
 class ForceDisturbance(Protocol):
-    """A direct random force; see :class:`mpc_pinn.world.wind.GaussianForce`."""
+    """A direct random force; see :class:`mpc_pinn.world.forces.GaussianForce`."""
 
     def reset(self, rng: np.random.Generator) -> None:
         """Re-seed."""
