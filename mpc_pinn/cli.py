@@ -147,7 +147,7 @@ def _progress_bar(total: int, desc: str, quiet: bool, **kwargs: Any) -> Any:
 
 def _fly(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.fly import fly, save_flight, settings_for
-    from mpc_pinn.experiments.output import check_output_dir, output_dir
+    from mpc_pinn.experiments.output import output_dir
 
     scenario, notes = _scenario(args.scenario, args.duration, args.seed, args.realtime)
     for note in notes:
