@@ -59,6 +59,7 @@ from mpc_pinn.learning.losses import (
     sample_collocation,
 )
 from mpc_pinn.learning.network import PINN, Structure
+from mpc_pinn.learning.windows import Reservoir, Windows
 from mpc_pinn.vehicle.state import NU
 
 log = logging.getLogger(__name__)
@@ -145,27 +146,6 @@ def make_learner(net: PINN, config: LearnerConfig) -> Learner:
     return ProcessLearner(net, config)
 
 
-class _Windows:
-    """Growable lists of data windows: k consecutive samples each, with targets (float64)."""
-
-    def __init__(self) -> None:
-        self.x: list[np.ndarray] = []  # (k, 13) states
-        self.u: list[np.ndarray] = []  # (k, nu): thrusts, then any context
-        self.target: list[np.ndarray] = []  # (13,) mean derivative target (y − x) / T
-        self.nominal: list[np.ndarray] = []  # (k, 13) nominal mean derivatives
-        self.first: list[int] = []  # stream index of the window's first sample
-
-    def __len__(self) -> int:
-        return len(self.x)
-
-    def tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """As float64 tensors: x (W, k, 13), u (W, k, nu), target (W, 13), nominal (W, k, 13)."""
-        return tuple(
-            torch.as_tensor(np.asarray(a), dtype=torch.float64)
-            for a in (self.x, self.u, self.target, self.nominal)
-        )
-
-
 def sample_refusal(
     x: np.ndarray, u: np.ndarray, y: np.ndarray, nu: int, config: LearnerConfig
 ) -> str:
@@ -186,51 +166,6 @@ def sample_refusal(
     if abs(np.linalg.norm(y[3:7]) - 1.0) > 1e-3:
         return "next quaternion not of unit norm"
     return ""
-
-
-class Reservoir:
-    """Bounded uniform sample of every window offered (reservoir sampling), as tensors.
-
-    Each stored window keeps its derivative target and its samples' nominal derivatives,
-    computed once when it is offered, so an update does not recompute them for the buffer.
-
-    Args:
-        capacity: Windows kept.
-        rng: Source of the replacement draws.
-        k: Samples per window.
-        nu: Input columns per sample (the thrusts, then any context).
-    """
-
-    def __init__(self, capacity: int, rng: np.random.Generator, k: int = 1, nu: int = NU) -> None:
-        self.capacity = capacity
-        self.rng = rng
-        self.seen = 0
-        f64 = torch.float64
-        self.x = torch.empty(0, k, 13, dtype=f64)
-        self.u = torch.empty(0, k, nu, dtype=f64)
-        self.target = torch.empty(0, 13, dtype=f64)
-        self.nominal = torch.empty(0, k, 13, dtype=f64)
-
-    def __len__(self) -> int:
-        return int(self.x.shape[0])
-
-    def extend(
-        self, x: torch.Tensor, u: torch.Tensor, target: torch.Tensor, nominal: torch.Tensor
-    ) -> None:
-        """Offer windows; each of the ``seen`` so far stays with probability capacity/seen."""
-        fill = min(self.capacity - len(self), x.shape[0])
-        if fill > 0:  # while not full, everything is kept: one concatenation
-            self.x = torch.cat((self.x, x[:fill]))
-            self.u = torch.cat((self.u, u[:fill]))
-            self.target = torch.cat((self.target, target[:fill]))
-            self.nominal = torch.cat((self.nominal, nominal[:fill]))
-            self.seen += fill
-        for i in range(max(fill, 0), x.shape[0]):
-            self.seen += 1
-            j = int(self.rng.integers(self.seen))
-            if j < self.capacity:
-                self.x[j], self.u[j] = x[i], u[i]
-                self.target[j], self.nominal[j] = target[i], nominal[i]
 
 
 @dataclass
@@ -317,7 +252,7 @@ class OnlineLearner(Learner):
         if replay_seed is not None:
             self._seed_replay(*(np.asarray(a, dtype=float) for a in replay_seed))
         self._recent: deque[tuple[np.ndarray, ...]] = deque(maxlen=self._k)
-        self._pending = _Windows()
+        self._pending = Windows()
         self._start = self._anchor = self._snapshot()
         self._candidate: _Candidate | None = None
         self._monitor = Monitor(c.gate_block, self._k, c.monitor_blocks, c.monitor_confidence)
@@ -411,7 +346,7 @@ class OnlineLearner(Learner):
         took. An update that fails (an exception in training) is counted as
         ``failed_updates``, logged the first time, and undone like a rejection.
         """
-        batch, self._pending = self._pending, _Windows()
+        batch, self._pending = self._pending, Windows()
         fresh = self._fresh
         tic = time.perf_counter()
         try:
@@ -482,7 +417,7 @@ class OnlineLearner(Learner):
         }
 
     # ------------------------------------------------------------------------------------------
-    def _update(self, batch: _Windows) -> None:
+    def _update(self, batch: Windows) -> None:
         """Test on the batch (gate and monitor), train on it, propose a candidate."""
         c = self.config
         tic = time.perf_counter()
