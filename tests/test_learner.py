@@ -15,14 +15,9 @@ from mpc_pinn.experiments.flights import fly
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.learning.dataset import Dataset
 from mpc_pinn.learning.gate import PairedBlocks, Trial
-from mpc_pinn.learning.learner import (
-    EmulatedLearner,
-    OnlineLearner,
-    ProcessLearner,
-    ThreadLearner,
-    make_learner,
-)
+from mpc_pinn.learning.learner import EmulatedLearner, OnlineLearner, make_learner
 from mpc_pinn.learning.network import PINN
+from mpc_pinn.learning.parallel import ProcessLearner, ThreadLearner
 from mpc_pinn.world.scenario import load_scenario
 
 FAST = {"iterations": 20, "batch_samples": 50}
@@ -444,7 +439,7 @@ def test_a_learner_process_that_dies_mid_flight_neither_hangs_nor_loses_the_run(
     code = """
 import numpy as np
 from mpc_pinn.learning.config import LearnerConfig
-from mpc_pinn.learning.learner import ProcessLearner
+from mpc_pinn.learning.parallel import ProcessLearner
 from mpc_pinn.learning.network import PINN
 if __name__ == "__main__":
     learner = ProcessLearner(PINN("residual"), LearnerConfig(batch_samples=10, iterations=2))
