@@ -90,7 +90,7 @@ def test_event_times_are_read_from_the_scenario() -> None:
 
 def test_prequential_predicts_each_sample_before_the_learner_sees_it() -> None:
     from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
-    from mpc_pinn.learning.learner import OnlineLearner
+    from mpc_pinn.learning.online import OnlineLearner
 
     data = fly_segment("endurance", 7, 3.0)
     assert data["x"].shape == (144, 13) and data["u"].shape == (144, 4)

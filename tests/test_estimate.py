@@ -10,7 +10,7 @@ import numpy as np
 from mpc_pinn.cli import main
 from mpc_pinn.experiments.estimate import run_estimate
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
-from mpc_pinn.learning.learner import LearnerConfig
+from mpc_pinn.learning.config import LearnerConfig
 
 
 def test_cli_train_writes_a_loadable_checkpoint(tmp_path: Path) -> None:

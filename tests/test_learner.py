@@ -14,9 +14,11 @@ from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.experiments.flights import fly
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.learning.dataset import Dataset
+from mpc_pinn.learning.emulated import EmulatedLearner
 from mpc_pinn.learning.gate import PairedBlocks, Trial
-from mpc_pinn.learning.learner import EmulatedLearner, OnlineLearner, make_learner
+from mpc_pinn.learning.learner import make_learner
 from mpc_pinn.learning.network import PINN
+from mpc_pinn.learning.online import OnlineLearner
 from mpc_pinn.learning.parallel import ProcessLearner, ThreadLearner
 from mpc_pinn.world.scenario import load_scenario
 

@@ -38,8 +38,8 @@ from mpc_pinn.experiments.flights import OFFLINE_TRAJECTORIES, fly, offline_flig
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.learning.dataset import Dataset
-from mpc_pinn.learning.learner import OnlineLearner
 from mpc_pinn.learning.network import PINN
+from mpc_pinn.learning.online import OnlineLearner
 from mpc_pinn.learning.training import velocity_errors
 from mpc_pinn.vehicle.state import quat_to_rotmat
 from mpc_pinn.world.scenario import Scenario, TrajectoryConfig, load_scenario

@@ -1,6 +1,6 @@
 """Parallel learners: the online learner in a worker thread or a child process.
 
-One loop (:func:`_serve`) runs the :class:`~mpc_pinn.learning.learner.OnlineLearner` in the
+One loop (:func:`_serve`) runs the :class:`~mpc_pinn.learning.online.OnlineLearner` in the
 worker; :class:`_ParallelLearner` is the controller's side of the messages, over two queues
 that :class:`ThreadLearner` and :class:`ProcessLearner` supply.
 """
@@ -22,8 +22,9 @@ import torch
 
 from mpc_pinn.errors import MpcPinnError
 from mpc_pinn.learning.config import LearnerConfig
-from mpc_pinn.learning.learner import Learner, OnlineLearner
+from mpc_pinn.learning.learner import Learner
 from mpc_pinn.learning.network import PINN
+from mpc_pinn.learning.online import OnlineLearner
 
 log = logging.getLogger(__name__)
 
