@@ -10,6 +10,7 @@ so ``import mpc_pinn`` loads neither torch nor PyBullet::
 
     log = mp.fly("square_real", "pinn-online-dob", seed=3)
     print(log.summary()["pos_rmse_m"], mp.controllers())
+    mp.register("pinn-offline-kalman", "pinn-offline", disturbance="kalman")  # a new recipe
 
 The layout (vehicle, world, control, learning, experiments, cli) is mapped in
 ``docs/ARCHITECTURE.md``.
@@ -30,6 +31,7 @@ _LAZY = {
     "sweep": "mpc_pinn.experiments.sweep:run_sweep",
     "load_scenario": "mpc_pinn.world.scenario:load_scenario",
     "controllers": "mpc_pinn.experiments.registry:names",
+    "register": "mpc_pinn.experiments.registry:register",
     "Log": "mpc_pinn.experiments.log:Log",
     "ResultTable": "mpc_pinn.experiments.sweep:ResultTable",
     "ConfigError": "mpc_pinn.errors:ConfigError",
@@ -43,6 +45,7 @@ __all__ = [
     "controllers",
     "fly",
     "load_scenario",
+    "register",
     "scenario_for",
     "settings_for",
     "sweep",
@@ -53,6 +56,7 @@ if TYPE_CHECKING:
     from mpc_pinn.experiments.fly import fly, scenario_for, settings_for
     from mpc_pinn.experiments.log import Log
     from mpc_pinn.experiments.registry import names as controllers
+    from mpc_pinn.experiments.registry import register
     from mpc_pinn.experiments.sweep import ResultTable
     from mpc_pinn.experiments.sweep import run_sweep as sweep
     from mpc_pinn.world.scenario import load_scenario

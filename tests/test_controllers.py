@@ -14,6 +14,15 @@ from mpc_pinn.world.scenario import load_scenario
 LEARNING = [
     n for n, e in CONTROLLERS.items() if "learner" in e.settings_class().__dataclass_fields__
 ]
+#: Position RMSE (m) each controller must hold on 3 s of square_wind: 1.5 times what it flew
+#: when set (pid 24.4 mm, nominal 28.3, dob 0.80, oracle 0.77, offset-free 0.94, pinn-offline
+#: 30.2, pinn-online and -adam 12.5, pinn-online-kf 4.3, the observer hybrids 0.53), so that a
+#: controller that loses its edge fails here, not only one that crashes.
+RMSE_LIMIT_M = {
+    "pid": 0.037, "nominal": 0.043, "dob": 0.0012, "oracle": 0.0012, "offset-free": 0.0014,
+    "pinn-offline": 0.046, "pinn-online": 0.019, "pinn-online-adam": 0.019,
+    "pinn-online-kf": 0.0065, "pinn-online-dob": 0.0008, "pinn-offline-dob": 0.0008,
+}  # fmt: skip
 
 
 @pytest.mark.parametrize("name", list(CONTROLLERS))
@@ -23,7 +32,7 @@ def test_every_registered_controller_flies(name: str) -> None:
     s = summarize(log)
     assert log.controller == name and log.n_steps == 144 and not log.crashed
     assert np.all((log.u >= 0) & (log.u <= CRAZYFLIE.max_thrust))
-    assert s["pos_rmse_m"] < 0.06  # the PID, the worst here, tracks to a few cm
+    assert s["pos_rmse_m"] < RMSE_LIMIT_M[name]
     assert log.provenance["controller"] == name and log.provenance["controller_config"]
     if name in LEARNING:
         assert s["learner_updates"] >= 5

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+import mpc_pinn as mp
 from mpc_pinn.control.mpc import (
     STATUS_NONFINITE_MODEL,
     STATUS_SINGULAR_MODEL,
@@ -23,7 +24,6 @@ from mpc_pinn.control.mpc import (
 from mpc_pinn.control.qp import STATUS_BAD_BOUNDS, MPCConfig, OSQPSettings
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.metrics import RECOVERED_M, position_error, summarize
-from mpc_pinn.experiments.registry import controller_class, resolve_settings
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.experiments.soak import soak
 from mpc_pinn.vehicle.params import CRAZYFLIE
@@ -124,33 +124,31 @@ def test_infeasible_constraints_fly_on_the_pid_fallback() -> None:
 
 
 def _fly(name: str, scenario: str, duration_s: float, overrides=None, wrap=None):
-    """Fly controller ``name`` (optionally subclassed by ``wrap``); its log and summary."""
-    sc = load_scenario(scenario).with_overrides(duration_s=duration_s)
-    cls = controller_class(name)
-    settings = resolve_settings(name, sc, dict(overrides or {}))
-    log = run(sc, partial(wrap(cls) if wrap else cls, settings=settings))
-    return log, summarize(log)
+    """Fly controller ``name`` (``wrap``: called with it once built); its log and summary."""
+    log = mp.fly(scenario, name, duration_s=duration_s, overrides=overrides, on_build=wrap)
+    return log, log.summary()
 
 
 def _corrupting(how: str, at_s: float):
-    """A wrapper that breaks the weights the controller flies with at ``at_s`` (s)."""
+    """A hook that breaks the weights the controller flies with at ``at_s`` (s)."""
 
-    def wrap(cls):
-        class Corrupted(cls):
-            def step(self, t: float, x: np.ndarray) -> np.ndarray:
-                if abs(t - at_s) < 1e-9:
-                    net = self.pinn.net
-                    gen = torch.Generator().manual_seed(1)
-                    with torch.no_grad():
-                        for p in net.parameters():
-                            if how == "nan":
-                                p.fill_(float("nan"))
-                            else:  # noise: still finite, confidently wrong
-                                p.add_(0.3 * torch.randn(p.shape, generator=gen))
-                    self.pinn.set_network(net)
-                return super().step(t, x)
+    def wrap(ctl) -> None:
+        step, pinn = ctl.step, ctl.learned.pinn
 
-        return Corrupted
+        def corrupted(t: float, x: np.ndarray) -> np.ndarray:
+            if abs(t - at_s) < 1e-9:
+                net = pinn.net
+                gen = torch.Generator().manual_seed(1)
+                with torch.no_grad():
+                    for p in net.parameters():
+                        if how == "nan":
+                            p.fill_(float("nan"))
+                        else:  # noise: still finite, confidently wrong
+                            p.add_(0.3 * torch.randn(p.shape, generator=gen))
+                pinn.set_network(net)
+            return step(t, x)
+
+        ctl.step = corrupted
 
     return wrap
 
@@ -185,32 +183,31 @@ def test_confidently_wrong_weights_are_caught_by_their_predictions_not_the_crash
 
 
 def _garbage_burst(first: int, last: int):
-    """A wrapper feeding the learner garbage from sample ``first`` to ``last``: NaN, inf,
+    """A hook feeding the learner garbage from sample ``first`` to ``last``: NaN, inf,
     absurd speeds (each a tenth), and plausible-looking outliers (the rest)."""
 
-    def wrap(cls):
-        class Fed(cls):
-            k = -1
-            rng = np.random.default_rng(0)
+    def wrap(ctl) -> None:
+        sample_of, count, rng = ctl.learned.sample, [-1], np.random.default_rng(0)
 
-            def _learning_sample(self, transition):
-                sample = super()._learning_sample(transition)
-                self.k += 1
-                if not first <= self.k < last:
-                    return sample
-                y = sample.x_next.copy()
-                kind = self.k % 10
-                if kind == 0:
-                    y[7] = np.nan
-                elif kind == 1:
-                    y[8] = np.inf
-                elif kind == 2:
-                    y[9] = 50.0  # m/s
-                else:
-                    y[7:10] += self.rng.normal(0.0, 2.0, 3)
-                return dataclasses.replace(sample, x_next=y)
+        def fed(transition, d_share):
+            sample = sample_of(transition, d_share)
+            count[0] += 1
+            k = count[0]
+            if not first <= k < last:
+                return sample
+            y = sample.x_next.copy()
+            kind = k % 10
+            if kind == 0:
+                y[7] = np.nan
+            elif kind == 1:
+                y[8] = np.inf
+            elif kind == 2:
+                y[9] = 50.0  # m/s
+            else:
+                y[7:10] += rng.normal(0.0, 2.0, 3)
+            return dataclasses.replace(sample, x_next=y)
 
-        return Fed
+        ctl.learned.sample = fed
 
     return wrap
 
@@ -241,9 +238,8 @@ def _with(scenario: str, duration_s: float, **changes):
 
 
 def _fly_scenario(name: str, sc):
-    settings = resolve_settings(name, sc)
-    log = run(sc, partial(controller_class(name), settings=settings))
-    return log, summarize(log)
+    log = mp.fly(sc, name)
+    return log, log.summary()
 
 
 def test_fault_events_are_read_from_a_scenario_file_and_bad_ones_refused(tmp_path) -> None:

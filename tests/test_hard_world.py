@@ -10,8 +10,8 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
+import mpc_pinn as mp
 from mpc_pinn.control.controller import Transition
-from mpc_pinn.control.offset_free import OffsetFreeController
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments import runner as runner_module
@@ -164,13 +164,8 @@ def test_offset_free_estimates_a_constant_force_and_removes_the_offset() -> None
         {"duration_s": 8.0, "trajectory": {"kind": "hover"}, "drag": {"enabled": False},
          "force": {"sigma_n": 0.0, "mean_n": force}}
     )  # fmt: skip
-    built: list[OffsetFreeController] = []
-
-    def factory(*args: Any) -> OffsetFreeController:
-        built.append(OffsetFreeController(*args))
-        return built[-1]
-
-    log = run(sc, factory)
+    built: list[Any] = []
+    log = mp.fly(sc, "offset-free", on_build=built.append)
     d_hat = built[0].disturbance()
     np.testing.assert_allclose(d_hat, np.asarray(force) / 0.027, atol=0.01)
     nominal = summarize(run(sc, controller_factory("nominal")))
@@ -198,23 +193,22 @@ def test_every_shipped_scenario_flies_briefly(name: str) -> None:
         assert not log.crashed, (name, controller, log.crash_reason)
 
 
+#: Position RMSE (m) each controller must hold on 4 s of square_real (seed 0): 1.5 times what
+#: it flew when set (pid 30.4 mm, nominal 55.2, dob 16.6, oracle 18.1, offset-free 21.4,
+#: pinn-offline 55.2, pinn-online and -adam 26.8, pinn-online-kf 14.1, pinn-online-dob 12.5,
+#: pinn-offline-dob 19.6).
+REAL_RMSE_LIMIT_M = {
+    "pid": 0.046, "nominal": 0.083, "dob": 0.025, "oracle": 0.027, "offset-free": 0.032,
+    "pinn-offline": 0.083, "pinn-online": 0.040, "pinn-online-adam": 0.040,
+    "pinn-online-kf": 0.021, "pinn-online-dob": 0.019, "pinn-offline-dob": 0.029,
+}  # fmt: skip
+
+
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_every_controller_flies_the_realistic_square(name: str) -> None:
-    sc = load_scenario("square_real").with_overrides(duration_s=4.0)
-    settings = resolve_settings(name, sc, _deterministic(name))
-    s = summarize(run(sc, controller_factory(name, settings)))
+    s = mp.fly("square_real", name, duration_s=4.0).summary()
     assert not s["crashed"], s["crash_reason"]
-    assert s["pos_rmse_m"] < 0.15
-
-
-def _deterministic(name: str) -> dict[str, Any]:
-    keys = CONTROLLERS[name].settings_class().__dataclass_fields__
-    out: dict[str, Any] = {}
-    if "mpc" in keys:
-        out["mpc.osqp.time_limit_s"] = 0.0
-    if "learner" in keys:
-        out["learner.latency_steps"] = 1
-    return out
+    assert s["pos_rmse_m"] < REAL_RMSE_LIMIT_M[name]
 
 
 def test_seed_ranges_are_parsed_and_bad_ones_refused() -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mpc_pinn.control.controller import Transition
-from mpc_pinn.control.mpc import DOBController, MPCController, MPCSettings, nominal_model
+from mpc_pinn.control.mpc import MPCController, MPCSettings, nominal_model
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.control.prediction import (
     MotorEstimate,
@@ -22,6 +22,7 @@ from mpc_pinn.control.qp import LTVQP, MPCConfig, MPCWeights, OSQPSettings
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.lagcheck import grid, lag_check
 from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.registry import make_controller
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.vehicle.dynamics_casadi import ca_plant
 from mpc_pinn.vehicle.motors import MotorLag
@@ -238,7 +239,7 @@ def test_mpc_keeps_its_motor_estimate_and_the_observer_predicts_with_it() -> Non
     plain = MPCController(Hover(), CRAZYFLIE, DT)
     assert plain.motor is None and plain.model.nx == 13 and plain.qp.nx == 13
     assert plain.qp.pattern is None
-    ctl = DOBController(Hover(), params, DT)
+    ctl = make_controller("dob", Hover(), params, DT)
     assert isinstance(ctl.model, MotorStateModel) and ctl.qp.nx == 17
     assert ctl.qp.pattern is not None  # the motor states' known zeros left out of the QP
     assert ctl.model.base is plain.model  # one compiled rigid-body model for every constant
@@ -251,13 +252,13 @@ def test_mpc_keeps_its_motor_estimate_and_the_observer_predicts_with_it() -> Non
     # A transition exactly as the augmented model predicts it leaves d̂ at zero ...
     z = np.r_[x, params.hover_input()]
     x_next = ctl.model.step(z, u)[:13]
-    ctl.observe(Transition(0.0, x, u, x_next, np.zeros(3)))
+    ctl.observe(Transition(0.0, x, u, x_next))
     np.testing.assert_allclose(ctl.disturbance(), 0.0, rtol=0, atol=1e-12)
     # ... where the command alone (no lag) predicts another velocity: a large spurious d̂.
     no_lag = plain.model.step(x, u)[7:10]
     assert np.abs(no_lag - x_next[7:10]).max() / DT > 1e-2
     np.testing.assert_allclose(
-        ctl.effective_thrust(Transition(0.0, x, u, x_next, np.zeros(3))),
+        ctl.effective_thrust(Transition(0.0, x, u, x_next)),
         LAG.mean(params.hover_input(), u),
         rtol=1e-15,
     )
@@ -302,24 +303,25 @@ class RecordingLearner:
 
 def test_the_learner_gets_the_effective_thrust_with_motor_states() -> None:
     from mpc_pinn.learning.config import PINNOnlineDOBSettings
-    from mpc_pinn.learning.pinn_mpc import PINNOnlineDOBController
 
     params = CrazyflieParams(motor_tau_s=0.05)
     sync = dataclasses.replace(PINNOnlineDOBSettings().learner, mode="sync")
-    ctl = PINNOnlineDOBController(Hover(), params, DT, PINNOnlineDOBSettings(learner=sync))
-    ctl.learner.close()
-    ctl.learner = RecordingLearner()
-    assert isinstance(ctl.model, MotorStateModel) and ctl.model.base is ctl.pinn
+    settings = PINNOnlineDOBSettings(learner=sync)
+    ctl = make_controller("pinn-online-dob", Hover(), params, DT, settings)
+    ctl.learned.learner.close()
+    ctl.learned.learner = RecordingLearner()
+    pinn = ctl.learned.pinn
+    assert isinstance(ctl.model, MotorStateModel) and ctl.model.base is pinn
     x = make_state(pos=[0.1, 0.0, 1.0], vel=[0.0, 0.2, 0.0])
     ctl.reset(0.0, x)
     f0 = params.hover_input() + np.array([0.01, -0.01, 0.005, 0.0])
     ctl.motor.set(f0)
     u = ctl.step(0.0, x)
-    x_next = ctl.pinn.step(x, LAG.mean(f0, u)) + np.r_[np.zeros(7), 0.01, 0.0, 0.0, np.zeros(3)]
-    ctl._d_hat = np.array([0.2, 0.0, 0.0])
-    share = ctl._e[:13] @ ctl._d_hat
-    ctl.observe(Transition(0.0, x, u, x_next, np.zeros(3)))
-    ((_, got_u, got_next),) = ctl.learner.samples
+    x_next = pinn.step(x, LAG.mean(f0, u)) + np.r_[np.zeros(7), 0.01, 0.0, 0.0, np.zeros(3)]
+    ctl.disturbance_part._d_hat = np.array([0.2, 0.0, 0.0])
+    share = ctl.model.disturbance_matrix[:13] @ ctl.disturbance()
+    ctl.observe(Transition(0.0, x, u, x_next))
+    ((_, got_u, got_next),) = ctl.learned.learner.samples
     np.testing.assert_allclose(got_u, LAG.mean(f0, u), rtol=1e-15)
     assert np.abs(got_u - u).max() > 1e-4  # the command itself is not what acted
     np.testing.assert_array_equal(got_next, x_next - share)
@@ -500,17 +502,17 @@ def test_pinn_online_with_motor_context_learns_from_the_motor_estimate() -> None
 
 def test_the_motor_context_is_the_estimate_at_the_start_of_the_step_it_belongs_to() -> None:
     from mpc_pinn.learning.config import PINNOnlineSettings
-    from mpc_pinn.learning.pinn_mpc import PINNOnlineController
 
     params = CrazyflieParams(motor_tau_s=0.05)
     settings = PINNOnlineSettings(
         learner=dataclasses.replace(PINNOnlineSettings().learner, mode="sync"),
         pinn=dataclasses.replace(PINNOnlineSettings().pinn, motor_context=True),
     )
-    ctl = PINNOnlineController(Hover(), params, DT, settings)
-    ctl.learner.close()
-    ctl.learner = RecordingLearner()
-    assert ctl.pinn.nu == 8 and ctl.model.base is ctl.pinn
+    ctl = make_controller("pinn-online", Hover(), params, DT, settings)
+    ctl.learned.learner.close()
+    ctl.learned.learner = recorder = RecordingLearner()
+    pinn = ctl.learned.pinn
+    assert pinn.nu == 8 and ctl.model.base is pinn
     x = make_state(pos=[0.1, 0.0, 1.0], vel=[0.0, 0.2, 0.0])
     ctl.reset(0.0, x)
     ctl.motor.set(params.hover_input() + np.array([0.01, -0.01, 0.005, 0.0]))
@@ -519,9 +521,9 @@ def test_the_motor_context_is_the_estimate_at_the_start_of_the_step_it_belongs_t
         starts.append(ctl.motor.thrust.copy())  # what the MPC's model state holds now
         np.testing.assert_array_equal(ctl.model_state(x)[13:], starts[-1])
         u = ctl.step(k * DT, x)
-        x_next = ctl.pinn.step(x, np.r_[LAG.mean(starts[-1], u), starts[-1]])
-        ctl.observe(Transition(k * DT, x, u, x_next, np.zeros(3)))
-        got_u = ctl.learner.samples[-1][1]
+        x_next = pinn.step(x, np.r_[LAG.mean(starts[-1], u), starts[-1]])
+        ctl.observe(Transition(k * DT, x, u, x_next))
+        got_u = recorder.samples[-1][1]
         np.testing.assert_array_equal(got_u[4:], starts[-1])  # the context: f at the start
         np.testing.assert_allclose(got_u[:4], LAG.mean(starts[-1], u), rtol=1e-15)
         x = x_next

@@ -13,15 +13,14 @@ import scipy.sparse as sp
 from mpc_pinn.control.mpc import (
     FALLBACK_PID,
     FALLBACK_SHIFTED,
-    DOBController,
     MPCController,
     MPCSettings,
-    OracleController,
     nominal_model,
 )
 from mpc_pinn.control.prediction import PredictionModel
 from mpc_pinn.control.qp import LTVQP, MPCConfig, MPCWeights, OSQPSettings, QPSolution
 from mpc_pinn.experiments.metrics import summarize
+from mpc_pinn.experiments.registry import controller_factory
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state
@@ -270,8 +269,8 @@ def test_nominal_mpc_tracks_the_default_paths(name: str, limit_m: float) -> None
 def test_observer_and_oracle_remove_the_steady_wind_offset() -> None:
     sc = load_scenario("square_wind").with_overrides(duration_s=6.0)
     rmse = {
-        c.name: summarize(run(sc, c))["pos_rmse_m"]
-        for c in (MPCController, DOBController, OracleController)
+        name: summarize(run(sc, controller_factory(name)))["pos_rmse_m"]
+        for name in ("nominal", "dob", "oracle")
     }
     assert rmse["nominal"] > 0.02  # the wind pushes the nominal MPC off by centimetres
     # Measured: nominal 32.6 mm, dob 0.64 mm, oracle 0.62 mm; a twentieth leaves 2.5 times that.

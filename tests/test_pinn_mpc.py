@@ -17,6 +17,7 @@ from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.control.qp import MPCConfig, OSQPSettings
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.flights import fly
+from mpc_pinn.experiments.registry import controller_factory
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.learning.checkpoint import load_checkpoint, save_checkpoint, shipped_checkpoint
 from mpc_pinn.learning.config import (
@@ -29,7 +30,6 @@ from mpc_pinn.learning.config import (
 )
 from mpc_pinn.learning.network import PINN
 from mpc_pinn.learning.pinn_model import PINNModel
-from mpc_pinn.learning.pinn_mpc import PINNController, PINNOnlineController
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.scenario import load_scenario, scenario_from_dict
 
@@ -135,7 +135,7 @@ def test_residual_pinn_with_zero_output_flies_exactly_like_the_nominal_mpc(
     cfg = MPCConfig(osqp=OSQPSettings(time_limit_s=0.0))
     nominal = run(sc, partial(MPCController, settings=MPCSettings(mpc=cfg)), **fly_params)
     pinn_settings = PINNSettings(mpc=cfg, pinn=PINNConfig(checkpoint=str(ckpt)))
-    pinn = run(sc, partial(PINNController, settings=pinn_settings), **fly_params)
+    pinn = run(sc, controller_factory("pinn-offline", pinn_settings), **fly_params)
     assert not nominal.crashed and nominal.n_steps == 144
     np.testing.assert_array_equal(pinn.x, nominal.x)
     np.testing.assert_array_equal(pinn.u, nominal.u)
@@ -146,13 +146,13 @@ def test_closed_loop_learning_is_deterministic_in_sync_mode() -> None:
     cfg = LearnerConfig(batch_samples=25, iterations=20, mode="emulated", latency_steps=2, seed=4)
     mpc = MPCConfig(osqp=OSQPSettings(time_limit_s=0.0))  # as above: no hiccup-driven fallback
     settings = PINNOnlineSettings(mpc=mpc, learner=cfg)
-    make = partial(PINNOnlineController, settings=settings)
+    make = controller_factory("pinn-online", settings)
     a, b = run(sc, make), run(sc, make)
     assert a.controller_summary["learner_updates"] >= 3
     assert a.controller_summary["learner_applied"] >= 1
     np.testing.assert_array_equal(a.x, b.x)
     other = replace(settings, learner=replace(cfg, seed=5))
-    c = run(sc, partial(PINNOnlineController, settings=other))
+    c = run(sc, controller_factory("pinn-online", other))
     assert np.abs(c.x - a.x).max() > 0
 
 
@@ -163,7 +163,7 @@ def test_online_pinn_removes_most_of_the_steady_wind_offset() -> None:
     )
     nominal = run(sc, MPCController)
     fixed = PINNOnlineSettings(learner=replace(loop_learner_config(), latency_steps=3))
-    online = run(sc, partial(PINNOnlineController, settings=fixed))
+    online = run(sc, controller_factory("pinn-online", fixed))
     late = slice(-96, None)  # the last two seconds
     err = lambda log: np.linalg.norm(log.x[late, 0:3] - log.x_ref[late, 0:3], axis=1).mean()  # noqa: E731
     assert err(nominal) > 0.02  # the steady push: centimetres off
@@ -172,11 +172,9 @@ def test_online_pinn_removes_most_of_the_steady_wind_offset() -> None:
 
 
 def test_frozen_pinn_with_observer_removes_the_wind_offset_without_learning() -> None:
-    from mpc_pinn.learning.pinn_mpc import PINNOfflineDOBController
-
     sc = load_scenario("square_wind").with_overrides(duration_s=5.0)
     nominal = run(sc, MPCController)
-    hybrid = run(sc, PINNOfflineDOBController)
+    hybrid = run(sc, controller_factory("pinn-offline-dob"))
     assert "learner_updates" not in hybrid.controller_summary
     err = lambda log: np.linalg.norm(log.x[96:, 0:3] - log.x_ref[96:, 0:3], axis=1).mean()  # noqa: E731
     assert err(hybrid) < 0.1 * err(nominal)
@@ -185,24 +183,24 @@ def test_frozen_pinn_with_observer_removes_the_wind_offset_without_learning() ->
 @pytest.mark.parametrize("observer_in_target", [True, False])
 def test_hybrid_learns_the_step_less_the_observers_share(observer_in_target: bool) -> None:
     from mpc_pinn.control.controller import Transition
-    from mpc_pinn.learning.pinn_mpc import PINNOnlineDOBController
+    from mpc_pinn.experiments.registry import make_controller
     from mpc_pinn.vehicle.params import CRAZYFLIE
     from mpc_pinn.world.trajectories import Hover
 
     sync = replace(PINNOnlineDOBSettings().learner, mode="sync")
     settings = PINNOnlineDOBSettings(learner=sync, observer_in_target=observer_in_target)
-    ctl = PINNOnlineDOBController(Hover(), CRAZYFLIE, 1 / 48, settings)
+    ctl = make_controller("pinn-online-dob", Hover(), CRAZYFLIE, 1 / 48, settings)
     x = np.r_[0.0, 0.0, 1.0, 1.0, np.zeros(9)]
     u = np.full(4, CRAZYFLIE.hover_thrust)
     x_next = ctl.model.step(x, u) + np.r_[np.zeros(7), 0.01, 0.0, 0.0, np.zeros(3)]
-    ctl._d_hat = np.array([0.2, 0.0, 0.0])  # what the MPC predicted with
-    share = ctl._e @ ctl._d_hat
-    ctl.observe(Transition(0.0, x, u, x_next, np.zeros(3)))
+    ctl.disturbance_part._d_hat = np.array([0.2, 0.0, 0.0])  # what the MPC predicted with
+    share = ctl.model.disturbance_matrix @ ctl.disturbance()
+    ctl.observe(Transition(0.0, x, u, x_next))
     # The learner keeps the sample until its window is full: its one-step target (y − x) / T.
-    (_, _, target, _, _) = ctl.learner._recent[-1]
+    (_, _, target, _, _) = ctl.learned.learner._recent[-1]
     want = x_next - share if observer_in_target else x_next
     np.testing.assert_allclose(x + target * ctl.dt, want, rtol=0, atol=1e-15)
-    assert np.abs(share).max() > 1e-3 and not np.allclose(ctl._d_hat, 0.2)  # the observer moved
+    assert np.abs(share).max() > 1e-3 and not np.allclose(ctl.disturbance(), 0.2)  # it moved
 
 
 def test_the_two_time_scale_controller_adapts_its_output_layer_every_window() -> None:
@@ -267,11 +265,14 @@ def test_a_pinn_controller_hands_its_networks_correction_to_the_estimator(name: 
         x = make_state(pos=np.array([0.0, 0.0, 1.0]), vel=np.array([2.0, -1.0, 0.5]))
         u = CRAZYFLIE.hover_input()
         accel, _ = ctrl.model_correction(x, u)
-        change = (ctrl.pinn.step(x, u) - ctrl.pinn.nominal.step(x, u))[VEL] / sc.sim.dt
+        pinn = ctrl.learned.pinn
+        change = (pinn.step(x, u) - pinn.nominal.step(x, u))[VEL] / sc.sim.dt
         # The shipped network's correction at 2.3 m/s: small (m/s²), not zero.
         assert np.abs(change).max() > 1e-4
         np.testing.assert_allclose(accel - ctrl.disturbance(), change, rtol=1e-12, atol=1e-12)
-        ctrl.pinn.nominal_only = True  # on the guard's fallback: no correction of the network
+        ctrl.learned.pinn.nominal_only = (
+            True  # on the guard's fallback: no correction of the network
+        )
         accel, _ = ctrl.model_correction(x, u)
         np.testing.assert_allclose(accel, ctrl.disturbance(), atol=1e-15)
     finally:

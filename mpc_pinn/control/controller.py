@@ -8,14 +8,17 @@ sees the simulator. The runner calls, each control step::
     controller.observe(transition)       # the step's estimated outcome, for learning / observers
 
 Per-step numbers a controller wants logged come from :meth:`Controller.step_info`, run totals
-from :meth:`Controller.summary`.
+from :meth:`Controller.summary`. The plant's true states reach only a controller that declares
+it needs them (:attr:`Controller.needs_truth`: the oracle), as :attr:`Transition.truth`;
+diagnostics that compare a controller's models with the truth are :class:`Probe` objects the
+controller offers and the runner feeds.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -31,28 +34,57 @@ _CHUNK = 480
 
 
 @dataclass(frozen=True)
+class Truth:
+    """What the simulator knows of a step and a real vehicle does not.
+
+    Attributes:
+        x: The plant's true state at the step's start (13,).
+        x_next: The plant's true state one control period later (13,).
+        external_force: The true mean disturbance force over the step, world, N (3,).
+    """
+
+    x: np.ndarray
+    x_next: np.ndarray
+    external_force: np.ndarray
+
+
+@dataclass(frozen=True)
 class Transition:
-    """One control step's outcome as the runner saw it.
+    """One control step's outcome as the controller sees it.
 
     Attributes:
         t: Time at the start of the step, s.
         x: Estimated state at ``t`` (the estimator's, as the controller got it).
         u: Thrusts commanded over the step, N.
         x_next: Estimated state one control period later.
-        external_force: The simulator's true mean disturbance force over the step, world, N.
-            Only oracle baselines may read it: a real vehicle has no such measurement.
-        x_true: The plant's true state at ``t`` (None where the runner does not give it).
-            Only oracle baselines may read it.
-        x_true_next: The plant's true state one control period later (oracles only).
+        truth: The plant's true states and force, given only to a controller whose
+            :attr:`~Controller.needs_truth` is true (None for every other).
     """
 
     t: float
     x: np.ndarray
     u: np.ndarray
     x_next: np.ndarray
-    external_force: np.ndarray
-    x_true: np.ndarray | None = None
-    x_true_next: np.ndarray | None = None
+    truth: Truth | None = None
+
+
+class Probe(Protocol):
+    """A diagnostic of a controller's models against the truth, fed by the runner.
+
+    The runner calls :meth:`observe` after each step, before the controller's ``observe``,
+    and logs what it returns; the controller itself never sees the truth through it.
+    """
+
+    #: The per-step keys :meth:`observe` returns.
+    keys: tuple[str, ...]
+
+    def observe(self, transition: Transition, truth: Truth) -> dict[str, float]:
+        """Numbers of the step just flown."""
+        ...
+
+    def summary(self) -> dict[str, Any]:
+        """Totals over the run."""
+        ...
 
 
 class ReferenceWindow:
@@ -109,6 +141,8 @@ class Controller(ABC):
     name: ClassVar[str] = "controller"
     #: The settings dataclass (``--set KEY=VALUE`` names its dotted fields).
     Settings: ClassVar[type] = NoSettings
+    #: Whether :meth:`observe` is given the plant's true states (``Transition.truth``).
+    needs_truth: bool = False
 
     def __init__(
         self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
@@ -152,6 +186,10 @@ class Controller(ABC):
 
     def observe(self, transition: Transition) -> None:
         """Take the outcome of the last step (default: ignore it)."""
+
+    def probes(self) -> list[Probe]:
+        """Diagnostics against the truth the runner should feed (default: none)."""
+        return []
 
     def step_info(self) -> dict[str, float]:
         """Numbers about the last ``step`` to log (same keys every step)."""

@@ -1,8 +1,10 @@
-"""MPC controllers: the nominal-model MPC and its disturbance-observer and oracle baselines.
+"""The MPC: one controller, composed of a prediction model, disturbance handling and a learner.
 
-All three share one :class:`~mpc_pinn.control.qp.LTVQP` code path (same QP, weights, horizon); they
-differ only in the prediction model and in the external acceleration d added to the affine term
-of every stage (``c_k += E d``, see :mod:`mpc_pinn.control.prediction`).
+Every registered MPC (``nominal``, ``dob``, ``oracle``, ``offset-free``, the ``pinn-*``) is this
+class with other parts (:mod:`mpc_pinn.control.parts`): one :class:`~mpc_pinn.control.qp.LTVQP`
+code path (same QP, weights, horizon), differing only in the prediction model, the external
+acceleration d added to the affine term of every stage (``c_k += E d``, see
+:mod:`mpc_pinn.control.prediction`), and what learns from the flight.
 
 Motor states: when the controller's parameters have a motor time constant
 (``params.motor_tau_s > 0``), the prediction model is wrapped in a
@@ -27,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -35,8 +36,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mpc_pinn.control.controller import Controller, ReferenceWindow, Transition
-from mpc_pinn.control.estimator import Estimator
+from mpc_pinn.control.controller import Controller, Probe, ReferenceWindow, Transition
+from mpc_pinn.control.estimator import Estimator, EstimatorConfig
+from mpc_pinn.control.parts import (
+    DisturbancePart,
+    LearnedPart,
+    NoDisturbance,
+    ObserverConfig,
+    OffsetFreeConfig,
+)
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.control.prediction import (
     MotorEstimate,
@@ -49,7 +57,7 @@ from mpc_pinn.control.qp import LTVQP, MPCConfig, QPSolution
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.motors import MotorLag
 from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NU, NX, VEL
+from mpc_pinn.vehicle.state import NU, NX
 from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
@@ -83,28 +91,6 @@ def linearisation_fault(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> str | No
     return None
 
 
-#: Observer gain L per step of every controller with the disturbance observer (``dob`` and the
-#: PINN hybrids alike), chosen by ``mpc-pinn ablation`` on tuning seeds for the noise-free
-#: scenarios (docs/previous_learner.md). Noisy measurements need a smaller gain: L·σ_v/dt of
-#: velocity noise σ_v passes into the estimate.
-DEFAULT_OBSERVER_GAIN = 0.9
-
-
-@dataclass(frozen=True)
-class ObserverConfig:
-    """The disturbance observer of ``dob`` and the PINN hybrids.
-
-    Attributes:
-        gain: Observer gain L per step, in (0, 1]: d̂ ← (1 − L) d̂ + L a_resid.
-    """
-
-    gain: float = DEFAULT_OBSERVER_GAIN
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.gain) and 0 < self.gain <= 1):
-            raise ConfigError(f"ObserverConfig.gain must be in (0, 1], got {self.gain!r}")
-
-
 @dataclass(frozen=True)
 class MPCSettings:
     """Settings of ``nominal`` and ``oracle``: the MPC's.
@@ -136,6 +122,17 @@ class DOBSettings(MPCSettings):
     """
 
     observer: ObserverConfig = field(default_factory=ObserverConfig)
+
+
+@dataclass(frozen=True)
+class OffsetFreeSettings(MPCSettings):
+    """Settings of ``offset-free``: the MPC's and the disturbance model's.
+
+    Attributes:
+        offset_free: The disturbance states of the Kalman filter.
+    """
+
+    offset_free: OffsetFreeConfig = field(default_factory=OffsetFreeConfig)
 
 
 def nominal_model(
@@ -172,24 +169,28 @@ def motor_lag(params: CrazyflieParams, dt: float, substeps: int) -> MotorLag | N
 
 
 class MPCController(Controller):
-    """LTV-MPC with the nominal model (registry name ``nominal``).
+    """The LTV-MPC, composed of parts (registry name ``nominal`` with the default parts).
 
-    Subclasses change what the MPC assumes by overriding :meth:`disturbance` (an external
-    acceleration, m/s², added as ``E d`` to every stage's affine term) and learn from the
-    measured outcome in :meth:`observe`; :meth:`predict_transition` is the model's prediction of
-    the last step, motor states included, for an observer to compare with the measurement.
+    Each step it linearises its prediction model along the last plan shifted by one step,
+    adds the disturbance part's d̂ to every stage (``c_k += E d̂``), solves the QP and sends its
+    first input (a real-time iteration). After the step the learned part (if any) judges and
+    learns, and the disturbance part observes.
 
     Args:
         trajectory: Reference trajectory.
         params: Vehicle parameters; ``params.motor_tau_s > 0`` adds motor states.
         dt: Control period, s.
-        settings: Settings (:class:`MPCSettings`, or a subclass's); None: the defaults.
+        settings: Settings (:class:`MPCSettings`, or a recipe's subclass); None: the defaults.
         model: Prediction model with 13 states (wrapped with motor states if the parameters
             have a motor lag) or a :class:`MotorStateModel` (used as it is, its lag the
-            controller's); default the nominal model of ``settings.mpc.integrator``.
+            controller's); default the learned part's model, else the nominal model of
+            ``settings.mpc.integrator``.
+        disturbance: Disturbance handling (:mod:`mpc_pinn.control.parts`); default none.
+        learned: A learned model with its learner and guard (:class:`LearnedPart`), or None.
+        name: The controller's name (a registry name; default ``nominal``).
     """
 
-    name: ClassVar[str] = "nominal"
+    name: str = "nominal"
     Settings: ClassVar[type] = MPCSettings
 
     def __init__(
@@ -199,11 +200,22 @@ class MPCController(Controller):
         dt: float,
         settings: MPCSettings | None = None,
         model: PredictionModel | None = None,
+        *,
+        disturbance: DisturbancePart | None = None,
+        learned: LearnedPart | None = None,
+        name: str | None = None,
     ) -> None:
+        if name is not None:
+            self.name = name
         super().__init__(trajectory, params, dt, settings)
         self.config: MPCConfig = self.settings.mpc
         self._model_estimator: Estimator | None = None
+        self.learned = learned
+        self.disturbance_part = disturbance if disturbance is not None else NoDisturbance()
+        self.needs_truth = self.disturbance_part.needs_truth
         c = self.config
+        if model is None and learned is not None:
+            model = learned.model
         base = model or nominal_model(params, dt, c.integrator, c.model_substeps, c.horizon, c.jit)
         self.model: PredictionModel = with_motor_states(
             base, motor_lag(params, dt, c.model_substeps)
@@ -225,14 +237,18 @@ class MPCController(Controller):
         self._fallback_pid = PIDController(trajectory, params, dt)
         self._ref = ReferenceWindow(trajectory, params, dt)
         self._e = np.asarray(self.model.disturbance_matrix)
+        self.disturbance_part.bind(self._e, dt, params.mass, self.name)
         self._info = {
             "lin_ms": 0.0, "qp_ms": 0.0, "qp_iter": 0.0, "qp_ok": 1.0, "fallback": 0.0,
         }  # fmt: skip
+        self._info |= self.disturbance_part.info()
         self.reset(0.0, np.zeros(NX))
+        if learned is not None:
+            learned.bind(self)  # last: a settings error above leaves no learner running
 
     # -------------------------------------------------------------------------------------------
     def reset(self, t0: float, x0: np.ndarray) -> None:
-        """Forget the plan, the warm start and the counters."""
+        """Forget the plan, the warm start, the disturbance estimate and the counters."""
         self._plan_us: np.ndarray | None = None
         self._plan_xs: np.ndarray | None = None
         self._plan_age = 0
@@ -241,6 +257,7 @@ class MPCController(Controller):
         self._fallback_pid.reset(t0, x0)
         if self.motor is not None:
             self.motor.reset()
+        self.disturbance_part.reset()
         self._counts = {
             "fallback_shifted": 0, "fallback_pid": 0, "qp_failures": 0, "qp_inaccurate": 0,
         }  # fmt: skip
@@ -249,8 +266,12 @@ class MPCController(Controller):
         self.last_failure = ""
 
     def disturbance(self) -> np.ndarray:
-        """External acceleration d (m/s², world) assumed over the horizon; zero here."""
-        return np.zeros(3)
+        """External acceleration d (m/s², world) assumed over the horizon: the part's d̂."""
+        return self.disturbance_part.estimate()
+
+    def estimator_config(self, config: EstimatorConfig) -> EstimatorConfig:
+        """The estimator the disturbance part flies with (the scenario's, or a Kalman filter)."""
+        return self.disturbance_part.estimator_config(config)
 
     def model_state(self, x: np.ndarray) -> np.ndarray:
         """The model's state for the state ``x`` (13,) the controller got: x, then f̂ if any."""
@@ -281,6 +302,8 @@ class MPCController(Controller):
 
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
         """One real-time iteration: linearise along the shifted plan, solve the QP, act."""
+        if self.learned is not None:
+            self.learned.before_step(t)
         n = self.config.horizon
         x_ref, u_ff = self._ref.window(t, n + 1)
         tic = time.perf_counter()
@@ -310,11 +333,14 @@ class MPCController(Controller):
             self.motor.advance(u)
         if self._model_estimator is not None:
             self._model_estimator.set_model_correction(*self.model_correction(x, u))
+        if self.learned is not None:
+            self.learned.after_step(t, self.last_failure)
         return u
 
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the estimator to hand it the model's correction (``estimator_model``)."""
         self._model_estimator = estimator if self.settings.estimator_model else None
+        self.disturbance_part.attach(estimator, self.settings.estimator_model)
 
     def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What this controller's model adds to the nominal one over the period just planned.
@@ -324,10 +350,37 @@ class MPCController(Controller):
             u: The thrusts commanded for the period, N, (4,).
 
         Returns:
-            Acceleration (world, m/s², (3,)) and angular acceleration (body, rad/s², (3,)):
-            here the assumed disturbance :meth:`disturbance` and no angular part.
+            Acceleration (world, m/s², (3,)) and angular acceleration (body, rad/s², (3,)): the
+            assumed disturbance (where the estimator does not hold it itself), plus the learned
+            model's change.
         """
-        return self.disturbance(), np.zeros(3)
+        accel, alpha = self.disturbance_part.estimator_share(), np.zeros(3)
+        if self.learned is None:
+            return accel, alpha
+        d_accel, d_alpha = self.learned.correction(x, u)
+        return accel + d_accel, alpha + d_alpha
+
+    def observe(self, transition: Transition) -> None:
+        """The learned part judges the step, the disturbance part observes it, the learner learns.
+
+        The learner's sample is taken before the disturbance estimate moves (a hybrid learns
+        against the d̂ it predicted with).
+        """
+        sample = None
+        if self.learned is not None:
+            self.learned.judge(transition)
+            share = None
+            if getattr(self.settings, "observer_in_target", False):
+                share = self._e[:NX] @ self.disturbance()
+            sample = self.learned.sample(transition, share)
+        self.disturbance_part.observe(transition, self.predict_transition)
+        self._info |= self.disturbance_part.info()
+        if self.learned is not None:
+            self.learned.learn(sample)
+
+    def probes(self) -> list[Probe]:
+        """The learned part's diagnostics against the truth, if any."""
+        return self.learned.probes() if self.learned is not None else []
 
     def _linearisation_points(
         self, z: np.ndarray, x_ref: np.ndarray, u_ff: np.ndarray
@@ -384,107 +437,26 @@ class MPCController(Controller):
             log.debug("%s", message)
 
     def step_info(self) -> dict[str, float]:
-        """Linearisation and QP times (ms), iterations, success, fallback kind of the last step."""
-        return dict(self._info)
+        """Linearisation and QP times (ms), iterations, success, fallback kind of the last step.
+
+        Also the disturbance part's and the learned part's numbers.
+        """
+        info = dict(self._info)
+        if self.learned is not None:
+            info |= self.learned.step_info()
+        return info
 
     def summary(self) -> dict[str, Any]:
-        """Fallback and failure counts over the run."""
+        """Fallback and failure counts over the run, and the learned part's totals."""
         out: dict[str, Any] = dict(self._counts)
         out["fallbacks"] = self._counts["fallback_shifted"] + self._counts["fallback_pid"]
         out["qp_failure_status"] = dict(self._fail_status)
         out["horizon"] = self.config.horizon
+        if self.learned is not None:
+            out |= self.learned.summary()
         return out
 
-
-class DOBController(MPCController):
-    """The nominal MPC made offset-free by a disturbance observer (registry name ``dob``).
-
-    After each step the observer compares the measured velocity with the model's prediction
-    (which already includes the current estimate d̂) and moves d̂ by a fraction ``gain`` of the
-    acceleration it implies::
-
-        d̂ ← d̂ + L (v_meas − v_pred) / dt  =  (1 − L) d̂ + L a_resid
-
-    i.e. a first-order low-pass of the residual acceleration a_resid the nominal model failed to
-    predict, with time constant −dt / ln(1 − L) (see :data:`DEFAULT_OBSERVER_GAIN`).
-
-    Args:
-        trajectory: Reference trajectory.
-        params: Vehicle parameters.
-        dt: Control period, s.
-        settings: Settings with an ``observer`` (:class:`DOBSettings`); None: the defaults.
-        model: Prediction model.
-    """
-
-    name: ClassVar[str] = "dob"
-    Settings: ClassVar[type] = DOBSettings
-
-    def __init__(
-        self,
-        trajectory: Trajectory,
-        params: CrazyflieParams,
-        dt: float,
-        settings: DOBSettings | None = None,
-        model: PredictionModel | None = None,
-    ) -> None:
-        self._d_hat = np.zeros(3)
-        super().__init__(trajectory, params, dt, settings, model)
-        self.gain = self.settings.observer.gain
-        self._info["d_hat_x"] = self._info["d_hat_y"] = self._info["d_hat_z"] = 0.0
-
-    def reset(self, t0: float, x0: np.ndarray) -> None:
-        """Also zero the disturbance estimate."""
-        super().reset(t0, x0)
-        self._d_hat = np.zeros(3)
-
-    def disturbance(self) -> np.ndarray:
-        """The current estimate d̂, m/s²."""
-        return self._d_hat
-
-    def observe(self, transition: Transition) -> None:
-        """Update d̂ from the measured velocity (the true force is not read)."""
-        pred = self.predict_transition(transition) + self._e[:NX] @ self._d_hat
-        innovation = transition.x_next[VEL] - pred[VEL]
-        self._d_hat = self._d_hat + self.gain * innovation / self.dt
-        self._info.update(d_hat_x=self._d_hat[0], d_hat_y=self._d_hat[1], d_hat_z=self._d_hat[2])
-
-
-class OracleController(MPCController):
-    """The nominal MPC told the true disturbance (registry name ``oracle``).
-
-    After each step it reads the plant's true states (only an oracle may) and computes the
-    acceleration its own model failed to predict over the step, from the true start state, the
-    command and its motor estimate::
-
-        d = (v_true_next − v_model(x_true, u)) / dt
-
-    and holds d over the whole horizon. In the ideal world that is the true external force
-    over the mass (drag and any direct force: the model is the plant); where the plant is not
-    the model it is everything the model misses (mass and motor errors, ground effect, drag),
-    free of sensor noise and lag. In the ideal world that bounds what knowing the disturbance
-    is worth to this MPC; where the state is estimated it is no bound: the MPC still flies on
-    the estimate, whose filter predicts with the nominal model, and controllers with a better
-    estimate (``offset-free``, the hybrids) beat it. Without the true states (a caller other
-    than the runner) it falls back to the simulator's true external force over the mass.
-    """
-
-    name: ClassVar[str] = "oracle"
-
-    def reset(self, t0: float, x0: np.ndarray) -> None:
-        """Also forget the last disturbance."""
-        super().reset(t0, x0)
-        self._accel = np.zeros(3)
-
-    def disturbance(self) -> np.ndarray:
-        """The last step's true unmodelled acceleration, m/s²."""
-        return self._accel
-
-    def observe(self, transition: Transition) -> None:
-        """Read the plant's true states (only an oracle may)."""
-        if transition.x_true is None or transition.x_true_next is None:
-            self._accel = np.asarray(transition.external_force) / self.params.mass
-            return
-        truth = dataclasses.replace(transition, x=transition.x_true, x_next=transition.x_true_next)
-        missed = transition.x_true_next[VEL] - self.predict_transition(truth)[VEL]
-        # E's velocity rows map a held acceleration to the velocity change (dt · I here).
-        self._accel = np.linalg.solve(self._e[VEL], missed)
+    def close(self) -> None:
+        """Stop the learner's worker, if any."""
+        if self.learned is not None:
+            self.learned.close()

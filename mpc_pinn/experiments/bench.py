@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
-from functools import partial
 from typing import Any
 
 import casadi as ca
@@ -26,7 +25,6 @@ from mpc_pinn.experiments.fly import fly
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY
 from mpc_pinn.experiments.metrics import control_period_ms
 from mpc_pinn.experiments.registry import check_overrides, resolve_settings
-from mpc_pinn.experiments.runner import run
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
 ProgressFn = Callable[[str], None]
@@ -108,18 +106,16 @@ def _record_qps(scenario: Scenario, settings: MPCSettings) -> tuple[list[np.ndar
     store: list[np.ndarray] = []
     fresh: list[LTVQP] = []
 
-    class Recorder(MPCController):
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
-            solve = self.qp.solve
-            self.qp.solve = lambda p: (store.append(p.copy()), solve(p))[1]
-            # The same shape (motor states, if the scenario's model has them), set up anew.
-            c, model = self.config, self.model
-            pattern = model.jacobian_pattern if isinstance(model, MotorStateModel) else None
-            fresh.append(LTVQP(self.params, c.horizon, c.weights, c.floor_z, c.osqp,
-                               nx=model.nx, pattern=pattern))  # fmt: skip
+    def record(ctl: MPCController) -> None:
+        solve = ctl.qp.solve
+        ctl.qp.solve = lambda p: (store.append(p.copy()), solve(p))[1]  # type: ignore[method-assign]
+        # The same shape (motor states, if the scenario's model has them), set up anew.
+        c, model = ctl.config, ctl.model
+        pattern = model.jacobian_pattern if isinstance(model, MotorStateModel) else None
+        fresh.append(LTVQP(ctl.params, c.horizon, c.weights, c.floor_z, c.osqp,
+                           nx=model.nx, pattern=pattern))  # fmt: skip
 
-    run(scenario, partial(Recorder, settings=settings))
+    fly(scenario, "nominal", settings=settings, on_build=record)  # type: ignore[arg-type]
     return store, fresh[0]
 
 
@@ -186,25 +182,21 @@ def bench_qp_backends(
 
 
 def _record_horizons(scenario: Scenario, settings: Any) -> tuple[Any, list[tuple[np.ndarray, ...]]]:
-    """Fly ``pinn-offline``; its controller and every (xs, us) its MPC linearised along."""
-    from mpc_pinn.learning.pinn_mpc import PINNController
-
+    """Fly ``pinn-offline``; its learned part and every (xs, us) its MPC linearised along."""
     store: list[tuple[np.ndarray, ...]] = []
-    built: list[PINNController] = []
+    built: list[Any] = []
 
-    class Recorder(PINNController):
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
-            built.append(self)
-            linearize = self.pinn.linearize
+    def record(ctl: Any) -> None:
+        built.append(ctl.learned)
+        linearize = ctl.learned.pinn.linearize
 
-            def record(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
-                store.append((xs.copy(), us.copy()))
-                return linearize(xs, us)
+        def recorded(xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, ...]:
+            store.append((xs.copy(), us.copy()))
+            return linearize(xs, us)
 
-            self.pinn.linearize = record  # type: ignore[method-assign]
+        ctl.learned.pinn.linearize = recorded
 
-    run(scenario, partial(Recorder, settings=settings))
+    fly(scenario, "pinn-offline", settings=settings, on_build=record)
     return built[0], store
 
 

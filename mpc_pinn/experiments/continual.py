@@ -64,18 +64,17 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, MpcPinnError
-from mpc_pinn.experiments.fly import scenario_for
+from mpc_pinn.experiments.fly import fly, scenario_for
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error
 from mpc_pinn.experiments.output import output_dir, write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import (
     check_overrides,
-    controller_class,
     entry,
     resolve_settings,
 )
-from mpc_pinn.experiments.runner import check_scenario, run
+from mpc_pinn.experiments.runner import check_scenario
 from mpc_pinn.experiments.stats import bootstrap_mean_ci, paired
 from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
 from mpc_pinn.files import atomic_path
@@ -664,16 +663,25 @@ def _arm_learns(runs: Sequence[dict[str, Any]], arm: str) -> bool:
 
 
 class _Recorder:
-    """Mixin for a controller: remembers each step as its learner would be given it."""
+    """A probe: remembers each step as a learner would be given it, and its true states."""
 
-    recorded: list[tuple[np.ndarray, ...]]
+    keys: tuple[str, ...] = ()
 
-    def observe(self, transition: Any) -> None:
-        thrust_of = getattr(self, "effective_thrust", None)
+    def __init__(self, controller: Any) -> None:
+        self.controller = controller
+        self.recorded: list[tuple[np.ndarray, ...]] = []
+
+    def observe(self, transition: Any, truth: Any) -> dict[str, float]:
+        """Keep (x, the thrust that acted, x_next, the true x and x_next)."""
+        thrust_of = getattr(self.controller, "effective_thrust", None)
         thrust = transition.u if thrust_of is None else thrust_of(transition)
         self.recorded.append((transition.x, np.asarray(thrust, dtype=float), transition.x_next,
-                              transition.x_true, transition.x_true_next))  # fmt: skip
-        super().observe(transition)  # type: ignore[misc]
+                              truth.x, truth.x_next))  # fmt: skip
+        return {}
+
+    def summary(self) -> dict[str, Any]:
+        """Nothing to add to the run's summary."""
+        return {}
 
 
 def fly_segment(
@@ -694,22 +702,18 @@ def fly_segment(
         MpcPinnError: The flight crashed (a stream needs every sample).
     """
     sc, _ = scenario_for(scenario, duration_s=duration_s, seed=seed)
-    cls = controller_class(controller)
     wanted = dict(overrides or {})
     settings_cls = entry(controller).settings_class()
     settings = resolve_settings(
         controller, sc, {k: v for k, v in wanted.items() if has_key(settings_cls, k)}
     )
-    made: list[Any] = []
+    made: list[_Recorder] = []
 
-    def factory(traj: Any, params: Any, dt: float) -> Any:
-        recording = type(f"Recording{cls.__name__}", (_Recorder, cls), {})
-        ctrl = recording(traj, params, dt, settings)
-        ctrl.recorded = []
-        made.append(ctrl)
-        return ctrl
+    def recorder(ctl: Any) -> _Recorder:
+        made.append(_Recorder(ctl))
+        return made[0]
 
-    log = run(sc, factory)
+    log = fly(sc, controller, settings=settings, probes=[recorder])
     if log.crashed:
         raise MpcPinnError(f"stream flight {sc.name} seed {seed} crashed: {log.crash_reason}")
     rec = made[0].recorded

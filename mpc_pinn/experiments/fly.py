@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,7 +27,7 @@ from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.defaults import FLY_CONTROLLER
 
 if TYPE_CHECKING:
-    from mpc_pinn.control.controller import Controller
+    from mpc_pinn.control.controller import Controller, Probe
     from mpc_pinn.experiments.log import Log
     from mpc_pinn.experiments.runner import ProgressFn
     from mpc_pinn.vehicle.params import CrazyflieParams
@@ -112,6 +112,7 @@ def fly(
     params: CrazyflieParams | None = None,
     progress: ProgressFn | None = None,
     on_build: Callable[[Controller], None] | None = None,
+    probes: Sequence[Callable[[Controller], Probe]] = (),
 ) -> Log:
     """Fly ``scenario`` with the registered ``controller``; the flight's Log.
 
@@ -130,6 +131,10 @@ def fly(
         params: The controllers' vehicle parameters, if not the scenario's ``[model]``.
         progress: Called after every control step with (steps done, steps, sim time s).
         on_build: Called with the controller once it is built (to watch its learner, say).
+        probes: Each called with the controller once built, giving a
+            :class:`~mpc_pinn.control.controller.Probe` the runner feeds the plant's true
+            states after every step (the controller never sees them); what a probe returns is
+            logged per step and its summary added to the run's.
 
     Returns:
         The Log: true, measured and estimated states, commands, timing, and the controller's
@@ -160,7 +165,7 @@ def fly(
             on_build(built)
             return built
 
-    return run(sc, factory, params=params, progress=progress)
+    return run(sc, factory, params=params, progress=progress, probes=probes)
 
 
 def save_flight(

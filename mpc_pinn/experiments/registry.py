@@ -1,8 +1,10 @@
-"""The controllers by name, imported only when built, and their settings from outside the code.
+"""The controllers by name: recipes of parts, imported only when built, and their settings.
 
-Each entry names the controller class and its settings dataclass by import path, so listing the
-names (``mpc-pinn --help``) imports nothing, checking a ``--set`` key imports only the settings
-modules (none imports torch), and flying ``pid`` or ``nominal`` never imports torch.
+Every MPC is one :class:`~mpc_pinn.control.mpc.MPCController` composed of parts (a prediction
+model, disturbance handling, a learner); a name is a :class:`Recipe` of them, with a settings
+dataclass named by import path, so listing the names (``mpc-pinn --help``) imports nothing heavy,
+checking a ``--set`` key imports only the settings modules (none imports torch), and flying
+``pid`` or ``nominal`` never imports torch. :func:`register` adds a recipe of one's own.
 
 Settings come, in this order, from the controller's defaults, the scenario's ``[controller]``
 table (keys a controller does not have are skipped for it), its ``[controllers.NAME]`` table
@@ -13,14 +15,16 @@ table (keys a controller does not have are skipped for it), its ``[controllers.N
 from __future__ import annotations
 
 import importlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from enum import StrEnum
 from functools import partial
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
+from mpc_pinn.control.parts import DisturbanceKind
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.tables import apply_overrides, flatten, has_key, valid_keys
+from mpc_pinn.tables import apply_overrides, claim, flatten, has_key, valid_keys
 
 if TYPE_CHECKING:
     from mpc_pinn.control.controller import Controller
@@ -29,29 +33,122 @@ if TYPE_CHECKING:
     from mpc_pinn.world.trajectories import Trajectory
 
 
+class ModelKind(StrEnum):
+    """A recipe's prediction model."""
+
+    NOMINAL = "nominal"
+    """The nominal dynamics (CasADi, exact Jacobians)."""
+    PINN = "pinn"
+    """A physics-informed network from a checkpoint (``pinn.checkpoint``)."""
+
+
+class LearnerKind(StrEnum):
+    """What a recipe's learned model learns with (``learner.cbp`` picks CBP or plain Adam)."""
+
+    NONE = "none"
+    """Nothing: the model stays as built."""
+    ONLINE = "online"
+    """The online learner (``learner.*``): continual backprop, or plain Adam."""
+    HEAD = "head"
+    """The online learner slowly, and the output layer by a Kalman filter every step."""
+
+
+#: ``(trajectory, params, dt, settings) -> PredictionModel``: a prediction model of a user's.
+ModelFactory = Callable[..., Any]
+
+
 @dataclass(frozen=True)
-class Entry:
-    """One registered controller.
+class Recipe:
+    """One registered controller: its settings and the parts it is composed of.
 
     Attributes:
         name: Registry name (``--controller NAME``).
-        controller: ``module:Class`` of the controller.
-        settings: ``module:Class`` of its settings dataclass (a module without torch).
+        settings: ``module:Class`` of its settings dataclass (a module without torch), or
+            the class itself.
         summary: One line on what it is.
+        model: The prediction model (:class:`ModelKind`), or a factory of a user's
+            ``(trajectory, params, dt, settings) -> PredictionModel``. Ignored by ``pid``.
+        disturbance: Disturbance handling (:class:`~mpc_pinn.control.parts.DisturbanceKind`).
+        learner: What learns (:class:`LearnerKind`; needs a ``pinn`` model).
+        controller: ``module:Class`` of a controller that is not the composed MPC (the PID),
+            or "" for the MPC.
     """
 
     name: str
-    controller: str
-    settings: str
-    summary: str
+    settings: str | type
+    summary: str = ""
+    model: ModelKind | str | ModelFactory = ModelKind.NOMINAL
+    disturbance: DisturbanceKind | str = DisturbanceKind.NONE
+    learner: LearnerKind | str = LearnerKind.NONE
+    controller: str = ""
 
-    def controller_class(self) -> type[Controller]:
-        """The controller class (imports its module)."""
-        return _load(self.controller)
+    def __post_init__(self) -> None:
+        if not callable(self.model):
+            object.__setattr__(self, "model", _member(ModelKind, self.model, "model", self.name))
+        object.__setattr__(
+            self,
+            "disturbance",
+            _member(DisturbanceKind, self.disturbance, "disturbance", self.name),
+        )
+        object.__setattr__(
+            self, "learner", _member(LearnerKind, self.learner, "learner", self.name)
+        )
+        if self.learner is not LearnerKind.NONE and self.model is not ModelKind.PINN:
+            raise ConfigError(
+                f"recipe {self.name!r}: learner {self.learner.value!r} needs the 'pinn' model, "
+                f"got {self.model!r}"
+            )
 
     def settings_class(self) -> type:
         """The settings dataclass (imports its module, never torch)."""
-        return _load(self.settings)
+        return _load(self.settings) if isinstance(self.settings, str) else self.settings
+
+    def build(
+        self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
+    ) -> Controller:
+        """The controller of this recipe (``settings`` None: the settings class's defaults)."""
+        cls = self.settings_class()
+        if settings is None:
+            settings = cls()
+        if not isinstance(settings, cls):
+            raise ConfigError(
+                f"controller {self.name!r} takes {cls.__name__} settings, got "
+                f"{type(settings).__name__}"
+            )
+        if self.controller:
+            return _load(self.controller)(trajectory, params, dt, settings)
+        from mpc_pinn.control.mpc import MPCController
+        from mpc_pinn.control.parts import disturbance_part
+
+        model, learned = None, None
+        if callable(self.model):
+            model = self.model(trajectory, params, dt, settings)
+        elif self.model is ModelKind.PINN:
+            from mpc_pinn.learning.pinn_mpc import LearnedModel
+
+            learned = LearnedModel(
+                settings, dt, learn=self.learner is not LearnerKind.NONE,
+                head=self.learner is LearnerKind.HEAD, name=self.name,
+            )  # fmt: skip
+        disturbance = disturbance_part(self.disturbance, settings)
+        try:
+            return MPCController(
+                trajectory, params, dt, settings, model,
+                disturbance=disturbance, learned=learned, name=self.name,
+            )  # fmt: skip
+        except BaseException:
+            if learned is not None:
+                learned.close()
+            raise
+
+
+def _member(enum: type[StrEnum], value: Any, what: str, name: str) -> Any:
+    try:
+        return enum(value)
+    except ValueError:
+        raise ConfigError(
+            f"recipe {name!r}: {what} must be one of {[m.value for m in enum]}, got {value!r}"
+        ) from None
 
 
 def _load(target: str) -> Any:
@@ -60,36 +157,100 @@ def _load(target: str) -> Any:
 
 
 _C, _L = "mpc_pinn.control", "mpc_pinn.learning"
-#: Every controller, by registry name.
-CONTROLLERS: dict[str, Entry] = {
-    e.name: e
-    for e in (
-        Entry("pid", f"{_C}.pid:PIDController", f"{_C}.pid:PIDSettings",
-              "cascaded geometric PID with feed-forward"),
-        Entry("nominal", f"{_C}.mpc:MPCController", f"{_C}.mpc:MPCSettings",
-              "LTV-MPC with the nominal model"),
-        Entry("dob", f"{_C}.mpc:DOBController", f"{_C}.mpc:DOBSettings",
-              "the nominal MPC with a disturbance observer"),
-        Entry("oracle", f"{_C}.mpc:OracleController", f"{_C}.mpc:MPCSettings",
-              "the nominal MPC told the true disturbance (a reference, not flyable)"),
-        Entry("offset-free", f"{_C}.offset_free:OffsetFreeController",
-              f"{_C}.offset_free:OffsetFreeSettings",
-              "the nominal MPC with disturbance states in the Kalman filter"),
-        Entry("pinn-offline", f"{_L}.pinn_mpc:PINNController", f"{_L}.config:PINNSettings",
-              "MPC with the frozen offline PINN"),
-        Entry("pinn-online", f"{_L}.pinn_mpc:PINNOnlineController",
-              f"{_L}.config:PINNOnlineSettings", "PINN-MPC learning online with CBP"),
-        Entry("pinn-online-adam", f"{_L}.pinn_mpc:PINNOnlineAdamController",
-              f"{_L}.config:PINNOnlineAdamSettings", "PINN-MPC learning online with plain Adam"),
-        Entry("pinn-online-kf", f"{_L}.pinn_mpc:PINNOnlineKFController",
-              f"{_L}.config:PINNOnlineKFSettings",
-              "slow CBP features, output layer by a Kalman filter"),
-        Entry("pinn-online-dob", f"{_L}.pinn_mpc:PINNOnlineDOBController",
-              f"{_L}.config:PINNOnlineDOBSettings", "learning PINN-MPC with the observer"),
-        Entry("pinn-offline-dob", f"{_L}.pinn_mpc:PINNOfflineDOBController",
-              f"{_L}.config:PINNOfflineDOBSettings", "frozen PINN-MPC with the observer"),
+_OBS, _KF, _ORACLE = DisturbanceKind.OBSERVER, DisturbanceKind.KALMAN, DisturbanceKind.ORACLE
+_PINN, _ONLINE, _HEAD = ModelKind.PINN, LearnerKind.ONLINE, LearnerKind.HEAD
+#: Every controller, by registry name: a recipe of parts each.
+CONTROLLERS: dict[str, Recipe] = {
+    r.name: r
+    for r in (
+        Recipe("pid", f"{_C}.pid:PIDSettings", "cascaded geometric PID with feed-forward",
+               controller=f"{_C}.pid:PIDController"),
+        Recipe("nominal", f"{_C}.mpc:MPCSettings", "LTV-MPC with the nominal model"),
+        Recipe("dob", f"{_C}.mpc:DOBSettings", "the nominal MPC with a disturbance observer",
+               disturbance=_OBS),
+        Recipe("oracle", f"{_C}.mpc:MPCSettings",
+               "the nominal MPC told the true disturbance (a reference, not flyable)",
+               disturbance=_ORACLE),
+        Recipe("offset-free", f"{_C}.mpc:OffsetFreeSettings",
+               "the nominal MPC with disturbance states in the Kalman filter", disturbance=_KF),
+        Recipe("pinn-offline", f"{_L}.config:PINNSettings", "MPC with the frozen offline PINN",
+               model=_PINN),
+        Recipe("pinn-online", f"{_L}.config:PINNOnlineSettings",
+               "PINN-MPC learning online with CBP", model=_PINN, learner=_ONLINE),
+        Recipe("pinn-online-adam", f"{_L}.config:PINNOnlineAdamSettings",
+               "PINN-MPC learning online with plain Adam", model=_PINN, learner=_ONLINE),
+        Recipe("pinn-online-kf", f"{_L}.config:PINNOnlineKFSettings",
+               "slow CBP features, output layer by a Kalman filter", model=_PINN, learner=_HEAD),
+        Recipe("pinn-online-dob", f"{_L}.config:PINNOnlineDOBSettings",
+               "learning PINN-MPC with the observer", model=_PINN, disturbance=_OBS,
+               learner=_ONLINE),
+        Recipe("pinn-offline-dob", f"{_L}.config:PINNOfflineDOBSettings",
+               "frozen PINN-MPC with the observer", model=_PINN, disturbance=_OBS),
     )
 }  # fmt: skip
+#: The shipped recipes' names (the ones a user registers come after them).
+SHIPPED = tuple(CONTROLLERS)
+
+
+def register(
+    name: str,
+    base: str | None = None,
+    *,
+    settings: str | type | None = None,
+    model: ModelKind | str | ModelFactory | None = None,
+    disturbance: DisturbanceKind | str | None = None,
+    learner: LearnerKind | str | None = None,
+    summary: str = "",
+    replace: bool = False,
+) -> Recipe:
+    """Register a controller of your own: a recipe of parts, flown by name like any other.
+
+    Start from the recipe ``base`` and change some of its parts, e.g. the frozen PINN with
+    the Kalman disturbance states, or the observer MPC with a network of your own::
+
+        mp.register("pinn-offline-kalman", "pinn-offline", disturbance="kalman")
+        mp.register("dob-greybox", "dob", model=lambda traj, params, dt, s: my_model(dt))
+
+    A part's settings come from the recipe's settings class where it has them (``observer``,
+    ``offset_free``), else from the part's defaults; ``--set`` and scenario tables reach the
+    keys the settings class has.
+
+    Args:
+        name: The new name (letters, digits, ``-``, ``_``, ``.``, ``+``).
+        base: A registered recipe to start from (default: ``nominal``'s parts).
+        settings: The settings class (default: the base's).
+        model: The prediction model replacing the base's (:class:`ModelKind`, or a factory).
+        disturbance: Disturbance handling replacing the base's.
+        learner: What learns, replacing the base's (:class:`LearnerKind`).
+        summary: One line on what it is.
+        replace: Allow replacing another definition under ``name``.
+
+    Returns:
+        The registered recipe.
+
+    Raises:
+        ConfigError: A bad name or part, an unknown base, or ``name`` taken (without
+            ``replace``); a shipped name can never be replaced.
+    """
+    if not (name and all(ch.isalnum() or ch in "-_.+" for ch in name)):
+        raise ConfigError(
+            f"register: a controller name is letters, digits, -, _, . or +, got {name!r}"
+        )
+    if name in SHIPPED:
+        raise ConfigError(f"register: {name!r} is a shipped controller; choose another name")
+    start = entry(base) if base is not None else CONTROLLERS["nominal"]
+    if start.controller:
+        raise ConfigError(f"register: {base!r} is not an MPC recipe; its parts cannot change")
+    recipe = Recipe(
+        name,
+        settings if settings is not None else start.settings,
+        summary or f"{start.name} with other parts",
+        model if model is not None else start.model,
+        disturbance if disturbance is not None else start.disturbance,
+        learner if learner is not None else start.learner,
+    )
+    claim(CONTROLLERS, name, recipe, replace, "register")
+    return recipe
 
 
 #: The settings a flight that emulates real time (``[sim] realtime = true``) flies with, where
@@ -128,7 +289,7 @@ def names() -> list[str]:
     return list(CONTROLLERS)
 
 
-def entry(name: str) -> Entry:
+def entry(name: str) -> Recipe:
     """The registered controller ``name``, or a ConfigError listing the names."""
     try:
         return CONTROLLERS[name]
@@ -136,11 +297,6 @@ def entry(name: str) -> Entry:
         raise ConfigError(
             f"unknown controller {name!r}; available: {', '.join(CONTROLLERS)}"
         ) from None
-
-
-def controller_class(name: str) -> type[Controller]:
-    """The controller class registered as ``name`` (imports its module)."""
-    return entry(name).controller_class()
 
 
 def check_overrides(overrides: Mapping[str, Any], names: Iterable[str], source: str) -> None:
@@ -212,9 +368,9 @@ def make_controller(
     settings: Any = None,
 ) -> Controller:
     """Build the registered controller ``name`` (``settings`` None: its defaults)."""
-    return controller_class(name)(trajectory, params, dt, settings)
+    return entry(name).build(trajectory, params, dt, settings)
 
 
 def controller_factory(name: str, settings: Any = None) -> partial[Controller]:
     """``(trajectory, params, dt) -> controller`` for the runner, with these settings."""
-    return partial(controller_class(name), settings=settings)
+    return partial(entry(name).build, settings=settings)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from mpc_pinn.control.controller import Controller, Transition
+from mpc_pinn.control.controller import Controller, Probe, Transition, Truth
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig, make_estimator
 from mpc_pinn.errors import ConfigError, InputError, Interrupted
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log, LogBuilder
@@ -42,6 +42,7 @@ def run(
     controller_factory: Callable[..., Controller],
     params: CrazyflieParams | None = None,
     progress: ProgressFn | None = None,
+    probes: Sequence[Callable[[Controller], Probe]] = (),
 ) -> Log:
     """Fly ``scenario`` with a controller built by ``controller_factory(traj, params, dt)``.
 
@@ -52,7 +53,12 @@ def run(
 
         y = sensor.read(t);  x̂ = estimator.update(t, y);  u = controller.step(t, x̂)
         estimator.command(t, u);  plant steps (the sensor samples every physics step)
-        controller.observe(Transition(t, x̂, u, x̂_next, true external force))
+        probes.observe(transition, truth);  controller.observe(Transition(t, x̂, u, x̂_next))
+
+    The plant's true states and force reach the controller (``Transition.truth``) only if it
+    declares :attr:`~mpc_pinn.control.controller.Controller.needs_truth` (the oracle); the
+    controller's probes and those made by ``probes`` (each called with the controller once
+    built: diagnostics against the truth) get them from the runner instead.
 
     The run stops early if the vehicle crashes or the controller returns an invalid command;
     either way the returned Log holds every step flown (true state, measurement, estimate,
@@ -85,7 +91,8 @@ def run(
             f"controller {controller.name!r} reports a step_info key the runner writes: "
             f"{sorted({ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys))}"
         )
-    info_keys = (*info_keys, ESTIMATE_KEY, OBSERVE_KEY)
+    probes = [*controller.probes(), *(make(controller) for make in probes)]
+    info_keys = (*info_keys, *(k for p in probes for k in p.keys), ESTIMATE_KEY, OBSERVE_KEY)
     rec = LogBuilder(n, info_keys)
     rec.t[:] = t_grid
     rec.x_ref[:] = x_ref_all
@@ -137,14 +144,15 @@ def run(
                 for i, x_sub in enumerate(info.states):
                     sensor.sample(t + (i + 1) * h, x_sub)
                 x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
+                truth = Truth(x, x_next, info.external_force)
+                transition = Transition(t, x_hat, np.asarray(u, float), x_hat_next,
+                                        truth if controller.needs_truth else None)  # fmt: skip
+                for probe in probes:  # before observe: the models as they flew the step
+                    for key, value in probe.observe(transition, truth).items():
+                        rec.info[key][k] = value
                 tic = time.perf_counter()
                 try:
-                    controller.observe(
-                        Transition(
-                            t, x_hat, np.asarray(u, float), x_hat_next, info.external_force,
-                            x_true=x, x_true_next=x_next,
-                        )
-                    )  # fmt: skip
+                    controller.observe(transition)
                 except Exception as err:  # as for step: the run ends, the log is kept
                     crash_reason = (
                         f"controller {controller.name!r} failed to observe: "
@@ -176,6 +184,8 @@ def run(
         summary = controller.summary() | {
             f"estimator_{key}": value for key, value in estimator.summary().items()
         }
+        for probe in probes:
+            summary |= probe.summary()
         if sensor.faults:
             summary |= {f"sensor_{key}": n for key, n in sensor.fault_counts.items()}
     finally:

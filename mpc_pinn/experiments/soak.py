@@ -81,7 +81,8 @@ def soak(
     def progress(k: int, n: int, t: float) -> None:
         if k % per_min and k != n:
             return
-        learner = getattr(built[0], "learner", None)
+        learned = getattr(built[0], "learned", None)
+        learner = None if learned is None else learned.learner
         row: dict[str, Any] = {"minute": len(rows) + 1, "t_s": t, "rss_mb": rss_mb()}
         row |= learner.buffers() if learner is not None else {}
         if learner is not None and hasattr(learner, "core"):

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from types import MappingProxyType
 
-from mpc_pinn.control.mpc import MPCSettings, ObserverConfig
+from mpc_pinn.control.mpc import MPCSettings
+from mpc_pinn.control.parts import ObserverConfig
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.learning.guard import GuardConfig
 

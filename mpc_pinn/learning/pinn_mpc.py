@@ -1,4 +1,8 @@
-"""Learned-model MPCs: the same QP as the nominal MPC, with a PINN as the prediction model.
+"""The learned model an MPC is composed with: a PINN, its learner, its guard, a fast head.
+
+:class:`LearnedModel` is the one :class:`~mpc_pinn.control.parts.LearnedPart`; the registry's
+recipes compose it with the MPC (:class:`~mpc_pinn.control.mpc.MPCController`) and a
+disturbance part into every learned-model controller:
 
 * ``pinn-offline`` — the shipped offline checkpoint, frozen;
 * ``pinn-online`` — learning online from the closed loop with continual backprop;
@@ -35,46 +39,32 @@ import copy
 import dataclasses
 import logging
 import math
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from mpc_pinn.control.controller import Transition
-from mpc_pinn.control.mpc import (
-    STATUS_NONFINITE_MODEL,
-    STATUS_SINGULAR_MODEL,
-    DOBController,
-    MPCController,
-    nominal_model,
-)
-from mpc_pinn.control.prediction import MotorEstimate
+from mpc_pinn.control.controller import Transition, Truth
+from mpc_pinn.control.mpc import STATUS_NONFINITE_MODEL, STATUS_SINGULAR_MODEL, nominal_model
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
-from mpc_pinn.learning.config import (
-    PINNOfflineDOBSettings,
-    PINNOnlineAdamSettings,
-    PINNOnlineDOBSettings,
-    PINNOnlineKFSettings,
-    PINNOnlineSettings,
-    PINNSettings,
-)
+from mpc_pinn.learning.config import PINNSettings
 from mpc_pinn.learning.guard import ModelGuard
 from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
 from mpc_pinn.learning.pinn_model import PINNModel
-from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NU, NX, OMEGA, VEL
-from mpc_pinn.world.trajectories import Trajectory
+from mpc_pinn.vehicle.state import NU, OMEGA, VEL
+
+if TYPE_CHECKING:
+    from mpc_pinn.control.mpc import MPCController
 
 log = logging.getLogger(__name__)
 
 #: Per-step keys of ``record_prediction_error`` (m/s): the network in use and the frozen one,
-#: on the estimated states and (diagnostic) on the true ones.
-_PREDICTION_ERRORS = (
-    "live_vel_err_mps", "frozen_vel_err_mps", "true_live_vel_err_mps", "true_frozen_vel_err_mps",
-)  # fmt: skip
+#: on the estimated states (the controller's) and on the true ones (a probe of the runner's).
+_ESTIMATED_ERRORS = ("live_vel_err_mps", "frozen_vel_err_mps")
+_TRUE_ERRORS = ("true_live_vel_err_mps", "true_frozen_vel_err_mps")
 
 #: Structure of the shipped checkpoint the PINN controllers start from. The residual one starts
 #: as the nominal model plus a small learned drag correction, so the controller starts as good as
@@ -82,56 +72,32 @@ _PREDICTION_ERRORS = (
 DEFAULT_STRUCTURE = "residual"
 
 
-class _PINNMixin:
-    """Shared by the PINN controllers: the PINN model, and a learner if the controller learns.
+class LearnedModel:
+    """A PINN as the MPC's prediction model, with its learner, guard and fast head.
 
-    The controller never asks which kind of learner it holds: it pushes every measured step,
-    polls for a new network before every control step, and reports the learner's summary with
-    ``learner_applied``, the networks it actually flew with.
+    The MPC never asks which kind of learner it holds: each measured step is pushed, the
+    learner is polled for a new network before every control step, and the summary reports the
+    learner's counts with ``learner_applied``, the networks actually flown with.
+
+    Args:
+        settings: The controller's settings (:class:`~mpc_pinn.learning.config.PINNSettings`
+            or a subclass; ``learner`` and ``head`` where the recipe learns or has a head).
+        dt: Control period, s.
+        learn: Learn online (the settings' ``learner``).
+        head: Adapt the output layer at every step by a Kalman filter (the settings' ``head``;
+            two time scales, as in Neural-Fly): needs a ``residual`` checkpoint, whose
+            correction is linear in the output layer. A new network from the learner restarts
+            the filter from its own output layer.
+        name: The controller's name, for messages.
     """
 
-    learn: ClassVar[bool] = False
-    settings: Any
-    #: The PINN model (``model`` is this, or it wrapped with motor states).
-    pinn: PINNModel
-    motor: MotorEstimate | None
-
     def __init__(
-        self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
+        self, settings: PINNSettings, dt: float, learn: bool, head: bool = False, name: str = ""
     ) -> None:
-        settings = self.checked_settings(settings)  # type: ignore[attr-defined]
-        model = self._setup_pinn(settings, dt)
-        super().__init__(trajectory, params, dt, settings, model)  # type: ignore[call-arg]
-        if self.pinn.nu > NU and self.motor is None:
-            raise ConfigError(
-                f"controller {self.name!r}: a network with motor context (pinn.motor_context, "
-                f"or a checkpoint with context inputs) needs a model with motor states, but "
-                f"its motor constant is {params.motor_tau_s!r} s (set [model] motor_tau_s)"
-            )
-        self._frozen_pinn: PINNModel | None = None
-        if self.settings.record_prediction_error:
-            self._frozen_pinn = PINNModel(
-                self.pinn.net, settings.mpc.horizon, settings.mpc.jit, settings.pinn.jacobian,
-                self.pinn.nominal, settings.pinn.jacobian_backend,
-            )  # fmt: skip
-            for key in _PREDICTION_ERRORS:
-                self._info[key] = float("nan")  # type: ignore[attr-defined]
-        # Sums of squares and counts of the recorded errors over the flight (the summary's RMS).
-        self._error_sums = dict.fromkeys(_PREDICTION_ERRORS, 0.0)
-        self._error_counts = dict.fromkeys(_PREDICTION_ERRORS, 0)
-        guard = self.settings.guard
-        self.guard = ModelGuard(guard) if guard.enabled else None
-        # (x, the network's and the nominal model's next states) of the step just planned.
-        self._predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._info["on_nominal"] = 0.0  # type: ignore[attr-defined]
-        # The learner last, so that a settings error above leaves no worker running.
-        if self.learn:
-            self.learner = make_learner(self.pinn.net, self.settings.learner)
-
-    def _setup_pinn(self, settings: PINNSettings, dt: float) -> PINNModel:
-        """The PINN model of ``settings`` (the learner comes once the MPC is built)."""
+        self.settings, self.dt, self.name = settings, dt, name
+        self._learn, self._head = learn or head, head
         mpc = settings.mpc
-        set_torch_threads(settings.learner.torch_threads if self.learn else 1)
+        set_torch_threads(settings.learner.torch_threads if self._learn else 1)
         path = settings.pinn.checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
         net, _ = load_checkpoint(path)
         self.checkpoint = str(path)
@@ -143,28 +109,64 @@ class _PINNMixin:
             )
         if mpc.integrator != "plant" or mpc.model_substeps != net.substeps:
             raise ConfigError(
-                f"controller {self.name!r}: the PINN's nominal part steps like the plant with "
+                f"controller {name!r}: the PINN's nominal part steps like the plant with "
                 f"the checkpoint's {net.substeps} substeps; mpc.integrator = "
                 f"{mpc.integrator!r} and mpc.model_substeps = {mpc.model_substeps} cannot change "
                 "it"
+            )
+        if head and net.structure is not Structure.RESIDUAL:
+            raise ConfigError(
+                f"controller {name!r} needs a residual PINN checkpoint, got a "
+                f"{net.structure.value!r} one ({self.checkpoint})"
             )
         if settings.pinn.motor_context and not net.context:
             net = net.with_context()
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
         self.learner: Learner | None = None
         self.applied_updates = 0
+        #: The PINN model (the MPC's ``model`` is this, or it wrapped with motor states).
         self.pinn = PINNModel(
             net, mpc.horizon, mpc.jit, settings.pinn.jacobian, nominal,
             settings.pinn.jacobian_backend,
         )  # fmt: skip
-        return self.pinn
+        self.model = self.pinn
+        self._frozen: PINNModel | None = None
+        if settings.record_prediction_error:
+            self._frozen = PINNModel(
+                self.pinn.net, mpc.horizon, mpc.jit, settings.pinn.jacobian, self.pinn.nominal,
+                settings.pinn.jacobian_backend,
+            )  # fmt: skip
+        self._info: dict[str, float] = {"on_nominal": 0.0}
+        self._info |= dict.fromkeys(_ESTIMATED_ERRORS if self._frozen else (), math.nan)
+        # Sums of squares and counts of the recorded errors over the flight (the summary's RMS).
+        self._error_sums = dict.fromkeys(_ESTIMATED_ERRORS, 0.0)
+        self._error_counts = dict.fromkeys(_ESTIMATED_ERRORS, 0)
+        guard = settings.guard
+        self.guard = ModelGuard(guard) if guard.enabled else None
+        # (x, the network's and the nominal model's next states) of the step just planned.
+        self._predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.head: KalmanHead | None = None
 
-    # Cooperative overrides: the MRO puts the MPC class (nominal or DOB) after this mixin.
-    def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Swap in the learner's newest network (between steps only), then one MPC step.
+    def bind(self, owner: MPCController) -> None:
+        """Serve ``owner``: its motor estimate feeds the network; then the learner starts."""
+        self.owner = owner
+        if self.pinn.nu > NU and owner.motor is None:
+            raise ConfigError(
+                f"controller {self.name!r}: a network with motor context (pinn.motor_context, "
+                f"or a checkpoint with context inputs) needs a model with motor states, but "
+                f"its motor constant is {owner.params.motor_tau_s!r} s (set [model] motor_tau_s)"
+            )
+        if self._learn:  # last, so that a settings error above leaves no worker running
+            self.learner = make_learner(self.pinn.net, self.settings.learner)
+        if self._head:
+            self._adopt(self.pinn.net)
+
+    # -------------------------------------------------------------------------------------------
+    def before_step(self, t: float) -> None:
+        """Swap in the learner's newest network (between steps only).
 
         A network the guard stopped trusting is replaced by the nominal model until the
-        learner hands over a new one; a linearisation the MPC refused trips the guard too.
+        learner hands over a new one.
         """
         if self.learner is not None:
             net = self.learner.poll()
@@ -174,15 +176,15 @@ class _PINNMixin:
                 if self.guard is not None and not self.guard.trusted():
                     self.guard.trust_again()
                     self.pinn.nominal_only = False
-                    log.info("t = %.3f s: %s flies the learner's new network", t, self.name)  # type: ignore[attr-defined]
-        self._info["on_nominal"] = float(self.pinn.nominal_only)  # type: ignore[attr-defined]
+                    log.info("t = %.3f s: %s flies the learner's new network", t, self.name)
+        self._info["on_nominal"] = float(self.pinn.nominal_only)
         if self.guard is not None and self.pinn.nominal_only:
             self.guard.nominal_steps += 1
-        u = super().step(t, x)  # type: ignore[misc]
-        failure = self.last_failure  # type: ignore[attr-defined]
+
+    def after_step(self, t: float, failure: str) -> None:
+        """A linearisation the MPC refused trips the guard."""
         if self.guard is not None and failure in (STATUS_NONFINITE_MODEL, STATUS_SINGULAR_MODEL):
             self._distrust(t, failure)
-        return u
 
     def _distrust(self, t: float, reason: str) -> None:
         """Predict with the nominal model from the next step on; logged the first time."""
@@ -195,8 +197,32 @@ class _PINNMixin:
             log.warning(
                 "t = %.3f s: %s stops predicting with its network (%s) and flies the nominal "
                 "model until %s (further fallbacks are counted)",
-                t, self.name, reason, until,  # type: ignore[attr-defined]
+                t, self.name, reason, until,
             )  # fmt: skip
+
+    def correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network's change to the nominal prediction over the period just planned.
+
+        From (x, the period's mean thrust): the change the network adds to the nominal next
+        state, as acceleration (m/s², world) and angular acceleration (rad/s², body), for the
+        estimator to predict with (none while the guard has the controller on the nominal
+        model).
+        """
+        motor = self.owner.motor
+        thrust = u if motor is None else motor.mean_last(u)
+        inputs = self._network_input(thrust)
+        live, nominal = self.pinn.step(x, inputs), self.pinn.nominal.step(x, thrust)
+        if not self.pinn.nominal_only:  # the step the guard judges once it is measured
+            self._predicted = (x, live, nominal)
+        change = live - nominal
+        return change[VEL] / self.dt, change[OMEGA] / self.dt
+
+    def judge(self, transition: Transition) -> None:
+        """The guard's check of the network in use, and the recorded prediction errors."""
+        if self.guard is not None:
+            self._guard_check(transition)
+        if self._frozen is not None:
+            self._record(transition)
 
     def _guard_check(self, transition: Transition) -> None:
         """Judge the network in use on the step just flown (:class:`ModelGuard`)."""
@@ -205,182 +231,74 @@ class _PINNMixin:
             return
         predicted, self._predicted = self._predicted, None
         if predicted is not None and predicted[0] is transition.x:
-            live, nominal = predicted[1:]  # model_correction's, for the estimator, this step
+            live, nominal = predicted[1:]  # the correction's, for the estimator, this step
         else:
-            thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
+            thrust = self.owner.effective_thrust(transition)
             live = self.pinn.network_step(transition.x, self._network_input(thrust))
             nominal = self.pinn.nominal.step(transition.x, thrust)
         reason = self.guard.check(live[VEL], nominal[VEL], transition.x_next[VEL])
         if reason:
             self._distrust(transition.t, reason)
 
-    def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The network's correction to the nominal prediction over the period, plus any d̂.
+    def velocity_errors(
+        self, x: np.ndarray, x_next: np.ndarray, transition: Transition
+    ) -> tuple[float, float]:
+        """|v error| (m/s) of the network in use and of the frozen one from ``x`` to ``x_next``.
 
-        From (x, the period's mean thrust): the change the network adds to the nominal next
-        state, as acceleration and angular acceleration, for the estimator to predict with
-        (none while the guard has the controller on the nominal model).
+        With the thrust that acted over ``transition`` (needs ``record_prediction_error``).
         """
-        thrust = u if self.motor is None else self.motor.mean_last(u)
-        inputs = self._network_input(thrust)
-        live, nominal = self.pinn.step(x, inputs), self.pinn.nominal.step(x, thrust)
-        if not self.pinn.nominal_only:  # the step the guard judges once it is measured
-            self._predicted = (x, live, nominal)
-        change = live - nominal
-        accel, alpha = super().model_correction(x, u)  # type: ignore[misc]
-        return accel + change[VEL] / self.dt, alpha + change[OMEGA] / self.dt  # type: ignore[attr-defined]
-
-    def _apply_network(self, net: PINN) -> None:
-        """Predict with ``net`` from this step on."""
-        self.pinn.set_network(net)
-
-    def observe(self, transition: Transition) -> None:
-        """The guard's check, the base class's observation (the observer, if any), learning."""
-        if self.guard is not None:
-            self._guard_check(transition)
-        if self._frozen_pinn is not None:
-            self._record_prediction_error(transition)
-        if self.learner is None:
-            super().observe(transition)  # type: ignore[misc]
-            return
-        sample = self._learning_sample(transition)  # before the observer moves
-        super().observe(transition)  # type: ignore[misc]
-        self.learner.push(sample.x, sample.u, sample.x_next)
-
-    def _record_prediction_error(self, transition: Transition) -> None:
-        """Velocity errors of the network in use and of the frozen one on the step just flown.
-
-        Logged with the step (``step_info`` is read after ``observe``). The ``true_`` errors
-        predict from the plant's true state to its true next state, free of estimation noise:
-        a diagnostic for studies, never used by the controller.
-        """
-        assert self._frozen_pinn is not None
-        thrust = self._network_input(self.effective_thrust(transition))  # type: ignore[attr-defined]
-        info = self._info  # type: ignore[attr-defined]
-        for prefix, x, x_next in (
-            ("", transition.x, transition.x_next),
-            ("true_", transition.x_true, transition.x_true_next),
-        ):
-            if x is None or x_next is None:
-                continue
-            for name, model in (("live", self.pinn), ("frozen", self._frozen_pinn)):
-                err = float(np.linalg.norm(model.step(x, thrust)[VEL] - x_next[VEL]))
-                key = f"{prefix}{name}_vel_err_mps"
-                info[key] = err
-                if math.isfinite(err):
-                    self._error_sums[key] += err * err
-                    self._error_counts[key] += 1
-
-    def _learning_sample(self, transition: Transition) -> Transition:
-        """What the learner is given of a step: the measured step with the thrust that acted.
-
-        Without motor states that is the command itself (the transition unchanged); with them,
-        the estimated mean actual thrust over the step, the network's input when it predicts.
-        """
-        if self.motor is None:
-            return transition
-        thrust = self.effective_thrust(transition)  # type: ignore[attr-defined]
-        return dataclasses.replace(transition, u=self._network_input(thrust))
-
-    def _network_input(self, thrust: np.ndarray) -> np.ndarray:
-        """The network's ``u`` for the step just flown, from its mean thrust (N).
-
-        The thrust, then, for a network with motor context, the motor estimate at the step's
-        start.
-        """
-        if self.pinn.nu == NU:
-            return thrust
-        assert self.motor is not None  # __init__ refuses context without motor states
-        return np.concatenate((thrust, self.motor.thrust_at_step))
-
-    def summary(self) -> dict[str, Any]:
-        """MPC counts plus the learner's updates, acceptances, rejections, update times.
-
-        With ``record_prediction_error``, also the flight's RMS of each recorded velocity
-        error (``<key>_rms``, m/s; NaN if none was recorded).
-        """
-        out = super().summary()  # type: ignore[misc]
-        if self.guard is not None:
-            out |= self.guard.summary()
-        if self._frozen_pinn is not None:
-            for key, total in self._error_sums.items():
-                n = self._error_counts[key]
-                out[f"{key}_rms"] = math.sqrt(total / n) if n else float("nan")
-        if self.learner is None:
-            return out
-        try:
-            learner = self.learner.summary()
-        except MpcPinnError as err:  # the flight is over; report the learner's failure
-            log.error("%s", err)
-            learner = {"error": str(err)}
-        return (
-            out
-            | {f"learner_{k}": v for k, v in learner.items()}
-            | {"learner_applied": self.applied_updates}
+        assert self._frozen is not None
+        thrust = self._network_input(self.owner.effective_thrust(transition))
+        return tuple(  # type: ignore[return-value]
+            float(np.linalg.norm(model.step(x, thrust)[VEL] - x_next[VEL]))
+            for model in (self.pinn, self._frozen)
         )
 
-    def close(self) -> None:
-        """Stop the learner's worker, if any."""
-        if self.learner is not None:
-            self.learner.close()
+    def _record(self, transition: Transition) -> None:
+        """Velocity errors of the live and the frozen network on the estimated step just flown."""
+        errors = self.velocity_errors(transition.x, transition.x_next, transition)
+        for key, err in zip(_ESTIMATED_ERRORS, errors, strict=True):
+            self._info[key] = err
+            if math.isfinite(err):
+                self._error_sums[key] += err * err
+                self._error_counts[key] += 1
 
+    def sample(self, transition: Transition, d_share: np.ndarray | None) -> Transition | None:
+        """What the learner is given of a step (None without a learner).
 
-class PINNController(_PINNMixin, MPCController):
-    """MPC with a PINN prediction model (registry name ``pinn-offline``: frozen).
+        The measured step with the thrust that acted: without motor states the command itself;
+        with them, the estimated mean actual thrust over the step, the network's input when it
+        predicts. With ``d_share`` (a hybrid's E d̂, the observer's share of the prediction it
+        flew with) the target is the measured next state less it: trained on raw steps, the
+        network would learn the steady wind too, which the observer already supplies, and the
+        two would trade it back and forth; trained on x_next − E d̂ it minimises the error of
+        the prediction actually used, and is left what the observer cannot follow.
+        """
+        if self.learner is None:
+            return None
+        sample = transition
+        if self.owner.motor is not None:
+            thrust = self.owner.effective_thrust(transition)
+            sample = dataclasses.replace(transition, u=self._network_input(thrust))
+        if d_share is not None:
+            sample = dataclasses.replace(sample, x_next=sample.x_next - d_share)
+        return sample
 
-    Args:
-        trajectory: Reference trajectory.
-        params: Vehicle parameters.
-        dt: Control period, s.
-        settings: The MPC's, the PINN's and (learning controllers) the learner's settings;
-            None: the controller's defaults (:attr:`Settings`).
-    """
+    def learn(self, sample: Transition | None) -> None:
+        """Push ``sample`` to the learner; then one filter step of the head, if any."""
+        if sample is None or self.learner is None:
+            return
+        self.learner.push(sample.x, sample.u, sample.x_next)
+        if self.head is not None:
+            self._head_step(sample)
 
-    name: ClassVar[str] = "pinn-offline"
-    Settings: ClassVar[type] = PINNSettings
-
-
-class PINNOnlineController(PINNController):
-    """PINN-MPC learning online with continual backprop (``pinn-online``)."""
-
-    name: ClassVar[str] = "pinn-online"
-    Settings: ClassVar[type] = PINNOnlineSettings
-    learn: ClassVar[bool] = True
-
-
-class PINNOnlineAdamController(PINNController):
-    """PINN-MPC learning online with plain Adam, no CBP (``pinn-online-adam``)."""
-
-    name: ClassVar[str] = "pinn-online-adam"
-    Settings: ClassVar[type] = PINNOnlineAdamSettings
-    learn: ClassVar[bool] = True
-
-
-class PINNOnlineKFController(PINNController):
-    """Two time scales (``pinn-online-kf``): CBP features, a Kalman-filtered output layer.
-
-    The learner trains the whole network slowly (:data:`~mpc_pinn.learning.config.HYBRID_LR`);
-    every network it hands out gives the features φ, and the output layer on them adapts at
-    every step by a Kalman filter (:class:`~mpc_pinn.learning.head.KalmanHead`) from the same
-    measured steps, as in Neural-Fly. A new network restarts the filter from its own output
-    layer. Needs a ``residual`` checkpoint: only its correction is linear in the output layer.
-    """
-
-    name: ClassVar[str] = "pinn-online-kf"
-    Settings: ClassVar[type] = PINNOnlineKFSettings
-    learn: ClassVar[bool] = True
-
-    def __init__(
-        self, trajectory: Trajectory, params: CrazyflieParams, dt: float, settings: Any = None
-    ) -> None:
-        super().__init__(trajectory, params, dt, settings)
-        if self.pinn.net.structure is not Structure.RESIDUAL:
-            self.close()
-            raise ConfigError(
-                f"controller {self.name!r} needs a residual PINN checkpoint, got a "
-                f"{self.pinn.net.structure.value!r} one ({self.checkpoint})"
-            )
-        self._adopt(self.pinn.net)
+    # -------------------------------------------------------------------------------------------
+    def _apply_network(self, net: PINN) -> None:
+        """Predict with ``net`` from this step on (a head restarts its filter on it)."""
+        if self.head is not None:
+            self._adopt(net)
+        else:
+            self.pinn.set_network(net)
 
     def _adopt(self, net: PINN) -> None:
         """Fly a copy of ``net`` whose output layer the filter owns; restart the filter."""
@@ -392,8 +310,8 @@ class PINNOnlineKFController(PINNController):
             w = last.weight.double().numpy()[rows] * std[:, None]
             b = last.bias.double().numpy()[rows] * std + self._net.out_mean[rows].numpy()
         theta = np.concatenate((w, b[:, None]), axis=1)
-        h = self.settings.head
-        if getattr(self, "head", None) is None:
+        h = self.settings.head  # type: ignore[attr-defined]  # the recipe has a head
+        if self.head is None:
             self.head = KalmanHead(
                 theta, std, h.process_noise, h.measurement_noise, h.prior_variance, h.window
             )
@@ -401,14 +319,9 @@ class PINNOnlineKFController(PINNController):
             self.head.rebase(theta)
         self.pinn.set_network(self._net)
 
-    def _apply_network(self, net: PINN) -> None:
-        """A new network from the learner restarts the filter on its features."""
-        self._adopt(net)
-
-    def observe(self, transition: Transition) -> None:
-        """Learning (slow), then one filter step on the output layer (fast)."""
-        super().observe(transition)
-        sample = self._learning_sample(transition)
+    def _head_step(self, sample: Transition) -> None:
+        """One Kalman-filter step on the output layer from the measured step (fast time scale)."""
+        assert self.head is not None
         x = torch.as_tensor(sample.x, dtype=torch.float64)
         u = torch.as_tensor(sample.u, dtype=torch.float64)
         with torch.no_grad():
@@ -430,49 +343,85 @@ class PINNOnlineKFController(PINNController):
                 ).float()
             self.pinn.set_network(self._net)
 
-    def summary(self) -> dict[str, Any]:
-        """Also the filter's updates and skipped samples."""
-        return super().summary() | {
-            "head_updates": self.head.updates, "head_skipped": self.head.skipped,
-        }  # fmt: skip
+    def _network_input(self, thrust: np.ndarray) -> np.ndarray:
+        """The network's ``u`` for the step just flown, from its mean thrust (N).
 
-
-class PINNOnlineDOBController(_PINNMixin, DOBController):
-    """The learning PINN plus the disturbance observer on its mispredictions (``pinn-online-dob``).
-
-    Args:
-        trajectory: Reference trajectory.
-        params: Vehicle parameters.
-        dt: Control period, s.
-        settings: As :class:`PINNController`'s, plus the observer's; None: the defaults.
-    """
-
-    name: ClassVar[str] = "pinn-online-dob"
-    Settings: ClassVar[type] = PINNOnlineDOBSettings
-    learn: ClassVar[bool] = True
-
-    def _learning_sample(self, transition: Transition) -> Transition:
-        """The measured step less the observer's share of the prediction (if so configured).
-
-        Trained on raw steps, the network would learn the steady wind too, which the observer
-        already supplies, and the two would trade it back and forth at every update. Trained on
-        x_next − E d̂ with the d̂ the MPC predicted with, it minimises the error of the
-        prediction actually used, F(x, u) + E d̂, and is left what the observer cannot follow
-        (``mpc-pinn ablation``).
+        The thrust, then, for a network with motor context, the motor estimate at the step's
+        start.
         """
-        sample = super()._learning_sample(transition)
-        if not self.settings.observer_in_target:
-            return sample
-        return dataclasses.replace(sample, x_next=sample.x_next - self._e[:NX] @ self._d_hat)
+        if self.pinn.nu == NU:
+            return thrust
+        motor = self.owner.motor
+        assert motor is not None  # bind refuses context without motor states
+        return np.concatenate((thrust, motor.thrust_at_step))
+
+    # -------------------------------------------------------------------------------------------
+    def step_info(self) -> dict[str, float]:
+        """Whether the step flew on the nominal model; the recorded prediction errors (m/s)."""
+        return dict(self._info)
+
+    def summary(self) -> dict[str, Any]:
+        """The guard's counts, the recorded errors' RMS, the learner's and the head's counts.
+
+        With ``record_prediction_error``, the flight's RMS of each recorded velocity error
+        on the estimated states (``<key>_rms``, m/s; NaN if none was recorded).
+        """
+        out: dict[str, Any] = {}
+        if self.guard is not None:
+            out |= self.guard.summary()
+        if self._frozen is not None:
+            for key, total in self._error_sums.items():
+                n = self._error_counts[key]
+                out[f"{key}_rms"] = math.sqrt(total / n) if n else float("nan")
+        if self.learner is not None:
+            try:
+                learner = self.learner.summary()
+            except MpcPinnError as err:  # the flight is over; report the learner's failure
+                log.error("%s", err)
+                learner = {"error": str(err)}
+            out |= {f"learner_{k}": v for k, v in learner.items()}
+            out["learner_applied"] = self.applied_updates
+        if self.head is not None:
+            out |= {"head_updates": self.head.updates, "head_skipped": self.head.skipped}
+        return out
+
+    def probes(self) -> list[TruePredictionErrors]:
+        """With ``record_prediction_error``: the live and frozen errors on the true states."""
+        return [TruePredictionErrors(self)] if self._frozen is not None else []
+
+    def close(self) -> None:
+        """Stop the learner's worker, if any."""
+        if self.learner is not None:
+            self.learner.close()
 
 
-class PINNOfflineDOBController(PINNOnlineDOBController):
-    """The frozen offline PINN plus the disturbance observer (``pinn-offline-dob``).
+class TruePredictionErrors:
+    """A probe: the live and frozen networks' velocity errors on the plant's true states.
 
-    The PINN carries what a function of (x, u) can know (here the drag law it learned
-    offline); the observer tracks the rest, turbulence included, against the PINN's prediction.
+    Free of estimation noise, a diagnostic for studies that the controller never sees: the
+    runner feeds it the truth after each step (m/s per step; the summary's ``_rms`` keys).
     """
 
-    name: ClassVar[str] = "pinn-offline-dob"
-    Settings: ClassVar[type] = PINNOfflineDOBSettings
-    learn: ClassVar[bool] = False
+    keys = _TRUE_ERRORS
+
+    def __init__(self, learned: LearnedModel) -> None:
+        self.learned = learned
+        self._sums = dict.fromkeys(_TRUE_ERRORS, 0.0)
+        self._counts = dict.fromkeys(_TRUE_ERRORS, 0)
+
+    def observe(self, transition: Transition, truth: Truth) -> dict[str, float]:
+        """The two errors from the true start state to the true next state."""
+        errors = self.learned.velocity_errors(truth.x, truth.x_next, transition)
+        out = dict(zip(_TRUE_ERRORS, errors, strict=True))
+        for key, err in out.items():
+            if math.isfinite(err):
+                self._sums[key] += err * err
+                self._counts[key] += 1
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """RMS of each error over the run, m/s (NaN if none)."""
+        return {
+            f"{key}_rms": math.sqrt(total / self._counts[key]) if self._counts[key] else math.nan
+            for key, total in self._sums.items()
+        }
