@@ -73,6 +73,10 @@ def test_a_registered_recipe_is_a_new_combination_of_parts() -> None:
         ({"name": "x", "base": "nowhere"}, "unknown controller 'nowhere'"),
         ({"name": "x", "disturbance": "magic"}, "disturbance must be one of"),
         ({"name": "x", "learner": "online"}, "learner 'online' needs the 'pinn' model"),
+        (
+            {"name": "x", "base": "pinn-offline", "learner": "online"},
+            "needs settings with learner; PINNSettings has none",
+        ),
     ],
 )
 def test_a_bad_recipe_is_refused_naming_what_is_wrong(kwargs: dict, fragment: str) -> None:

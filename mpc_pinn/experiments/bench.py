@@ -17,7 +17,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc_pinn.control.mpc import MPCController, MPCSettings
+from mpc_pinn.control.mpc import MPCSettings
 from mpc_pinn.control.prediction import MotorStateModel
 from mpc_pinn.control.qp import LTVQP
 from mpc_pinn.errors import ConfigError
@@ -106,16 +106,16 @@ def _record_qps(scenario: Scenario, settings: MPCSettings) -> tuple[list[np.ndar
     store: list[np.ndarray] = []
     fresh: list[LTVQP] = []
 
-    def record(ctl: MPCController) -> None:
+    def record(ctl: Any) -> None:
         solve = ctl.qp.solve
-        ctl.qp.solve = lambda p: (store.append(p.copy()), solve(p))[1]  # type: ignore[method-assign]
+        ctl.qp.solve = lambda p: (store.append(p.copy()), solve(p))[1]
         # The same shape (motor states, if the scenario's model has them), set up anew.
         c, model = ctl.config, ctl.model
         pattern = model.jacobian_pattern if isinstance(model, MotorStateModel) else None
         fresh.append(LTVQP(ctl.params, c.horizon, c.weights, c.floor_z, c.osqp,
                            nx=model.nx, pattern=pattern))  # fmt: skip
 
-    fly(scenario, "nominal", settings=settings, on_build=record)  # type: ignore[arg-type]
+    fly(scenario, "nominal", settings=settings, on_build=record)
     return store, fresh[0]
 
 

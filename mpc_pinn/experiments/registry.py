@@ -14,6 +14,7 @@ table (keys a controller does not have are skipped for it), its ``[controllers.N
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -126,9 +127,10 @@ class Recipe:
         elif self.model is ModelKind.PINN:
             from mpc_pinn.learning.pinn_mpc import LearnedModel
 
+            learns = self.learner is not LearnerKind.NONE
             learned = LearnedModel(
-                settings, dt, learn=self.learner is not LearnerKind.NONE,
-                head=self.learner is LearnerKind.HEAD, name=self.name,
+                settings, dt, learner=settings.learner if learns else None,
+                head=settings.head if self.learner is LearnerKind.HEAD else None, name=self.name,
             )  # fmt: skip
         disturbance = disturbance_part(self.disturbance, settings)
         try:
@@ -249,6 +251,19 @@ def register(
         disturbance if disturbance is not None else start.disturbance,
         learner if learner is not None else start.learner,
     )
+    fields = {f.name for f in dataclasses.fields(recipe.settings_class())}
+    needs = {
+        "pinn": recipe.model is ModelKind.PINN,
+        "learner": recipe.learner is not LearnerKind.NONE,
+        "head": recipe.learner is LearnerKind.HEAD,
+    }
+    missing = [f for f, needed in needs.items() if needed and f not in fields]
+    if missing:
+        raise ConfigError(
+            f"register: {name!r} needs settings with {', '.join(missing)}; "
+            f"{recipe.settings_class().__name__} has none (pass settings=, e.g. the settings "
+            "of a shipped recipe with these parts)"
+        )
     claim(CONTROLLERS, name, recipe, replace, "register")
     return recipe
 

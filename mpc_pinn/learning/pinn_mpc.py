@@ -48,7 +48,7 @@ from mpc_pinn.control.controller import Transition, Truth
 from mpc_pinn.control.mpc import STATUS_NONFINITE_MODEL, STATUS_SINGULAR_MODEL, nominal_model
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
-from mpc_pinn.learning.config import PINNSettings
+from mpc_pinn.learning.config import HeadConfig, LearnerConfig, PINNSettings
 from mpc_pinn.learning.guard import ModelGuard
 from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
@@ -81,23 +81,30 @@ class LearnedModel:
 
     Args:
         settings: The controller's settings (:class:`~mpc_pinn.learning.config.PINNSettings`
-            or a subclass; ``learner`` and ``head`` where the recipe learns or has a head).
+            or a subclass): the MPC's, the PINN's, the guard's.
         dt: Control period, s.
-        learn: Learn online (the settings' ``learner``).
-        head: Adapt the output layer at every step by a Kalman filter (the settings' ``head``;
-            two time scales, as in Neural-Fly): needs a ``residual`` checkpoint, whose
-            correction is linear in the output layer. A new network from the learner restarts
-            the filter from its own output layer.
+        learner: Learn online with these settings (None: the network stays as loaded).
+        head: Also adapt the output layer at every step by a Kalman filter with these
+            settings (two time scales, as in Neural-Fly; needs ``learner``): needs a
+            ``residual`` checkpoint, whose correction is linear in the output layer. A new
+            network from the learner restarts the filter from its own output layer.
         name: The controller's name, for messages.
     """
 
     def __init__(
-        self, settings: PINNSettings, dt: float, learn: bool, head: bool = False, name: str = ""
+        self,
+        settings: PINNSettings,
+        dt: float,
+        learner: LearnerConfig | None = None,
+        head: HeadConfig | None = None,
+        name: str = "",
     ) -> None:
+        if head is not None and learner is None:
+            raise ConfigError(f"controller {name!r}: a Kalman head needs a learner")
         self.settings, self.dt, self.name = settings, dt, name
-        self._learn, self._head = learn or head, head
+        self._learner_config, self._head_config = learner, head
         mpc = settings.mpc
-        set_torch_threads(settings.learner.torch_threads if self._learn else 1)
+        set_torch_threads(learner.torch_threads if learner is not None else 1)
         path = settings.pinn.checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
         net, _ = load_checkpoint(path)
         self.checkpoint = str(path)
@@ -114,7 +121,7 @@ class LearnedModel:
                 f"{mpc.integrator!r} and mpc.model_substeps = {mpc.model_substeps} cannot change "
                 "it"
             )
-        if head and net.structure is not Structure.RESIDUAL:
+        if head is not None and net.structure is not Structure.RESIDUAL:
             raise ConfigError(
                 f"controller {name!r} needs a residual PINN checkpoint, got a "
                 f"{net.structure.value!r} one ({self.checkpoint})"
@@ -156,9 +163,9 @@ class LearnedModel:
                 f"or a checkpoint with context inputs) needs a model with motor states, but "
                 f"its motor constant is {owner.params.motor_tau_s!r} s (set [model] motor_tau_s)"
             )
-        if self._learn:  # last, so that a settings error above leaves no worker running
-            self.learner = make_learner(self.pinn.net, self.settings.learner)
-        if self._head:
+        if self._learner_config is not None:  # last: a settings error above leaves no worker
+            self.learner = make_learner(self.pinn.net, self._learner_config)
+        if self._head_config is not None:
             self._adopt(self.pinn.net)
 
     # -------------------------------------------------------------------------------------------
@@ -249,10 +256,11 @@ class LearnedModel:
         """
         assert self._frozen is not None
         thrust = self._network_input(self.owner.effective_thrust(transition))
-        return tuple(  # type: ignore[return-value]
+        live, frozen = (
             float(np.linalg.norm(model.step(x, thrust)[VEL] - x_next[VEL]))
             for model in (self.pinn, self._frozen)
         )
+        return live, frozen
 
     def _record(self, transition: Transition) -> None:
         """Velocity errors of the live and the frozen network on the estimated step just flown."""
@@ -310,7 +318,8 @@ class LearnedModel:
             w = last.weight.double().numpy()[rows] * std[:, None]
             b = last.bias.double().numpy()[rows] * std + self._net.out_mean[rows].numpy()
         theta = np.concatenate((w, b[:, None]), axis=1)
-        h = self.settings.head  # type: ignore[attr-defined]  # the recipe has a head
+        h = self._head_config
+        assert h is not None
         if self.head is None:
             self.head = KalmanHead(
                 theta, std, h.process_noise, h.measurement_noise, h.prior_variance, h.window
@@ -329,8 +338,9 @@ class LearnedModel:
         phi = np.append(hidden[-1].double().numpy(), 1.0)
         change = sample.x_next - self.pinn.nominal.step(sample.x, sample.u[:NU])
         y = np.concatenate((change[VEL], change[OMEGA])) / self.dt
+        assert self._learner_config is not None
         absurd = sample_refusal(sample.x, sample.u, sample.x_next, self.pinn.nu,
-                                self.settings.learner)  # fmt: skip
+                                self._learner_config)  # fmt: skip
         if self.head.update(phi, y, usable=not absurd):
             theta = self.head.theta
             rows = list(RESIDUAL_ROWS)
