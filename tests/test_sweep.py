@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -257,3 +258,34 @@ def test_a_fresh_grid_in_a_folder_without_rows_rewrites_grid_json(tmp_path: Path
 def test_variant_labels_spell_values_as_set_takes_them() -> None:
     tasks = expand_grid(["square_wind"], ["dob"], [0], {"estimator_model": [False, True]})
     assert [t.variant for t in tasks] == ["dob estimator_model=false", "dob estimator_model=true"]
+
+
+def test_a_dask_sweep_closes_quietly_and_says_each_run_once(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, capfd: pytest.CaptureFixture[str]
+) -> None:
+    import dask
+
+    # A worker slower to exit than the 4 s a nanny waits by default before it kills it and
+    # warns: as one that has loaded torch is on a busy machine.
+    slow_exit = tmp_path / "slow_exit.py"
+    slow_exit.write_text("import atexit, time\n\natexit.register(time.sleep, 6.0)\n")
+    # An iteration cap of 5 makes every QP of the nominal MPC fail: a fallback every step.
+    tasks = expand_grid(["square_wind"], ["nominal"], [0], fixed={**DET, "mpc.osqp.max_iter": 5},
+                        duration_s=1.0)  # fmt: skip
+    with (
+        dask.config.set({"distributed.worker.preload": [str(slow_exit)]}),
+        caplog.at_level(logging.INFO, logger="mpc_pinn"),
+    ):
+        rows = sweep(tasks, tmp_path / "sweep", workers=1)
+    assert rows["fallbacks"].tolist() == [48]
+    err = capfd.readouterr().err
+    assert "still alive" not in err and "still alive" not in caplog.text
+    # The worker's records reach this process's handlers (above a progress bar), not the
+    # terminal from the worker: one warning for the run, and at INFO its first fallback.
+    said = [r for r in caplog.records if "fallback" in r.getMessage()]
+    assert all(hasattr(r, "worker") for r in said)  # forwarded from the worker
+    assert [(r.levelno, r.name) for r in said] == [
+        (logging.INFO, "mpc_pinn.control.mpc"),
+        (logging.WARNING, "mpc_pinn.experiments.runner"),
+    ]
+    assert "fallback" not in err

@@ -666,6 +666,8 @@ class _Collector:
 def _run_on_dask(
     todo: Sequence[Task], scheduler: str | None, workers: int | None, collector: _Collector
 ) -> None:
+    import asyncio
+
     import dask
     from dask.system import CPU_COUNT  # the cores this process may use (affinity, cgroups)
     from distributed import Client, LocalCluster, as_completed
@@ -684,7 +686,13 @@ def _run_on_dask(
             **dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_ENV
         },
     }  # fmt: skip
+    # A worker that has loaded torch takes seconds to exit (more on a busy host), beyond the
+    # 4 s a nanny waits by default before it kills the worker and warns; once every task is
+    # done the workers get this long. An interrupted sweep keeps the quick default.
+    exit_grace_s = 20.0
+    package_log = logging.getLogger("mpc_pinn")
     cluster = None
+    finished = False
     try:
         with dask.config.set(config):
             if scheduler is None:
@@ -696,6 +704,13 @@ def _run_on_dask(
                     scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
                 )  # fmt: skip
             with Client(cluster if cluster is not None else scheduler) as client:
+                # The workers' log records (a run's fallbacks, a learner's refusals) are
+                # handled here, by this process's handlers: printed above the progress bar,
+                # not written to the terminal by another process across it. Our own workers
+                # log at our level (-v reaches them); a shared cluster's keep theirs.
+                client.forward_logging(package_log.name)
+                if cluster is not None:
+                    client.run(package_log.setLevel, package_log.getEffectiveLevel())
                 info = client.scheduler_info().get("workers", {})
                 slots = max(sum(int(w.get("nthreads", 1)) for w in info.values()), 1)
                 pending = iter(todo)
@@ -713,8 +728,18 @@ def _run_on_dask(
                     nxt = next(pending, None)
                     if nxt is not None:
                         futures.add(submit(nxt))
+                if cluster is None:  # a shared cluster outlives this sweep: leave it as it was
+                    client.unforward_logging(package_log.name)
+            finished = True
     finally:
         if cluster is not None:
+            if finished:  # the client first, then the workers (given time), then the scheduler
+                nannies = list(cluster.workers.values())
+
+                async def close_workers() -> None:
+                    await asyncio.gather(*(n.close(timeout=exit_grace_s) for n in nannies))
+
+                cluster.sync(close_workers)
             cluster.close()
         dask_log.setLevel(level)
 
