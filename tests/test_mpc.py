@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 from functools import partial
 
@@ -302,6 +303,7 @@ def test_a_forced_solver_failure_takes_the_fallback_path(caplog: pytest.LogCaptu
             super().__init__(*args, settings=no_limit, **kw)
             self.qp.solve = _failing(self.qp.solve, fail_steps)
 
+    caplog.set_level(logging.DEBUG, logger="mpc_pinn")
     log = run(load_scenario("lemniscate_calm").with_overrides(duration_s=3.0), Flaky)
     s = summarize(log)
     fb = log.info["fallback"]
@@ -312,9 +314,13 @@ def test_a_forced_solver_failure_takes_the_fallback_path(caplog: pytest.LogCaptu
     assert not s["crashed"] and np.all(np.isfinite(log.u))
     assert np.all(log.u >= 0) and np.all(log.u <= CRAZYFLIE.max_thrust)
     assert s["pos_rmse_m"] < 0.02
-    # Logged once when it first happens and once as the run's count, not once per step.
-    fallback_lines = [r for r in caplog.records if "fallback" in r.getMessage()]
-    assert len(fallback_lines) == 2 and "5 fallback step(s)" in fallback_lines[1].getMessage()
+    # Said once by default, the run's count; the first fallback at INFO (-v), when it happened;
+    # the others at DEBUG: never a warning per step.
+    lines = [(r.levelno, r.getMessage()) for r in caplog.records if "fallback" in r.getMessage()]
+    levels = [level for level, _ in lines]
+    assert levels[0] == logging.INFO and levels[-1] == logging.WARNING
+    assert set(levels[1:-1]) == {logging.DEBUG}
+    assert lines[0][1].startswith("t = 0.000 s") and "5 fallback step(s)" in lines[-1][1]
 
 
 def test_an_iteration_cap_is_a_counted_failure_not_a_crash() -> None:

@@ -377,9 +377,13 @@ class MPCController(Controller):
         return self._fallback_pid.step(t, x)
 
     def _note(self, message: str) -> None:
-        """Log the run's first fallback; later ones go to the counts (and the debug log)."""
+        """Log the run's first fallback at INFO (``-v``), later ones at DEBUG.
+
+        The warning a user sees by default is the runner's one line per run with the counts;
+        this says when and how the first one happened, for whoever looks closer.
+        """
         if self._counts["qp_failures"] == 1:
-            log.warning("%s (further fallbacks this run are counted, not logged)", message)
+            log.info("%s (further fallbacks this run are counted, not logged)", message)
         else:
             log.debug("%s", message)
 
