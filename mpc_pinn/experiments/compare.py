@@ -23,7 +23,7 @@ from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error, summarize
 from mpc_pinn.experiments.output import output_dir, write_json
-from mpc_pinn.experiments.plots import save_figure
+from mpc_pinn.experiments.plots import families, save_figure, style
 from mpc_pinn.experiments.provenance import provenance
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario
@@ -245,50 +245,122 @@ def report(
     return "\n".join(parts)
 
 
+def _by_name(logs: Sequence[Log]) -> dict[str, Log]:
+    return {log.controller: log for log in logs}
+
+
+def _rmse_cm(log: Log) -> float:
+    return 100 * summarize(log)["pos_rmse_m"]
+
+
 def plot_paths(logs: Sequence[Log], path: Path) -> Path:
-    """Top view of each controller's path against the reference, one panel each."""
-    n = len(logs)
-    cols = min(4, n)
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.2 * rows), squeeze=False)
-    for ax, log in zip(axes.flat, logs, strict=False):
-        ax.plot(log.x_ref[:, 0], log.x_ref[:, 1], "k--", lw=0.8)
-        ax.plot(log.x[:, 0], log.x[:, 1], "C0", lw=1)
-        rmse = summarize(log)["pos_rmse_m"]
-        ax.set_title(f"{log.controller}: {100 * rmse:.2f} cm", fontsize=9)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[n:]:
-        ax.axis("off")
-    fig.suptitle(f"{logs[0].scenario}: paths (x-y, m) against the reference (dashed)")
+    """Top view of each controller's path against the reference, one panel each.
+
+    One row per family (:func:`~mpc_pinn.experiments.plots.families`), every panel on the same
+    axes, each path in its controller's style.
+    """
+    by_name = _by_name(logs)
+    groups = families(list(by_name))
+    cols = max(len(f.members) for f in groups)
+    fig = plt.figure(figsize=(2.9 * cols, 2.7 * len(groups) + 0.4), layout="constrained")
+    rows = fig.subfigures(len(groups), 1, squeeze=False)[:, 0]
+    first = None
+    for sub, fam in zip(rows, groups, strict=True):
+        sub.suptitle(fam.title, fontsize=10, x=0.01, ha="left")
+        axes = []
+        for j in range(cols):  # every panel on the first one's axes, so that they compare
+            axes.append(sub.add_subplot(1, cols, j + 1, sharex=first, sharey=first))
+            first = first or axes[0]
+        for ax, name in zip(axes, fam.members, strict=False):
+            log = by_name[name]
+            ax.plot(log.x_ref[:, 0], log.x_ref[:, 1], color="0.6", ls="--", lw=1.6)
+            ax.plot(log.x[:, 0], log.x[:, 1], lw=1.2, **style(name).line())
+            ax.set_title(f"{name}: {_rmse_cm(log):.2f} cm", fontsize=9)
+            ax.set_aspect("equal", adjustable="box")
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+        for ax in axes[len(fam.members) :]:
+            ax.axis("off")
+    fig.suptitle(f"{logs[0].scenario}: paths (x-y, m) against the reference (grey dashed), "
+                 "RMSE after the unscored start")  # fmt: skip
     return save_figure(fig, path)
 
 
 def plot_errors(logs: Sequence[Log], path: Path) -> Path:
-    """Position error over time for every controller (log scale)."""
-    fig, ax = plt.subplots(figsize=(10, 4.5))
-    for i, log in enumerate(logs):
-        ax.semilogy(log.t, 100 * np.maximum(position_error(log), 1e-5), f"C{i % 10}", lw=0.9,
-                    label=log.controller)  # fmt: skip
-    ax.axvspan(0, logs[0].metric_start_s, color="0.92")
-    ax.set(xlabel="t [s]", ylabel="|position error| [cm]", title=f"{logs[0].scenario}")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8, ncol=4)
+    """Position error over time (log scale): one panel per family, beside the best baseline.
+
+    Every panel has the same axes; each controller's line is in its own style, its legend entry
+    gives its RMSE.
+    """
+    by_name = _by_name(logs)
+    groups = families(list(by_name))
+    fig, axes = plt.subplots(len(groups), 1, figsize=(11, 0.6 + 2.7 * len(groups)),
+                             sharex=True, sharey=True, squeeze=False)  # fmt: skip
+    for ax, fam in zip(axes[:, 0], groups, strict=True):
+        # What the family is read against first and thinner; then its solid lines, then the
+        # broken ones, which leave a line they lie on visible between their dashes.
+        members = sorted(fam.members, key=lambda n: style(n).linestyle != "-")
+        drawn: dict[str, np.ndarray] = {}
+        lines: dict[str, Any] = {}
+        for name in [*fam.beside, *members]:
+            log = by_name[name]
+            err = 100 * np.maximum(position_error(log), 1e-5)
+            label = f"{name} ({_rmse_cm(log):.2f} cm)"
+            # A line on another hides it whatever the styles: the legend says so.
+            same = [o for o, e in drawn.items() if e.shape == err.shape
+                    and np.allclose(err, e, rtol=0.02, atol=1e-3)]  # fmt: skip
+            label += f", on {same[0]}" if same else ""
+            beside = name in fam.beside
+            (lines[name],) = ax.semilogy(log.t, err, lw=1.0 if beside else 1.3,
+                                         alpha=0.7 if beside else 1.0, label=label,
+                                         **style(name).line())  # fmt: skip
+            drawn[name] = err
+        ax.axvspan(0, logs[0].metric_start_s, color="0.92")
+        with_ = f", beside {', '.join(fam.beside)}" if fam.beside else ""
+        ax.set_title(fam.title + with_, fontsize=9, loc="left")
+        ax.set_ylabel("|position error| [cm]", fontsize=8)
+        ax.grid(alpha=0.3, which="both")
+        order = [lines[n] for n in (*fam.beside, *fam.members)]  # the legend in family order
+        ax.legend(handles=order, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                  title="RMSE", title_fontsize=8, handlelength=3)  # fmt: skip
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(f"{logs[0].scenario}: position error (grey: before the metric starts)")
     return save_figure(fig, path)
 
 
 def plot_step_times(logs: Sequence[Log], path: Path) -> Path:
-    """Distribution of the control-step wall time per controller, with the deadline."""
-    fig, ax = plt.subplots(figsize=(10, 4))
-    data = [1e3 * np.maximum(log.step_time_s, 1e-3) for log in logs]
-    ax.boxplot(data, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
-    ax.set_xticks(range(1, len(logs) + 1), [log.controller for log in logs], fontsize=8)
+    """Distribution of the control-step wall time per controller, with the deadline.
+
+    The boxes are grouped by family, each in its controller's colour.
+    """
+    by_name = _by_name(logs)
+    groups = families(list(by_name))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.75 * len(logs) + 2.5), 4.6))
+    x, ticks, names = 0.0, [], []
+    for i, fam in enumerate(groups):
+        if i:  # a gap and a rule between families
+            x += 0.6
+            ax.axvline(x + 0.2, color="0.8", lw=0.8)
+        start = x + 1
+        for name in fam.members:
+            x += 1
+            data = 1e3 * np.maximum(by_name[name].step_time_s, 1e-6)  # > 0 on a log axis
+            color = style(name).color
+            ax.boxplot([data], positions=[x], widths=0.6, whis=(1, 99), patch_artist=True,
+                       boxprops={"facecolor": color, "alpha": 0.45, "edgecolor": color},
+                       whiskerprops={"color": color}, capprops={"color": color},
+                       medianprops={"color": "k"},
+                       flierprops={"markersize": 2, "markeredgecolor": color})  # fmt: skip
+            ticks.append(x)
+            names.append(name)
+        ax.text((start + x) / 2, 1.0, fam.title, transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=8)  # fmt: skip
+    ax.set_xticks(ticks, names, rotation=30, ha="right", fontsize=8)
+    ax.set_xlim(0.4, x + 0.6)
     ax.set_yscale("log")
     ax.axhline(1e3 * logs[0].dt, color="C3", ls="--", lw=1, label="deadline (1/48 s)")
-    ax.set(
-        ylabel="step time [ms]", title=f"{logs[0].scenario}: control step time (whiskers p1-p99)"
-    )
-    ax.legend(fontsize=8)
+    ax.set(ylabel="step time [ms]")
+    fig.suptitle(f"{logs[0].scenario}: control step time (whiskers p1-p99)", fontsize=11)
+    ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3, axis="y", which="both")
     return save_figure(fig, path)
