@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.plots import save_figure
+from mpc_pinn.experiments.plots import families, save_figure, style
 from mpc_pinn.experiments.stats import (
     BOOTSTRAP_METHOD,
     CONFIDENCE,
@@ -243,26 +243,34 @@ def paired_section(pairs: pd.DataFrame, baseline: str) -> list[str]:
 def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Path) -> Path:
     """Box plot of the ok runs' RMSE (cm) per variant of one scenario, each seed a point.
 
+    The variants are grouped by family (:func:`~mpc_pinn.experiments.plots.families`), each in
+    its controller's colour.
+
     Args:
         runs: The scenario's rows of the results table.
         ok: Which of ``runs`` count (:func:`stats.ok_mask`).
         groups: The scenario's rows of :func:`stats.group_stats` (variant order, counts).
         path: The PNG to write.
     """
-    variants = list(groups["variant"])
+    by_variant = {g.variant: g for g in groups.itertuples()}
+    variants = [v for fam in families(list(by_variant)) for v in fam.members]
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(variants) + 2), 4.2))
     for i, variant in enumerate(variants, start=1):
         sel = runs.loc[ok & (runs["variant"] == variant)].sort_values("seed")
         v = CM * sel[METRIC].to_numpy(dtype=float)
+        color = style(variant).color
         if v.size:
-            ax.boxplot([v], positions=[i], widths=0.55, showfliers=False)
+            ax.boxplot([v], positions=[i], widths=0.55, showfliers=False, patch_artist=True,
+                       boxprops={"facecolor": color, "alpha": 0.3, "edgecolor": color},
+                       whiskerprops={"color": color}, capprops={"color": color},
+                       medianprops={"color": "k"})  # fmt: skip
             # Deterministic spread so the seeds do not hide each other.
-            ax.plot(i + np.linspace(-0.15, 0.15, v.size), v, "o", color="C0", ms=3, alpha=0.7)
+            ax.plot(i + np.linspace(-0.15, 0.15, v.size), v, "o", color=color, ms=3, alpha=0.8)
     # Crashes and errors have no RMSE to draw: the tick label says how many there were.
     labels = [
-        g.variant + (f"\n{g.crashed} crashed" if g.crashed else "")
+        v + (f"\n{g.crashed} crashed" if (g := by_variant[v]).crashed else "")
         + (f"\n{g.errors} errors" if g.errors else "")
-        for g in groups.itertuples()
+        for v in variants
     ]  # fmt: skip
     ax.set_xticks(range(1, len(variants) + 1), labels, rotation=30, ha="right", fontsize=8)
     ax.set_xlim(0.4, len(variants) + 0.6)
@@ -275,21 +283,27 @@ def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Pat
 def plot_paired(pairs: pd.DataFrame, baseline: str, scenario: str, path: Path) -> Path:
     """Mean paired difference (cm) of each variant against ``baseline`` with its CI.
 
-    Significant differences (the CI excludes 0) in red, the others in grey.
+    Each variant in its controller's colour, grouped by family; a filled marker where the
+    difference is significant (the CI excludes 0), a hollow one where it is not.
     """
+    order = [v for fam in families(list(pairs["variant"])) for v in fam.members]
+    pairs = pairs.set_index("variant").loc[order].reset_index()
     y = np.arange(len(pairs))[::-1]
     mean = CM * pairs["mean_diff"].to_numpy(dtype=float)
     low = np.nan_to_num(mean - CM * pairs["diff_ci_low"].to_numpy(dtype=float))
     high = np.nan_to_num(CM * pairs["diff_ci_high"].to_numpy(dtype=float) - mean)
     fig, ax = plt.subplots(figsize=(7, max(2.5, 0.45 * len(pairs) + 1.5)))
-    for yi, m, lo, hi, sig in zip(y, mean, low, high, pairs["significant"], strict=True):
-        ax.errorbar(m, yi, xerr=[[lo], [hi]], fmt="o", capsize=3, color="C3" if sig else "0.45")
+    for yi, m, lo, hi, sig, variant in zip(y, mean, low, high, pairs["significant"],
+                                           pairs["variant"], strict=True):  # fmt: skip
+        color = style(variant).color
+        ax.errorbar(m, yi, xerr=[[lo], [hi]], fmt="o", capsize=3, color=color, ms=6,
+                    markerfacecolor=color if sig else "white", markeredgewidth=1.5)  # fmt: skip
     ax.axvline(0, color="k", lw=0.8)
     labels = [f"{v} (n={n})" for v, n in zip(pairs["variant"], pairs["pairs"], strict=True)]
     ax.set_yticks(y, labels, fontsize=8)
     ax.set(
         xlabel=f"RMSE difference variant − {baseline} [cm] ({CONFIDENCE:.0%} CI)",
-        title=f"{scenario}: paired against {baseline} (red: CI excludes 0)",
+        title=f"{scenario}: paired against {baseline} (filled: CI excludes 0)",
     )
     ax.grid(alpha=0.3, axis="x")
     return save_figure(fig, path)
