@@ -244,7 +244,7 @@ def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Pat
     """Box plot of the ok runs' RMSE (cm) per variant of one scenario, each seed a point.
 
     The variants are grouped by family (:func:`~mpc_pinn.experiments.plots.families`), each in
-    its controller's colour.
+    its controller's colour; on a log axis where the RMSEs span more than a factor of 10.
 
     Args:
         runs: The scenario's rows of the results table.
@@ -275,8 +275,12 @@ def plot_rmse(runs: pd.DataFrame, ok: pd.Series, groups: pd.DataFrame, path: Pat
     ax.set_xticks(range(1, len(variants) + 1), labels, rotation=30, ha="right", fontsize=8)
     ax.set_xlim(0.4, len(variants) + 0.6)
     scenario = runs["scenario"].iloc[0]
+    drawn = CM * runs.loc[ok, METRIC].to_numpy(dtype=float)
+    drawn = drawn[np.isfinite(drawn) & (drawn > 0)]
+    if drawn.size and drawn.max() > 10 * drawn.min():  # else the best variants lie on the floor
+        ax.set_yscale("log")
     ax.set(ylabel="position RMSE [cm]", title=f"{scenario}: RMSE per variant (ok runs, seeds)")
-    ax.grid(alpha=0.3, axis="y")
+    ax.grid(alpha=0.3, axis="y", which="both")
     return save_figure(fig, path)
 
 
@@ -303,7 +307,7 @@ def plot_paired(pairs: pd.DataFrame, baseline: str, scenario: str, path: Path) -
     ax.set_yticks(y, labels, fontsize=8)
     ax.set(
         xlabel=f"RMSE difference variant − {baseline} [cm] ({CONFIDENCE:.0%} CI)",
-        title=f"{scenario}: paired against {baseline} (filled: CI excludes 0)",
+        title=f"{scenario}: paired against {baseline}\n(filled: the CI excludes 0)",
     )
     ax.grid(alpha=0.3, axis="x")
     return save_figure(fig, path)
