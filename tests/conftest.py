@@ -51,7 +51,7 @@ def tripwire() -> Iterator[None]:
 
     with (
         mock.patch("mpc_pinn.world.simulator.QuadSim.step", flew),
-        mock.patch("mpc_pinn.experiments.sweep._run_on_dask", flew),
+        mock.patch("mpc_pinn.experiments.engine._on_dask", flew),
         mock.patch("mpc_pinn.experiments.continual._run_jobs", flew),
     ):
         yield

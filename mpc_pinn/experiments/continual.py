@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, MpcPinnError
+from mpc_pinn.experiments.engine import WORKER_ENV
 from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.metrics import position_error
@@ -77,7 +78,7 @@ from mpc_pinn.experiments.registry import (
 )
 from mpc_pinn.experiments.runner import check_scenario, run
 from mpc_pinn.experiments.stats import bootstrap_mean_ci, paired
-from mpc_pinn.experiments.sweep import WORKER_ENV, Task, scenario_digest, spelled, sweep
+from mpc_pinn.experiments.sweep import Task, scenario_digest, spelled, sweep
 from mpc_pinn.files import atomic_path
 from mpc_pinn.learning.config import LearnerConfig
 from mpc_pinn.tables import apply_overrides, has_key

@@ -1,11 +1,10 @@
 """Monte-Carlo sweeps: scenarios × controllers × seeds × setting values, on Dask.
 
 One task is one closed-loop run (:func:`run_task`), returning its summary as one flat row (and
-writing its log when asked). :func:`sweep` runs the tasks on Dask distributed: a
-``LocalCluster`` of single-threaded worker processes on this machine by default, or the
-cluster at a scheduler address. At most a few tasks per worker are in flight at once, so the
-scheduler holds a short queue however large the grid. A worker process keeps what it builds
-once (the compiled CasADi models are cached per process) for every task it runs.
+writing its log when asked). :func:`sweep` runs the tasks on the job engine
+(:func:`~mpc_pinn.experiments.engine.run_all`): on Dask distributed, a ``LocalCluster`` of
+single-threaded worker processes on this machine by default, or the cluster at a scheduler
+address, with a few tasks per worker in flight at once.
 
 Results reach the disk as they finish: each finished row is at once a Parquet part file under
 ``DIR/results/``, and a sweep that completes merges its parts into one (read the whole table
@@ -31,8 +30,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.errors import ConfigError, Interrupted
-from mpc_pinn.experiments import ONE_THREAD_ENV
 from mpc_pinn.experiments.defaults import ALL_CONTROLLERS, COMPARE_SCENARIOS, SWEEP_SEEDS
+from mpc_pinn.experiments.engine import Outcome, run_all
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
 from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
@@ -42,12 +41,6 @@ if TYPE_CHECKING:  # pandas loads with the first table, not with the module
     import pandas as pd
 
 log = logging.getLogger(__name__)
-
-#: Threads each worker process may use for the BLAS libraries: one, so that one worker per
-#: core does not oversubscribe the machine.
-WORKER_ENV = ONE_THREAD_ENV
-#: Tasks in flight per worker: enough to keep each busy, few enough to keep the queue short.
-IN_FLIGHT_PER_WORKER = 2
 
 #: Called after each finished task with (tasks done, tasks in all, the task's row).
 SweepProgress = Callable[[int, int, dict[str, Any]], None]
@@ -504,11 +497,8 @@ def sweep(
         log.info("retrying %d failed run(s)", len(done) - len(skip))
     collector = _Collector(table, len(tasks), len(tasks) - len(todo), progress, flush_every or 1)
     try:
-        if workers == 0:
-            for task in todo:
-                collector.add(run_task(task))
-        elif todo:
-            _run_on_dask(todo, scheduler, workers, collector)
+        run_all(run_task, todo, lambda done: collector.add(_row_of(done)), workers=workers,
+                scheduler=scheduler)  # fmt: skip
     except KeyboardInterrupt as err:  # Ctrl-C or SIGTERM: the finished runs are kept
         collector.write()
         log.warning("sweep interrupted: %d of %d run(s) finished", collector.done, len(tasks))
@@ -663,71 +653,15 @@ class _Collector:
         self.rows = []
 
 
-def _run_on_dask(
-    todo: Sequence[Task], scheduler: str | None, workers: int | None, collector: _Collector
-) -> None:
-    import dask
-    from dask.system import CPU_COUNT  # the cores this process may use (affinity, cgroups)
-    from distributed import Client, LocalCluster, as_completed
-
-    # Dask's own INFO lines (connections, worker starts) are not the sweep's progress.
-    dask_log = logging.getLogger("distributed")
-    level = dask_log.level
-    if dask_log.getEffectiveLevel() < logging.WARNING and not log.isEnabledFor(logging.DEBUG):
-        dask_log.setLevel(logging.WARNING)
-    # For the cluster's whole life, as a nanny reads them each time it (re)starts a worker:
-    # non-daemonic workers (a run with learner.mode = "process" starts a child process), and
-    # one thread each for the BLAS libraries before they load.
-    config = {
-        "distributed.worker.daemon": False,
-        "distributed.nanny.pre-spawn-environ": {
-            **dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_ENV
-        },
-    }  # fmt: skip
-    cluster = None
-    try:
-        with dask.config.set(config):
-            if scheduler is None:
-                cluster = LocalCluster(
-                    n_workers=workers or CPU_COUNT or 1, threads_per_worker=1, processes=True,
-                    dashboard_address=None,
-                    # No dashboard, and its HTTP routes on a free port: two sweeps at once
-                    # would otherwise both ask for 8787, and the second warn.
-                    scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-                )  # fmt: skip
-            with Client(cluster if cluster is not None else scheduler) as client:
-                info = client.scheduler_info().get("workers", {})
-                slots = max(sum(int(w.get("nthreads", 1)) for w in info.values()), 1)
-                pending = iter(todo)
-                owner: dict[Any, Task] = {}
-
-                def submit(task: Task) -> Any:
-                    future = client.submit(run_task, task, pure=False)
-                    owner[future.key] = task
-                    return future
-
-                window = IN_FLIGHT_PER_WORKER * slots
-                futures = as_completed([submit(t) for t in itertools.islice(pending, window)])
-                for future in futures:
-                    collector.add(_row_of(future, owner.pop(future.key)))
-                    nxt = next(pending, None)
-                    if nxt is not None:
-                        futures.add(submit(nxt))
-    finally:
-        if cluster is not None:
-            cluster.close()
-        dask_log.setLevel(level)
-
-
-def _row_of(future: Any, task: Task) -> dict[str, Any]:
-    """A finished future's row; a task lost with its worker (or cancelled) is an error row."""
-    try:
-        return future.result()
-    except Exception as err:  # run_task never raises: the cluster failed it (a lost worker,
-        # KilledWorker, or FutureCancelledError, which is an Exception too)
-        row = _base_row(task)
-        row.update(status="error", error=f"{type(err).__name__}: {err}")
-        return row
+def _row_of(outcome: Outcome[Task]) -> dict[str, Any]:
+    """A finished task's row; a task lost with its worker (or cancelled) is an error row."""
+    if outcome.error is None:
+        return outcome.value
+    # run_task never raises: the cluster failed it (a lost worker, KilledWorker, or
+    # FutureCancelledError, which is an Exception too)
+    row = _base_row(outcome.item)
+    row.update(status="error", error=f"{type(outcome.error).__name__}: {outcome.error}")
+    return row
 
 
 def values_of(text: str) -> list[Any]:
