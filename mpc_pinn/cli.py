@@ -725,22 +725,43 @@ def _modelcheck(args: argparse.Namespace) -> int:
 
 
 def _continual(args: argparse.Namespace) -> int:
+    import re
+
     from mpc_pinn.experiments import continual as study
+    from mpc_pinn.experiments.arms import LOOP_ARMS, STREAM_ARMS
+    from mpc_pinn.experiments.defaults import CONTINUAL_SEEDS
     from mpc_pinn.experiments.sweep import parse_sweep_sets
 
-    seeds = _seeds(args.seeds, (10, 11, 12))
+    # The option that sets each of the study's parameters: its messages start with the
+    # parameter's name, and the command line says which option that was.
+    options = {
+        "loop_arms": "--arms", "stream_arms": "--stream-arms", "seeds": "--seeds",
+        "stream_seeds": "--stream-seeds", "duration_s": "--duration",
+        "stream_min": "--stream-min", "minute_s": "--minute-s", "last_minutes": "--last-minutes",
+        "workers": "--workers", "probe_every_s": "--probe-every-s",
+        "stream_controller": "--stream-controller", "fixed": "--set", "swept": "--set",
+    }  # fmt: skip
+
+    seeds = _seeds(args.seeds, CONTINUAL_SEEDS)
     stream_seeds = _seeds(args.stream_seeds, (), "--stream-seeds") or None
     fixed, swept = parse_sweep_sets(args.set or [])
-    loop_arms = [] if args.no_loop else _names(args.arms, None, "--arms")
-    stream_arms = [] if args.no_stream else _names(args.stream_arms, None, "--stream-arms")
-    result, out = study.continual(
-        args.scenario, seeds, args.out,
-        tuple(study.LOOP_ARMS) if loop_arms is None else loop_arms,
-        tuple(study.STREAM_ARMS) if stream_arms is None else stream_arms,
-        args.duration, args.stream_min, args.minute_s, args.last_minutes, args.workers, fixed,
-        swept, stream_seeds, args.probe_every_s, args.stream_controller, _say(args), _note,
-        args.resume,
-    )  # fmt: skip
+    loop_arms = [] if args.no_loop else _names(args.arms, tuple(LOOP_ARMS), "--arms")
+    stream_arms = [] if args.no_stream else _names(args.stream_arms, tuple(STREAM_ARMS),
+                                                   "--stream-arms")  # fmt: skip
+    try:
+        result, out = study.continual(
+            args.scenario, seeds, args.out, loop_arms, stream_arms, duration_s=args.duration,
+            stream_min=args.stream_min, minute_s=args.minute_s, last_minutes=args.last_minutes,
+            workers=args.workers, fixed=fixed, swept=swept, stream_seeds=stream_seeds,
+            probe_every_s=args.probe_every_s, stream_controller=args.stream_controller,
+            progress=_say(args), note=_note, resume=args.resume, scheduler=args.scheduler,
+        )  # fmt: skip
+    except ConfigError as err:
+        first = re.match(r"\w+", str(err))
+        option = options.get(first[0] if first else "")
+        if option is None:
+            raise
+        raise ConfigError(f"{option}: {err}") from None
     print("\n".join(study.tables(result)))
     loop = result.get("loop", {})
     bad = len(loop.get("failed", [])) + sum(bool(r["crashed"]) for r in loop.get("runs", []))
@@ -986,40 +1007,48 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(func=_modelcheck)
 
+    from mpc_pinn.experiments import defaults as cd
+    from mpc_pinn.experiments.arms import LOOP_ARMS, STREAM_ARMS
+
     cont = sub.add_parser("continual", parents=[common],
                           help="continual backprop against Adam, a frozen model and resets: "
                           "closed loop and a long stream, per minute")  # fmt: skip
-    cont.add_argument("scenario", nargs="?", default="endurance",
-                      help="scenario file or name (default: endurance)")  # fmt: skip
+    cont.add_argument("scenario", nargs="?", default=cd.CONTINUAL_SCENARIO,
+                      help="scenario file or name (default: %(default)s)")  # fmt: skip
     cont.add_argument("--seeds", help="closed-loop (and stream) seeds: a-b, a,b,c (default: "
-                      "10-12; tune on others, e.g. 1-3)")  # fmt: skip
+                      f"{_seed_text(cd.CONTINUAL_SEEDS)}; tune on others, e.g. "
+                      f"{_seed_text(cd.TUNING_SEEDS)})")  # fmt: skip
     cont.add_argument("--stream-seeds", help="the stream's seeds, if not --seeds")
     cont.add_argument("--arms", help="closed-loop arms, comma-separated (default: all of "
-                      "frozen, cbp, adam, reset, cbp-nogate, adam-nogate, pinn-online-dob, "
-                      "pinn-online-kf, dob, offset-free, pinn-offline-dob)")  # fmt: skip
+                      f"{', '.join(LOOP_ARMS)})")  # fmt: skip
     cont.add_argument("--stream-arms", help="stream arms, comma-separated (default: all "
-                      "of frozen, cbp, adam, reset, cbp-nogate, adam-nogate, "
-                      "reset-nogate)")  # fmt: skip
+                      f"of {', '.join(STREAM_ARMS)})")  # fmt: skip
     cont.add_argument("--no-loop", action="store_true", help="skip the closed loop")
     cont.add_argument("--no-stream", action="store_true", help="skip the stream")
     cont.add_argument("--duration", type=float, help="flight duration (closed loop, and "
                       "each flight of the stream), s")  # fmt: skip
-    cont.add_argument("--stream-min", type=float, default=30.0,
-                      help="stream length, minutes (default 30)")  # fmt: skip
-    cont.add_argument("--minute-s", type=float, default=60.0,
-                      help="length of a minute of the tables, s (default 60)")  # fmt: skip
-    cont.add_argument("--last-minutes", type=int, default=1,
-                      help="minutes at the end the comparisons are over (default 1)")  # fmt: skip
-    cont.add_argument("--probe-every-s", type=float, default=10.0, help="stream time "
-                      "between plasticity probes, s (default 10; 0: none)")  # fmt: skip
-    cont.add_argument("--stream-controller", default="dob",
-                      help="non-learning controller flying the stream (default: dob)")  # fmt: skip
+    cont.add_argument("--stream-min", type=float, default=cd.STREAM_MIN,
+                      help="stream length, minutes (default %(default)g)")  # fmt: skip
+    cont.add_argument("--minute-s", type=float, default=cd.MINUTE_S,
+                      help="length of a minute of the tables, s (default %(default)g)")  # fmt: skip
+    cont.add_argument("--last-minutes", type=int, default=cd.LAST_MINUTES,
+                      help="minutes at the end the comparisons are over (default "
+                      "%(default)s)")  # fmt: skip
+    cont.add_argument("--probe-every-s", type=float, default=cd.PROBE_EVERY_S,
+                      help="stream time between plasticity probes, s (default %(default)g; 0: "
+                      "none)")  # fmt: skip
+    cont.add_argument("--stream-controller", default=cd.STREAM_CONTROLLER,
+                      help="non-learning controller flying the stream (default: "
+                      "%(default)s)")  # fmt: skip
     cont.add_argument("--set", action="append", metavar="KEY=V1,V2",
                       help="setting, repeatable: one value is fixed, several are swept (e.g. "
                       "learner.replacement_rate=1e-5,1e-4,1e-3); applied to every arm that has "
                       "the key (the stream takes learner.* only)")  # fmt: skip
-    cont.add_argument("--workers", type=int, help="worker processes (default: one per core; "
-                      "0: one after another here)")  # fmt: skip
+    cont.add_argument("--workers", type=int, help="worker processes of the local Dask "
+                      "cluster (default: one per core; 0: one after another here, without "
+                      "Dask)")  # fmt: skip
+    cont.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
+                      "local cluster); its workers must see --out")  # fmt: skip
     cont.add_argument("--out", help="output folder (default: a fresh runs/continual-TIMESTAMP)")
     cont.add_argument("--resume", action="store_true",
                       help="finish an interrupted study in --out")  # fmt: skip

@@ -44,7 +44,11 @@ class Flew(BaseException):
 
 @contextmanager
 def tripwire() -> Iterator[None]:
-    """Within it, the first physics step, a Dask cluster or a process pool raises Flew."""
+    """Within it, the first physics step or the job engine's first Dask cluster raises Flew.
+
+    Every job that runs on Dask (a sweep's runs, the continual study's stream) goes through
+    :func:`mpc_pinn.experiments.engine.run_all`, which starts its cluster in ``_on_dask``.
+    """
 
     def flew(*args: Any, **kwargs: Any) -> Any:
         raise Flew
@@ -52,7 +56,6 @@ def tripwire() -> Iterator[None]:
     with (
         mock.patch("mpc_pinn.world.simulator.QuadSim.step", flew),
         mock.patch("mpc_pinn.experiments.engine._on_dask", flew),
-        mock.patch("mpc_pinn.experiments.continual._run_jobs", flew),
     ):
         yield
 

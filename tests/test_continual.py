@@ -9,19 +9,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Flew, tripwire
 
 from mpc_pinn.cli import main
-from mpc_pinn.experiments.continual import (
-    binned,
-    event_times,
+from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.binning import binned, minute_of
+from mpc_pinn.experiments.continual import continual
+from mpc_pinn.experiments.engine import Outcome, run_all
+from mpc_pinn.experiments.log import Log
+from mpc_pinn.experiments.loop_study import event_times, per_minute
+from mpc_pinn.experiments.stream_study import (
     fly_segment,
-    minute_of,
-    per_minute,
     prequential,
     stream_learner_config,
     stream_regime_changes,
 )
-from mpc_pinn.experiments.log import Log
 from mpc_pinn.world.scenario import load_scenario
 
 ENDURANCE = Path(__file__).resolve().parent.parent / "sims" / "endurance.toml"
@@ -181,7 +183,7 @@ def test_a_swept_learner_setting_tunes_the_stream(tmp_path: Path, capsys) -> Non
         (["--stream-arms", "cbp,cbp"], "twice"),
         (["--stream-min", "0"], "--stream-min"),
         (["--minute-s", "-1"], "--minute-s"),
-        (["--last-minutes", "9", "--duration", "60"], "--last-minutes 9"),
+        (["--last-minutes", "9", "--duration", "60"], "--last-minutes: last_minutes 9"),
         (["--set", "learner.bogus=1"], "bogus"),
         (["--no-loop", "--set", "mpc.horizon=30"], "learner.* settings"),
         (["--stream-controller", "pinn-online"], "learns"),
@@ -201,3 +203,46 @@ def test_bad_input_is_refused_naming_the_value(
 def test_an_unknown_scenario_is_refused(capsys) -> None:
     assert main(["continual", "no_such_scenario", "-q"]) == 2
     assert "no_such_scenario" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"stream_min": 0.0}, "stream_min must be a number > 0"),
+        ({"minute_s": 1e-3}, "minute_s must be at least one control step"),
+        ({"last_minutes": 9, "duration_s": 60.0}, "last_minutes 9 is more than"),
+        ({"workers": -1}, "workers must be >= 0, got -1"),
+        ({"workers": 1, "scheduler": "tcp://127.0.0.1:1"}, "workers sizes a local cluster"),
+        ({"loop_arms": ["cpb"]}, "loop_arms: unknown arm 'cpb'"),
+        ({"loop_arms": (), "fixed": {"mpc.horizon": 30}}, "fixed setting 'mpc.horizon'"),
+        ({"stream_controller": "pinn-online"}, "stream_controller 'pinn-online' learns"),
+    ],
+)
+def test_the_library_names_its_parameters_not_the_options(
+    tmp_path: Path, kwargs: dict, name: str
+) -> None:
+    with tripwire(), pytest.raises(ConfigError) as err:
+        continual("square_calm", out_dir=tmp_path / "out", **kwargs)
+    assert str(err.value).startswith(name) and "--" not in str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_stream_runs_its_jobs_on_the_job_engine(tmp_path: Path) -> None:
+    # The stream's flights go to the engine's Dask cluster (the tripwire's), not a pool of its own.
+    argv = ["continual", "square_calm", "--no-loop", "--stream-arms", "frozen", "--workers", "1",
+            "--stream-min", "0.01", "--seeds", "1", "--out", str(tmp_path), "-q"]  # fmt: skip
+    with tripwire(), pytest.raises(Flew):
+        main(argv)
+
+
+def test_the_engine_hands_every_outcome_on_in_order_here() -> None:
+    got: list[Outcome[int]] = []
+    run_all(lambda x: 10 // x, [5, 0, 2], got.append, workers=0)
+    assert [o.item for o in got] == [5, 0, 2]
+    assert [o.value for o in got] == [2, None, 5]
+    assert isinstance(got[1].error, ZeroDivisionError) and got[0].error is None
+    assert all(o.wall_s >= 0 for o in got)
+    with tripwire():  # no items: no cluster is started
+        run_all(abs, [], got.append, workers=2)
+    with pytest.raises(ConfigError, match="workers must be >= 0"):
+        run_all(abs, [1], got.append, workers=-1)
