@@ -4,13 +4,18 @@ One converter serves the scenario files (:mod:`mpc_pinn.world.scenario`) and the
 settings (``--set mpc.horizon=30``, a scenario's ``[controller]`` table): a value is converted
 to its field's type hint, and an unknown key or a value of the wrong type is refused with a
 :class:`~mpc_pinn.errors.ConfigError` naming the key, where it came from and the valid keys.
-A dataclass's own ``__post_init__`` checks (a range, an enum) run as the object is rebuilt, and
-their errors are prefixed with the same key and source.
+A field whose type is an :class:`enum.Enum` (the settings that are one of a few words) takes
+one of its members' values, checked here for files and overrides and by :func:`check_enums`
+(from the dataclass's ``__post_init__``) for objects built in Python. A dataclass's own
+``__post_init__`` checks (a range) run as the object is rebuilt, and their errors are prefixed
+with the same key and source.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
+import functools
 import inspect
 import math
 import tomllib
@@ -20,6 +25,18 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
+
+
+class Word(enum.StrEnum):
+    """A setting that is one of a few words: compares, prints and reprs as the word itself.
+
+    ``repr`` gives the quoted word (``'rk4'``, not ``<Integrator.RK4: 'rk4'>``), so messages
+    that quote a value with ``!r`` read the same for a member as for the string it came from.
+    """
+
+    def __repr__(self) -> str:
+        return repr(self.value)
+
 
 #: TOML's integers are 64-bit signed: a larger one (which Python's reader still accepts) is
 #: refused, so that no field meets an integer beyond what numpy, C and a float can hold.
@@ -110,7 +127,42 @@ def convert(hint: Any, value: Any, key: str, source: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{where} must be a string, got {value!r}")
         return value
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        return _member(hint, value, where)
     raise ConfigError(f"{where} has an unsupported type {hint!r}")  # pragma: no cover
+
+
+def _member(kind: type[enum.Enum], value: Any, where: str) -> Any:
+    """The member of ``kind`` whose value is ``value`` (a member passes as it is)."""
+    if isinstance(value, kind):
+        return value
+    try:
+        return kind(value)
+    except (ValueError, TypeError):
+        choices = [m.value for m in kind]
+        raise ConfigError(f"{where} must be one of {choices}, got {value!r}") from None
+
+
+@functools.cache
+def _enum_fields(cls: type) -> tuple[tuple[str, type[enum.Enum]], ...]:
+    hints = typing.get_type_hints(cls)
+    return tuple(
+        (f.name, hints[f.name])
+        for f in dataclasses.fields(cls)
+        if isinstance(hints[f.name], type) and issubclass(hints[f.name], enum.Enum)
+    )
+
+
+def check_enums(obj: Any) -> None:
+    """Turn the enum fields of frozen dataclass ``obj`` given as words into their members.
+
+    For ``__post_init__``: a settings object built in Python (``LearnerConfig(mode="sync")``)
+    holds the member, and a word that is none of the members is refused naming the field
+    (``LearnerConfig.mode must be one of ['sync', ...], got 'async'``).
+    """
+    for name, kind in _enum_fields(type(obj)):
+        where = f"{type(obj).__name__}.{name}"
+        object.__setattr__(obj, name, _member(kind, getattr(obj, name), where))
 
 
 def _short(value: int) -> str:

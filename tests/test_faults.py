@@ -254,7 +254,10 @@ def test_fault_events_are_read_from_a_scenario_file_and_bad_ones_refused(tmp_pat
     for bad, key in (
         ("motor = 4\nthrust_factor = 0.7\nkind = 'motor'", "motor must be 0, 1, 2 or 3"),
         ("motor = 1\nthrust_factor = 1.5\nkind = 'motor'", "thrust_factor must be in [0, 1]"),
-        ("duration_s = 0.2\nmode = 'stuck'\nkind = 'sensor'", "mode must be one of"),
+        (
+            "duration_s = 0.2\nmode = 'stuck'\nkind = 'sensor'",
+            "mode' must be one of ['missing', 'frozen']",
+        ),
         ("duration_s = -1.0\nkind = 'sensor'", "duration_s must be finite and > 0"),
     ):
         path.write_text(f"[[events]]\nat_s = 3.0\n{bad}\n")

@@ -121,13 +121,22 @@ def test_absurd_and_nan_samples_are_refused_counted_and_logged_once(
     assert windowed.stats["windows"] == 2 + 1
 
 
-def test_learning_removes_the_steady_wind_error(windy: Dataset) -> None:
+@pytest.fixture(scope="module")
+def windy_long() -> Dataset:
+    return fly(load_scenario("square_wind").with_overrides(duration_s=12.0), PIDController)
+
+
+def test_learning_removes_the_steady_wind_error(windy_long: Dataset) -> None:
+    # 12 s: with 6 s the gate accepted one or two candidates and the error fell by 2-50%
+    # depending on the initial weights (seeds 0-3, a stand-in for another machine's rounding);
+    # with 12 s it falls by 45-55% on each.
+    windy = windy_long
     torch.manual_seed(0)  # the hidden layers' initial weights, whatever ran before
     net = PINN("residual")
-    learner = OnlineLearner(net, LearnerConfig(iterations=100, batch_samples=25))
+    learner = OnlineLearner(net, LearnerConfig(iterations=50, batch_samples=25))
     before = np.abs(learner.predict(windy.x[-1], windy.u[-1]) - windy.y[-1])[7:9].max()
     stream(learner, windy)
-    assert learner.stats["accepted"] >= 1
+    assert learner.stats["accepted"] >= 2
     x, u, y = windy.tensors()
     with torch.no_grad():
         err_live = (learner.net(x[-96:], u[-96:]) - y[-96:])[:, 7:10].numpy()

@@ -6,11 +6,17 @@ default settings, which are deterministic (no wall-clock QP cap, a fixed learner
 one machine a flight repeats bit for bit. The reference keeps each flight's tracking numbers,
 its QP iterations and fallbacks, and the learners' counts.
 
-Tolerances: the counts must match exactly, the tracking numbers to a relative 1e-4. On one
-machine they match exactly; 1e-4 leaves room for another machine's float rounding in the
-learners' float32 networks, while a change of behaviour moves them by far more (a 1% change of
-one cost weight moves the nominal MPC's position RMSE here by more than 1e-3 relative;
-``tests/test_reference_run.py`` holds the nominal MPC's states far tighter).
+Tolerances. On a machine like the one that made the reference (same architecture, torch CPU
+capability and library versions: the ``machine`` entry) every number must match exactly: the
+flights are deterministic. Elsewhere float rounding differs (torch's kernels for AVX2 and
+AVX-512 sum in other orders), and a learner's gate, testing candidates on noisy data, may then
+take other decisions, so there:
+
+* the controllers without a learner keep their counts exactly and their tracking to a
+  relative 1e-4 (rounding moves a flight by some 1e-12; a 1% change of one cost weight moves
+  the nominal MPC's RMSE by more than 1e-3);
+* the learners make the same number of updates (it depends on the samples alone), still
+  accept one where they did, and track within 30% of the reference.
 
 Regenerate only after a deliberate change of behaviour, and say why in the commit::
 
@@ -22,7 +28,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import platform
 import sys
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +46,16 @@ COUNTS = (
     "learner_rejected", "learner_applied", "head_updates", "model_fallbacks",
 )  # fmt: skip
 RTOL = 1e-4
+LEARNER_RTOL = 0.3
+VERSIONS = ("numpy", "casadi", "osqp", "pybullet", "torch")
+
+
+def machine() -> str:
+    """What decides the float rounding of a flight: architecture, torch's CPU kernels, versions."""
+    import torch
+
+    parts = [platform.machine(), torch.backends.cpu.get_cpu_capability()]
+    return " ".join(parts + [f"{name}=={version(name)}" for name in VERSIONS])
 
 
 def measure(name: str, scenario: str, seed: int, duration_s: float) -> dict[str, Any]:
@@ -61,18 +79,27 @@ def reference() -> dict[str, Any]:
 def test_controller_flies_its_stored_reference(
     reference: dict[str, Any], name: str, scenario: str, seed: int, duration_s: float
 ) -> None:
-    want = reference[f"{scenario}/{name}"]
+    want = reference["flights"][f"{scenario}/{name}"]
     got = measure(name, scenario, seed, duration_s)
     assert set(got) == set(want)
-    for key in COUNTS:
-        if key in want:
-            assert got[key] == want[key], (key, got[key], want[key])
-    for key in FLOATS:
-        assert math.isclose(got[key], want[key], rel_tol=RTOL), (key, got[key], want[key])
+    if reference["machine"] == machine():  # deterministic: the very same digits
+        assert got == want
+    elif "learner_updates" not in want:
+        for key in COUNTS:
+            if key in want:
+                assert got[key] == want[key], (key, got[key], want[key])
+        for key in FLOATS:
+            assert math.isclose(got[key], want[key], rel_tol=RTOL), (key, got[key], want[key])
+    else:
+        assert got["crashed"] == want["crashed"] and got["fallbacks"] == want["fallbacks"]
+        assert got["learner_updates"] == want["learner_updates"]
+        assert (got["learner_accepted"] > 0) == (want["learner_accepted"] > 0)
+        for key in FLOATS:
+            assert math.isclose(got[key], want[key], rel_tol=LEARNER_RTOL), (key, got, want)
 
 
 def test_the_reference_covers_every_controller(reference: dict[str, Any]) -> None:
-    assert {k.split("/")[1] for k in reference} == set(mp.controllers())
+    assert {k.split("/")[1] for k in reference["flights"]} == set(mp.controllers())
 
 
 def main() -> None:
@@ -82,9 +109,10 @@ def main() -> None:
     args = parser.parse_args()
     if not args.regenerate:
         parser.error("nothing to do without --regenerate")
-    out = {f"{sc}/{n}": measure(n, sc, seed, d) for n, sc, seed, d in _cases()}
+    flights = {f"{sc}/{n}": measure(n, sc, seed, d) for n, sc, seed, d in _cases()}
+    out = {"machine": machine(), "flights": flights}
     REFERENCE.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
-    print(f"wrote {REFERENCE} ({len(out)} flights)", file=sys.stderr)
+    print(f"wrote {REFERENCE} ({len(flights)} flights)", file=sys.stderr)
 
 
 if __name__ == "__main__":

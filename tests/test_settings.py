@@ -66,8 +66,8 @@ def test_each_controller_starts_from_its_own_defaults() -> None:
         ("nominal", {"mpc.horizon": "long"}, r"'mpc\.horizon' must be an integer, got 'long'"),
         ("nominal", {"mpc.horizon": 0}, r"--set: \[mpc\] MPCConfig\.horizon must be"),
         ("dob", {"observer.gain": 2.0}, r"ObserverConfig\.gain must be in \(0, 1\], got 2\.0"),
-        ("pinn-online", {"learner.mode": "async"}, r"LearnerConfig\.mode must be one of"),
-        ("pinn-online", {"pinn.jacobian": "half"}, r"PINNConfig\.jacobian must be one of"),
+        ("pinn-online", {"learner.mode": "async"}, r"'learner\.mode' must be one of \['sync'"),
+        ("pinn-online", {"pinn.jacobian": "half"}, r"'pinn\.jacobian' must be one of \['network'"),
         ("nominal", {"mpc.weights.pos": [1, 2]}, r"'mpc\.weights\.pos' must be a list of 3"),
     ],
 )

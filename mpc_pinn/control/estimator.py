@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError
+from mpc_pinn.tables import Word, check_enums
 from mpc_pinn.vehicle.motors import physics_step_gain
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import (
@@ -63,8 +64,16 @@ from mpc_pinn.vehicle.state import (
 )
 from mpc_pinn.world.sensors import Measurement, SensorConfig, sample_interval_steps
 
-#: Estimator kinds (``EstimatorConfig.kind``).
-ESTIMATOR_KINDS = ("perfect", "kalman")
+
+class EstimatorKind(Word):
+    """The state estimator's kind (``EstimatorConfig.kind``)."""
+
+    PERFECT = "perfect"
+    """The newest measurement is the state (a ``perfect`` or ``full`` sensor)."""
+    KALMAN = "kalman"
+    """A Kalman filter on position and velocity, a complementary filter on the attitude."""
+
+
 #: Floors of the measurement noise sds the filter assumes, m and m/s: a noise-free sensor
 #: still gives a well-posed filter (finite gains, invertible innovation covariance).
 POS_NOISE_FLOOR_M = 1e-4
@@ -96,7 +105,7 @@ class EstimatorConfig:
         disturbance_init: Standard deviation of d at the start of the run, m/s².
     """
 
-    kind: str = "perfect"
+    kind: EstimatorKind = EstimatorKind.PERFECT
     accel_noise: float = 0.3
     attitude_gain: float = 5.0
     bias_gain: float = 6.25
@@ -106,11 +115,7 @@ class EstimatorConfig:
     disturbance_init: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.kind not in ESTIMATOR_KINDS:
-            raise ConfigError(
-                f"EstimatorConfig.kind must be one of {', '.join(ESTIMATOR_KINDS)}, "
-                f"got {self.kind!r}"
-            )
+        check_enums(self)
         if not (math.isfinite(self.accel_noise) and self.accel_noise > 0):
             raise ConfigError(
                 f"EstimatorConfig.accel_noise must be finite and > 0 m/s²/√Hz, "

@@ -23,12 +23,12 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, MpcPinnError
+from mpc_pinn.tables import Word
 from mpc_pinn.vehicle.state import NX, VEL
 
 if TYPE_CHECKING:
@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 Predictor = Callable[["Transition"], np.ndarray]
 
 
-class DisturbanceKind(StrEnum):
+class DisturbanceKind(Word):
     """How an MPC handles the acceleration its model misses (a recipe's ``disturbance``)."""
 
     NONE = "none"

@@ -41,7 +41,8 @@ import scipy.sparse as sp
 
 from mpc_pinn.control.jit import FastFunction
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.vehicle.dynamics_casadi import ca_quat_mul
+from mpc_pinn.tables import check_enums
+from mpc_pinn.vehicle.dynamics_casadi import Integrator, ca_quat_mul
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX
 
@@ -158,19 +159,16 @@ class MPCConfig:
     horizon: int = 20
     weights: MPCWeights = field(default_factory=MPCWeights)
     floor_z: float | None = None
-    integrator: str = "plant"
+    integrator: Integrator = Integrator.PLANT
     model_substeps: int = 5
     jit: bool = True
     osqp: OSQPSettings = field(default_factory=OSQPSettings)
 
     def __post_init__(self) -> None:
+        check_enums(self)
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 200):
             raise ConfigError(
                 f"MPCConfig.horizon must be an integer in [1, 200], got {self.horizon!r}"
-            )
-        if self.integrator not in ("plant", "rk4"):
-            raise ConfigError(
-                f"MPCConfig.integrator must be 'plant' or 'rk4', got {self.integrator!r}"
             )
         if not 1 <= self.model_substeps <= MAX_MODEL_SUBSTEPS:
             raise ConfigError(

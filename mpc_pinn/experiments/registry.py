@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from mpc_pinn.control.parts import DisturbanceKind
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.tables import apply_overrides, claim, flatten, has_key, valid_keys
+from mpc_pinn.tables import Word, apply_overrides, claim, flatten, has_key, valid_keys
 
 if TYPE_CHECKING:
     from mpc_pinn.control.controller import Controller
@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from mpc_pinn.world.trajectories import Trajectory
 
 
-class ModelKind(StrEnum):
+class ModelKind(Word):
     """A recipe's prediction model."""
 
     NOMINAL = "nominal"
@@ -43,7 +43,7 @@ class ModelKind(StrEnum):
     """A physics-informed network from a checkpoint (``pinn.checkpoint``)."""
 
 
-class LearnerKind(StrEnum):
+class LearnerKind(Word):
     """What a recipe's learned model learns with (``learner.cbp`` picks CBP or plain Adam)."""
 
     NONE = "none"

@@ -9,18 +9,18 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from enum import StrEnum
 from types import MappingProxyType
 
 from mpc_pinn.control.mpc import MPCSettings
 from mpc_pinn.control.parts import ObserverConfig
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.learning.guard import GuardConfig
+from mpc_pinn.tables import Word, check_enums
 
 Vec3 = tuple[float, float, float]
 
 
-class Mode(StrEnum):
+class Mode(Word):
     """Where and when an online learner trains (:func:`mpc_pinn.learning.learner.make_learner`)."""
 
     SYNC = "sync"
@@ -36,7 +36,7 @@ class Mode(StrEnum):
     """In a child process; ``push`` never waits. Trains on the other core."""
 
 
-class Jacobian(StrEnum):
+class Jacobian(Word):
     """How much of the network's Jacobian the MPC's linearisation uses (``residual`` only)."""
 
     NETWORK = "network"
@@ -45,6 +45,17 @@ class Jacobian(StrEnum):
     """Its velocity columns only (the learned drag's damping); the rest enters through c."""
     NONE = "none"
     """None: the nominal A, B, and the network's correction at each horizon point in c."""
+
+
+class JacobianBackend(Word):
+    """How :class:`~mpc_pinn.learning.pinn_model.PINNModel` computes the network's Jacobian."""
+
+    AUTO = "auto"
+    """``exact_relu`` for a ReLU PINN, ``torch_func`` for any other network."""
+    EXACT_RELU = "exact_relu"
+    """The ReLU network's Jacobian written out in numpy (a ReLU PINN only)."""
+    TORCH_FUNC = "torch_func"
+    """``torch.func.vmap(jacrev(...))`` of the network's output (any network)."""
 
 
 @dataclass(frozen=True)
@@ -149,13 +160,14 @@ class LearnerConfig:
     reset_at_s: tuple[float, ...] = ()
     max_speed: float = 20.0
     max_step_change: float = 1.0
-    mode: str = Mode.SYNC
+    mode: Mode = Mode.SYNC
     latency_steps: int = 1
     torch_threads: int = 1
     worker_hang_s: float = 30.0
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_enums(self)
         for name in (
             "batch_samples", "iterations", "target_window", "gate_block",
             "collocation_refresh", "torch_threads",
@@ -219,12 +231,6 @@ class LearnerConfig:
                 raise ConfigError(
                     f"LearnerConfig.{name} must be true or false, got {getattr(self, name)!r}"
                 )
-        try:
-            object.__setattr__(self, "mode", Mode(self.mode))
-        except ValueError:
-            raise ConfigError(
-                f"LearnerConfig.mode must be one of {[m.value for m in Mode]}, got {self.mode!r}"
-            ) from None
 
 
 #: Samples per data window of the closed loop's learning: 8 against 4 on tuning seeds 1-3 of
@@ -288,28 +294,16 @@ class PINNConfig:
     """
 
     checkpoint: str = ""
-    jacobian: str = Jacobian.VELOCITY
-    jacobian_backend: str = "auto"
+    jacobian: Jacobian = Jacobian.VELOCITY
+    jacobian_backend: JacobianBackend = JacobianBackend.AUTO
     motor_context: bool = False
 
     def __post_init__(self) -> None:
+        check_enums(self)
         if not isinstance(self.motor_context, bool):
             raise ConfigError(
                 f"PINNConfig.motor_context must be true or false, got {self.motor_context!r}"
             )
-        backends = ("auto", "exact_relu", "torch_func")
-        if self.jacobian_backend not in backends:
-            raise ConfigError(
-                f"PINNConfig.jacobian_backend must be one of {list(backends)}, "
-                f"got {self.jacobian_backend!r}"
-            )
-        try:
-            object.__setattr__(self, "jacobian", Jacobian(self.jacobian))
-        except ValueError:
-            raise ConfigError(
-                f"PINNConfig.jacobian must be one of {[j.value for j in Jacobian]}, "
-                f"got {self.jacobian!r}"
-            ) from None
 
 
 @dataclass(frozen=True)

@@ -30,12 +30,12 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from enum import StrEnum
 
 import torch
 from torch import nn
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.tables import Word
 from mpc_pinn.vehicle.dynamics_torch import TorchDynamics
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import NU, NX
@@ -44,7 +44,7 @@ from mpc_pinn.vehicle.state import NU, NX
 RESIDUAL_ROWS = tuple(range(7, 13))
 
 
-class Structure(StrEnum):
+class Structure(Word):
     """How the network's output becomes a prediction."""
 
     FULL = "full"
@@ -53,7 +53,7 @@ class Structure(StrEnum):
     """Nominal model plus a learned velocity / body-rate correction, starting at zero."""
 
 
-class Activation(StrEnum):
+class Activation(Word):
     """The hidden layers' activation."""
 
     RELU = "relu"

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -59,7 +58,7 @@ from torch.func import functional_call, jacrev, vmap
 
 from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.learning.config import Jacobian
+from mpc_pinn.learning.config import Jacobian, JacobianBackend
 from mpc_pinn.learning.network import (
     PINN,
     Activation,
@@ -74,17 +73,6 @@ from mpc_pinn.vehicle.state import NU, NX, VEL
 
 #: Whether this process has made its first (slow) torch.func call.
 _torch_func_ready = False
-
-
-class JacobianBackend(StrEnum):
-    """How :class:`PINNModel` computes the network's Jacobian."""
-
-    AUTO = "auto"
-    """``exact_relu`` for a ReLU :class:`PINN`, ``torch_func`` for any other network."""
-    EXACT_RELU = "exact_relu"
-    """The ReLU network's Jacobian written out in numpy (a ReLU PINN only)."""
-    TORCH_FUNC = "torch_func"
-    """``torch.func.vmap(jacrev(...))`` of the network's output (any network)."""
 
 
 @runtime_checkable

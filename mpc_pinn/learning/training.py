@@ -32,6 +32,7 @@ from mpc_pinn.learning.losses import (
     sample_collocation,
 )
 from mpc_pinn.learning.network import PINN, Activation, Structure
+from mpc_pinn.tables import check_enums
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 
 #: Called every evaluation with (iteration, max iterations, record of that evaluation).
@@ -65,7 +66,7 @@ class TrainConfig:
             (:class:`~mpc_pinn.learning.network.Activation`).
     """
 
-    structure: str = Structure.FULL
+    structure: Structure = Structure.FULL
     max_iterations: int = 100_000
     lr: float = 1e-3
     min_lr: float = 2e-5
@@ -82,9 +83,10 @@ class TrainConfig:
     seed: int = 0
     hidden: int = 64
     layers: int = 5
-    activation: str = Activation.RELU
+    activation: Activation = Activation.RELU
 
     def __post_init__(self) -> None:
+        check_enums(self)
         for name in ("max_iterations", "eval_every", "patience"):
             if getattr(self, name) < 1:  # the value named, as every other message does
                 raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -96,13 +98,6 @@ class TrainConfig:
             raise ConfigError(
                 f"TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}"
             )
-        try:
-            object.__setattr__(self, "activation", Activation(self.activation))
-        except ValueError:
-            raise ConfigError(
-                f"TrainConfig.activation must be one of {[a.value for a in Activation]}, "
-                f"got {self.activation!r}"
-            ) from None
 
 
 def split_blocks(n: int, fraction: float, block: int = 48, seed: int = 0) -> np.ndarray:

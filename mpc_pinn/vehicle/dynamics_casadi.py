@@ -22,17 +22,16 @@ The batched torch twin of every function here is in :mod:`mpc_pinn.vehicle.dynam
 
 from __future__ import annotations
 
-from enum import StrEnum
-
 import casadi as ca
 import numpy as np
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.tables import Word
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import EXP_EPS, NU, NX
 
 
-class Integrator(StrEnum):
+class Integrator(Word):
     """Discretisation of the continuous dynamics over one control period."""
 
     RK4 = "rk4"

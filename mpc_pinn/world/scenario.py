@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError, check_event
-from mpc_pinn.tables import build
+from mpc_pinn.tables import Word, build, check_enums
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.world.catalog import shipped_scenarios
 from mpc_pinn.world.dryden import DrydenTurbulence
@@ -177,7 +177,13 @@ class WindConfig:
     models: tuple[WindModelConfig, ...] = ()
 
 
-DRAG_KINDS = ("linear", "rotor")
+class DragKind(Word):
+    """The drag law (``DragConfig.kind``)."""
+
+    LINEAR = "linear"
+    """Fixed body-frame coefficients (:class:`~mpc_pinn.world.forces.LinearDrag`)."""
+    ROTOR = "rotor"
+    """Proportional to the summed rotor speed (:class:`~mpc_pinn.world.forces.RotorDrag`)."""
 
 
 @dataclass(frozen=True)
@@ -196,14 +202,13 @@ class DragConfig:
     """
 
     enabled: bool = True
-    kind: str = "linear"
+    kind: DragKind = DragKind.LINEAR
     coeffs: Vec3 = DEFAULT_DRAG_COEFFS
     quadratic: float = 0.0
     rotor_coeffs: Vec3 = ROTOR_DRAG_COEFFS
 
     def __post_init__(self) -> None:
-        if self.kind not in DRAG_KINDS:
-            raise ConfigError(f"kind must be one of {list(DRAG_KINDS)}, got {self.kind!r}")
+        check_enums(self)
         if self.kind == "rotor" and (
             self.quadratic != 0.0 or tuple(self.coeffs) != DEFAULT_DRAG_COEFFS
         ):

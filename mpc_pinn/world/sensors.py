@@ -35,10 +35,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpc_pinn.errors import ConfigError, InputError, check_event
+from mpc_pinn.tables import Word, check_enums
 from mpc_pinn.vehicle.state import NX, OMEGA, POS, QUAT, VEL, check_state, quat_exp, quat_mul
 
-#: Sensor kinds (``SensorConfig.kind``).
-SENSOR_KINDS = ("perfect", "full", "mocap_imu")
+
+class SensorKind(Word):
+    """What the vehicle measures (``SensorConfig.kind``)."""
+
+    PERFECT = "perfect"
+    """The true state."""
+    FULL = "full"
+    """Noisy position, attitude, velocity and gyro."""
+    MOCAP_IMU = "mocap_imu"
+    """Noisy pose from motion capture and a gyro, no velocity."""
+
+
 #: Fraction of a physics step within which two times count as equal (float time sums drift).
 _TIME_TOL = 1e-6
 
@@ -64,7 +75,7 @@ class SensorConfig:
             [0, 1); the gyro is always delivered.
     """
 
-    kind: str = "perfect"
+    kind: SensorKind = SensorKind.PERFECT
     rate_hz: float | None = None
     pos_noise_m: float = 0.0
     att_noise_deg: float = 0.0
@@ -76,10 +87,7 @@ class SensorConfig:
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.kind not in SENSOR_KINDS:
-            raise ConfigError(
-                f"SensorConfig.kind must be one of {', '.join(SENSOR_KINDS)}, got {self.kind!r}"
-            )
+        check_enums(self)
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ConfigError(
                 f"SensorConfig.rate_hz must be finite and > 0 Hz (or none), got {self.rate_hz!r}"
@@ -188,8 +196,13 @@ def _rotate_body(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
     return out / math.sqrt(float(out @ out))
 
 
-#: ``SensorFault.mode`` values.
-SENSOR_FAULT_MODES = ("missing", "frozen")
+class SensorFaultMode(Word):
+    """How a sensor fails (``SensorFault.mode``)."""
+
+    MISSING = "missing"
+    """Nothing is delivered, not even the gyro (a dead link)."""
+    FROZEN = "frozen"
+    """Every sample repeats the last one before the fault (a stuck driver)."""
 
 
 @dataclass(frozen=True)
@@ -203,7 +216,7 @@ class SensorFault:
 
     at_s: float
     duration_s: float
-    mode: str = "missing"
+    mode: SensorFaultMode = SensorFaultMode.MISSING
     kind: str = "sensor"
 
     def __post_init__(self) -> None:
@@ -212,11 +225,7 @@ class SensorFault:
             raise ConfigError(
                 f"SensorFault.duration_s must be finite and > 0 s, got {self.duration_s!r}"
             )
-        if self.mode not in SENSOR_FAULT_MODES:
-            raise ConfigError(
-                f"SensorFault.mode must be one of {', '.join(SENSOR_FAULT_MODES)}, "
-                f"got {self.mode!r}"
-            )
+        check_enums(self)
 
     def covers(self, t: float) -> bool:
         """Whether a sample at ``t`` (s) falls in the fault."""
