@@ -11,12 +11,17 @@ Each property's budget is a share of the profile's ``max_examples`` (tests/test_
 
 The tripwire (``no_flight``, :func:`tripwire`) makes a test of bad input fail fast, rather than
 fly for minutes, when the input is not refused before the first flight.
+
+``flown`` flies a shipped controller with its default (deterministic) settings once per
+session: the tests that judge the same flight (the stored references, every controller's
+tracking, the truth test) share it instead of flying it again.
 """
 
 from __future__ import annotations
 
+import functools
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 from unittest import mock
@@ -65,3 +70,20 @@ def no_flight() -> Iterator[None]:
     """A test of input refused before anything flies: flying raises Flew (a failure)."""
     with tripwire():
         yield
+
+
+@functools.cache
+def _flown(scenario: str, controller: str, seed: int, duration_s: float) -> Any:
+    import mpc_pinn as mp
+
+    return mp.fly(scenario, controller, seed=seed, duration_s=duration_s)
+
+
+@pytest.fixture(scope="session")
+def flown() -> Callable[[str, str, int, float], Any]:
+    """``flown(scenario, controller, seed, duration_s)``: the flight's Log, flown once a session.
+
+    Shipped controllers only, with their defaults: deterministic, so a cached flight is the
+    flight. Treat the Log as read-only.
+    """
+    return _flown

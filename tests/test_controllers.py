@@ -14,28 +14,28 @@ from mpc_pinn.world.scenario import load_scenario
 LEARNING = [
     n for n, e in CONTROLLERS.items() if "learner" in e.settings_class().__dataclass_fields__
 ]
-#: Position RMSE (m) each controller must hold on 3 s of square_wind: 1.5 times what it flew
-#: when set (pid 24.4 mm, nominal 28.3, dob 0.80, oracle 0.77, offset-free 0.94, pinn-offline
-#: 30.2, pinn-online and -adam 12.5, pinn-online-kf 4.3, the observer hybrids 0.53), so that a
-#: controller that loses its edge fails here, not only one that crashes.
+#: Position RMSE (m) each controller must hold on 3 s of lemniscate_wind (seed 1): 1.5 times
+#: what it flew when set (pid 35.3 mm, nominal 37.4, dob 0.64, oracle 0.61, offset-free 0.80,
+#: pinn-offline 33.8, pinn-online and -adam 11.2, pinn-online-kf 4.0, the observer hybrids
+#: 0.57; tests/data/reference_controllers.json), so that a controller that loses its edge
+#: fails here, not only one that crashes.
 RMSE_LIMIT_M = {
-    "pid": 0.037, "nominal": 0.043, "dob": 0.0012, "oracle": 0.0012, "offset-free": 0.0014,
-    "pinn-offline": 0.046, "pinn-online": 0.019, "pinn-online-adam": 0.019,
-    "pinn-online-kf": 0.0065, "pinn-online-dob": 0.0008, "pinn-offline-dob": 0.0008,
+    "pid": 0.053, "nominal": 0.056, "dob": 0.00096, "oracle": 0.00092, "offset-free": 0.0012,
+    "pinn-offline": 0.051, "pinn-online": 0.017, "pinn-online-adam": 0.017,
+    "pinn-online-kf": 0.006, "pinn-online-dob": 0.00086, "pinn-offline-dob": 0.00086,
 }  # fmt: skip
 
 
 @pytest.mark.parametrize("name", list(CONTROLLERS))
-def test_every_registered_controller_flies(name: str) -> None:
-    sc = load_scenario("square_wind").with_overrides(duration_s=3.0)
-    log = run(sc, controller_factory(name, resolve_settings(name, sc)))
-    s = summarize(log)
+def test_every_registered_controller_flies(name: str, flown) -> None:
+    log = flown("lemniscate_wind", name, 1, 3.0)
+    s = log.summary()
     assert log.controller == name and log.n_steps == 144 and not log.crashed
     assert np.all((log.u >= 0) & (log.u <= CRAZYFLIE.max_thrust))
     assert s["pos_rmse_m"] < RMSE_LIMIT_M[name]
     assert log.provenance["controller"] == name and log.provenance["controller_config"]
     if name in LEARNING:
-        assert s["learner_updates"] >= 5
+        assert s["learner_updates"] >= 10
         assert s["learner_applied"] <= s["learner_accepted"] + s["learner_fallbacks"]
         assert s["learner_applied"] == s["learner_delivered"]  # each network handed out flew
 

@@ -193,20 +193,20 @@ def test_every_shipped_scenario_flies_briefly(name: str) -> None:
         assert not log.crashed, (name, controller, log.crash_reason)
 
 
-#: Position RMSE (m) each controller must hold on 4 s of square_real (seed 0): 1.5 times what
-#: it flew when set (pid 30.4 mm, nominal 55.2, dob 16.6, oracle 18.1, offset-free 21.4,
-#: pinn-offline 55.2, pinn-online and -adam 26.8, pinn-online-kf 14.1, pinn-online-dob 12.5,
-#: pinn-offline-dob 19.6).
+#: Position RMSE (m) each controller must hold on 3 s of square_real (seed 1): 1.5 times what
+#: it flew when set (pid 38.7 mm, nominal 67.2, dob 18.6, oracle 20.6, offset-free 23.0,
+#: pinn-offline 67.1, pinn-online and -adam 35.1, pinn-online-kf 8.4, pinn-online-dob 19.0,
+#: pinn-offline-dob 21.6; tests/data/reference_controllers.json).
 REAL_RMSE_LIMIT_M = {
-    "pid": 0.046, "nominal": 0.083, "dob": 0.025, "oracle": 0.027, "offset-free": 0.032,
-    "pinn-offline": 0.083, "pinn-online": 0.040, "pinn-online-adam": 0.040,
-    "pinn-online-kf": 0.021, "pinn-online-dob": 0.019, "pinn-offline-dob": 0.029,
+    "pid": 0.058, "nominal": 0.101, "dob": 0.028, "oracle": 0.031, "offset-free": 0.035,
+    "pinn-offline": 0.101, "pinn-online": 0.053, "pinn-online-adam": 0.053,
+    "pinn-online-kf": 0.013, "pinn-online-dob": 0.029, "pinn-offline-dob": 0.032,
 }  # fmt: skip
 
 
 @pytest.mark.parametrize("name", list(CONTROLLERS))
-def test_every_controller_flies_the_realistic_square(name: str) -> None:
-    s = mp.fly("square_real", name, duration_s=4.0).summary()
+def test_every_controller_flies_the_realistic_square(name: str, flown) -> None:
+    s = flown("square_real", name, 1, 3.0).summary()
     assert not s["crashed"], s["crash_reason"]
     assert s["pos_rmse_m"] < REAL_RMSE_LIMIT_M[name]
 

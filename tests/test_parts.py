@@ -14,7 +14,7 @@ from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments import runner as runner_module
 from mpc_pinn.experiments.registry import CONTROLLERS
 
-SCENARIO, SEED, DURATION_S = "square_real", 2, 1.5
+SCENARIO, SEED, DURATION_S = "square_real", 1, 3.0  # the stored references' flight
 
 
 def _comparable(summary: dict[str, Any]) -> dict[str, Any]:
@@ -34,9 +34,9 @@ def _nan_truth(x: np.ndarray, x_next: np.ndarray, force: np.ndarray) -> Truth:
 
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_only_a_controller_that_declares_it_reads_the_truth(
-    name: str, monkeypatch: pytest.MonkeyPatch
+    name: str, monkeypatch: pytest.MonkeyPatch, flown: Any
 ) -> None:
-    honest = mp.fly(SCENARIO, name, seed=SEED, duration_s=DURATION_S).summary()
+    honest = flown(SCENARIO, name, SEED, DURATION_S).summary()
     monkeypatch.setattr(runner_module, "Truth", _nan_truth)
     blinded = mp.fly(SCENARIO, name, seed=SEED, duration_s=DURATION_S).summary()
     if name == "oracle":  # the one that reads it: NaN truth leaves it nothing to fly on

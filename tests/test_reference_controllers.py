@@ -58,9 +58,9 @@ def machine() -> str:
     return " ".join(parts + [f"{name}=={version(name)}" for name in VERSIONS])
 
 
-def measure(name: str, scenario: str, seed: int, duration_s: float) -> dict[str, Any]:
+def measure(log: Any) -> dict[str, Any]:
     """What the reference keeps of one flight."""
-    s = mp.fly(scenario, name, seed=seed, duration_s=duration_s).summary()
+    s = log.summary()
     return {k: s[k] for k in (*FLOATS, *COUNTS) if k in s}
 
 
@@ -77,10 +77,10 @@ def reference() -> dict[str, Any]:
 
 @pytest.mark.parametrize(("name", "scenario", "seed", "duration_s"), _cases())
 def test_controller_flies_its_stored_reference(
-    reference: dict[str, Any], name: str, scenario: str, seed: int, duration_s: float
+    reference: dict[str, Any], flown: Any, name: str, scenario: str, seed: int, duration_s: float
 ) -> None:
     want = reference["flights"][f"{scenario}/{name}"]
-    got = measure(name, scenario, seed, duration_s)
+    got = measure(flown(scenario, name, seed, duration_s))
     assert set(got) == set(want)
     if reference["machine"] == machine():  # deterministic: the very same digits
         assert got == want
@@ -109,7 +109,9 @@ def main() -> None:
     args = parser.parse_args()
     if not args.regenerate:
         parser.error("nothing to do without --regenerate")
-    flights = {f"{sc}/{n}": measure(n, sc, seed, d) for n, sc, seed, d in _cases()}
+    flights = {
+        f"{sc}/{n}": measure(mp.fly(sc, n, seed=seed, duration_s=d)) for n, sc, seed, d in _cases()
+    }
     out = {"machine": machine(), "flights": flights}
     REFERENCE.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
     print(f"wrote {REFERENCE} ({len(flights)} flights)", file=sys.stderr)
