@@ -20,9 +20,21 @@ from typing import Any
 from mpc_pinn.errors import ConfigError, Interrupted, MpcPinnError
 from mpc_pinn.experiments.defaults import (
     ALL_CONTROLLERS,
+    BENCH_CONTROLLERS,
+    BENCH_DURATION_S,
+    BENCH_SCENARIO,
+    CADENCE_WORKERS,
     COMPARE_SCENARIOS,
+    LAGCHECK_DURATION_S,
+    LAGCHECK_FACTORS,
+    LAGCHECK_PLANT_TAUS_S,
+    LAGCHECK_SCENARIOS,
+    SOAK_CONTROLLER,
+    SOAK_MINUTES,
+    SOAK_SCENARIO,
     STUDY_SCENARIOS,
     SWEEP_SEEDS,
+    TUNING_SCENARIOS,
     TUNING_SEEDS,
 )
 from mpc_pinn.experiments.registry import CONTROLLERS
@@ -65,13 +77,6 @@ def _scenario(
     except ConfigError as err:
         option = "--duration" if "duration" in str(err) else "--seed"
         raise ConfigError(f"{option}: {err}") from None
-
-
-def _resolved(scenarios: Sequence[str], duration_s: float | None) -> list[Any]:
-    """The scenarios as flown (with ``--duration``), for the provenance of a study."""
-    from mpc_pinn.experiments.fly import scenario_for
-
-    return [scenario_for(s, duration_s=duration_s)[0] for s in scenarios]
 
 
 #: The most seeds ``--seeds`` may name: a range is listed seed by seed, and "0-99999999999" (a
@@ -124,12 +129,6 @@ def _names(text: str | None, default: Sequence[str] | None, option: str) -> list
 
 def _seed_text(seeds: tuple[int | None, ...]) -> str:
     return ", ".join(map(str, seeds))
-
-
-def _mean_sd(agg: dict[str, Any]) -> str:
-    """RMSE mean ± sd in cm (the mean alone from a single run)."""
-    mean, sd = 100 * agg["pos_rmse_mean_m"], 100 * agg["pos_rmse_sd_m"]
-    return f"{mean:.3f}" if agg["runs"] < 2 else f"{mean:.3f} ± {sd:.3f}"
 
 
 def _progress_bar(total: int, desc: str, quiet: bool, **kwargs: Any) -> Any:
@@ -197,7 +196,7 @@ def _learner_line(summary: dict[str, Any]) -> str:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.compare import compare, seed_table, table
+    from mpc_pinn.experiments.compare import compare
 
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
     seeds = _seeds(args.seeds, ()) or None
@@ -211,7 +210,7 @@ def _compare(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{row['scenario']} / {row['variant']}")
 
     try:
-        rows, out = compare(
+        result = compare(
             scenarios, controllers, args.out, args.duration, progress, _overrides(args), _note,
             seeds, args.workers, args.scheduler, args.realtime,
         )  # fmt: skip
@@ -223,109 +222,50 @@ def _compare(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-    if seeds is None:
-        print("\n".join(table(rows)))
-    else:
-        print(f"position RMSE, cm: mean ± sd over seeds {_seed_text(seeds)}")
-        print("\n".join(seed_table(rows)))
+    out = result.folder
+    print("\n".join(result.table()))
     print(f"wrote {out / 'summary.json'}, {out / 'report.md'} and plots in {out}")
-    return 1 if any(r["crashed"] for r in rows) else 0
+    return 1 if result.crashed else 0
 
 
 def _cadence(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.experiments.output import check_output_dir
 
-    seeds = _seeds(args.seeds, TUNING_SEEDS)
-    scenarios = args.scenarios or STUDY_SCENARIOS
-    workers = 0 if args.workers is None else args.workers
     check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
-    rows = studies.cadence_study(scenarios, duration_s=args.duration, progress=_say(args),
-                                 seeds=seeds, note=_note, workers=workers)  # fmt: skip
-    out = output_dir(args.out, "cadence")
-    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
-                        workers=workers)  # fmt: skip
-    write_json(out / "cadence.json", {"provenance": record, "runs": rows})
-    means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
-    print(f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, seeds))}")
-    print("| scenario | samples / update | iterations | update every | RMSE cm "
-          "| updates (accepted, mean) | update s p50 |")  # fmt: skip
-    print("|" + "---|" * 7)
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in rows:
-        groups.setdefault((r["variant"], r["scenario"]), []).append(r)
-    for (variant, scenario), group in groups.items():
-        a, r = means[(variant, scenario)], group[0]
-        accepted = np.mean([g["accepted"] for g in group])
-        update_s = np.median([g["update_s_p50"] for g in group])
-        print(
-            f"| {scenario} | {r['samples_per_update']} | {r['iterations_per_update']} | "
-            f"{r['update_period_s']:.2f} s | {_mean_sd(a)} | "
-            f"{r['updates']} ({accepted:.0f}) | {update_s:.3f} |"
-        )
-    print(f"wrote {out / 'cadence.json'}")
+    seeds = _seeds(args.seeds, TUNING_SEEDS)
+    result = studies.run_cadence(args.scenarios or STUDY_SCENARIOS, seeds, args.duration,
+                                 _say(args), _note, args.workers)  # fmt: skip
+    print("\n".join(result.table()))
+    print(f"wrote {result.write(args.out)}")
     return 0
-
-
-def _variant_study(
-    args: argparse.Namespace, variants: Sequence[Any], scenarios: Sequence[str], name: str
-) -> tuple[list[dict[str, Any]], list[str]]:
-    """Fly ``variants`` over the tuning seeds; write ``NAME.json``, print
-    the mean ± sd table; return the rows and the scenario names.
-    """  # noqa: D205
-    from mpc_pinn.experiments import studies
-    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
-
-    seeds = _seeds(args.seeds, TUNING_SEEDS)
-    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
-    rows = studies.study(variants, scenarios, seeds, args.duration, _say(args),
-                         realtime=args.realtime, note=_note, workers=args.workers)  # fmt: skip
-    out = output_dir(args.out, name)
-    record = provenance(scenarios=_resolved(scenarios, args.duration), seeds=list(seeds),
-                        realtime=args.realtime, workers=args.workers)  # fmt: skip
-    write_json(out / f"{name}.json", {"provenance": record, "runs": rows})
-    means = {(a["variant"], a["scenario"]): a for a in studies.aggregate(rows)}
-    names = list(dict.fromkeys(r["scenario"] for r in rows))
-    print(f"position RMSE, cm: mean ± sd over seeds {_seed_text(seeds)}")
-    print("| variant | " + " | ".join(names) + " |")
-    print("|" + "---|" * (len(names) + 1))
-    for variant in dict.fromkeys(r["variant"] for r in rows):
-        print(f"| {variant} | " + " | ".join(_mean_sd(means[(variant, s)]) for s in names) + " |")
-    print(f"wrote {out / f'{name}.json'}")
-    return rows, names
 
 
 def _ablation(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import studies
+    from mpc_pinn.experiments.output import check_output_dir
 
-    scenarios = args.scenarios or STUDY_SCENARIOS
-    _variant_study(args, studies.ablation_variants(), scenarios, "ablation")
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
+    result = studies.run_ablation(args.scenarios or STUDY_SCENARIOS,
+                                  _seeds(args.seeds, TUNING_SEEDS), args.duration, _say(args),
+                                  args.realtime, _note, args.workers)  # fmt: skip
+    print("\n".join(result.table()))
+    print(f"wrote {result.write(args.out)}")
     return 0
 
 
 def _tune_observers(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments import studies
-    from mpc_pinn.world.scenario import load_scenario
+    from mpc_pinn.experiments.output import check_output_dir
 
-    scenarios = args.scenarios or list(studies.TUNING_SCENARIOS)
-    rows, names = _variant_study(args, studies.observer_variants(), scenarios, "tune-observers")
-    crashed = sum(bool(r["crashed"]) for r in rows)
-    if crashed:
-        print(f"{crashed} run(s) crashed (their variants cannot be best): see the JSON")
-    # Realistic: a scenario whose controllers get estimates, not the true state.
-    real = [s for s in names if load_scenario(s).sensors.kind != "perfect"]
-    groups = {"realistic": real, "ideal": [s for s in names if s not in real]}
-    for controller, best in studies.best_variants(rows, groups).items():
-        for group, (variant, rmse) in best.items():
-            if math.isfinite(rmse):
-                print(f"best {controller} on the {group} scenarios: {variant} "
-                      f"({100 * rmse:.3f} cm mean)")  # fmt: skip
-            else:
-                print(f"best {controller} on the {group} scenarios: none (every variant crashed)")
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
+    result = studies.run_tune_observers(args.scenarios or TUNING_SCENARIOS,
+                                        _seeds(args.seeds, TUNING_SEEDS), args.duration,
+                                        _say(args), args.realtime, _note, args.workers)  # fmt: skip
+    print("\n".join(result.table()))
+    print(f"wrote {result.write(args.out)}")
+    for line in result.verdicts():
+        print(line)
     return 0
 
 
@@ -404,142 +344,43 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.bench import (
-        bench_controllers,
-        bench_linearization,
-        bench_qp_backends,
-    )
-    from mpc_pinn.experiments.output import output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.experiments.bench import run_bench
+    from mpc_pinn.experiments.output import check_output_dir
 
-    say = _say(args)
-    sc, notes = _scenario(args.scenario, args.duration, realtime=args.realtime)
+    _, notes = _scenario(args.scenario, args.duration, realtime=args.realtime)
     for note in notes:
         _note(note)
-    overrides = _overrides(args)
     controllers = _names(args.controllers, (), "--controllers") or []
     tau_s = None if args.motor_tau_ms is None else 1e-3 * args.motor_tau_ms
     if tau_s is not None and not (math.isfinite(tau_s) and tau_s > 0):  # before any flight
         raise ConfigError(f"--motor-tau-ms must be a finite number > 0, got {args.motor_tau_ms!r}")
-    out = output_dir(args.out, "bench")
-    result: dict[str, Any] = {
-        "scenario": args.scenario,
-        "duration_s": args.duration,
-        "controllers": bench_controllers(controllers, sc, progress=say, overrides=overrides),
-    }
-    rows = dict(result["controllers"])
-    if tau_s is not None:
-        result["motor_states"] = bench_controllers(
-            controllers, sc, progress=say, overrides=overrides, motor_tau_s=tau_s
-        )
-        rows |= {f"{n} +motors": e for n, e in result["motor_states"].items()}
-    say("QP back-ends: OSQP direct vs CasADi conic (the nominal MPC's settings)")
-    result["qp_backends"] = bench_qp_backends(sc, overrides=overrides)
-    say("linearisation back-ends: exact ReLU vs torch.func (on pinn-offline's horizons)")
-    result["linearization"] = bench_linearization(sc, overrides=overrides)
-    write_json(out / "bench.json", {"provenance": provenance(scenario=sc, overrides=overrides),
-                                    **result})  # fmt: skip
-    cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7), ("QP p50", 8),
-            ("p99", 7), ("iter", 6), ("est p50", 9), ("+est p50", 10), ("p99", 7),
-            ("obs p50", 9), ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
-    width = max(18, *(len(n) + 2 for n in rows))
-    print(f"{'controller':<{width}}" + "".join(f"{h:>{w}}" for h, w in cols) + "   (times in ms)")
-    for name, e in rows.items():
-        lin, qp = e.get("lin_ms"), e.get("qp_ms")
-        cells = [e["step_ms"]["p50"], e["step_ms"]["p99"], e["step_ms"]["max"]]
-        line = f"{name:<{width}}" + "".join(
-            f"{v:>{w}.2f}" for v, w in zip(cells, (10, 8, 8), strict=True)
-        )
-        if lin and qp:
-            line += f"{lin['p50']:>9.3f}{lin['p99']:>7.3f}{qp['p50']:>8.3f}{qp['p99']:>7.3f}"
-            line += f"{e['qp_iter_p50']:>6.0f}"
-        else:
-            line += " " * 37
-        est, period = e["estimate_ms"], e["control_ms"]
-        line += f"{est['p50']:>9.3f}{period['p50']:>10.2f}{period['p99']:>7.2f}"
-        line += f"{e['observe_ms']['p50']:>9.3f}"
-        line += f"{e['deadline_misses']:>8d}{e['fallbacks']:>8d}{e['realtime_factor']:>7.1f}"
-        print(line + ("  CRASHED" if e.get("crashed") else ""))
-    print(
-        "est: the state estimate a step flew on (sensor read, estimator update); +est: that "
-        "estimate plus the step; obs: the controller's observe after the step (observers, "
-        "Kalman head, and an emulated learner's training); misses: steps alone over a period"
-    )
-    if args.motor_tau_ms is not None:
-        print(
-            f"+motors: plant motor lag {args.motor_tau_ms:g} ms, controllers told it (MPCs with "
-            "17-state motor-state models, the PID compensating the lag)"
-        )
-    qb = result["qp_backends"]
-    d, c = qb["osqp_direct_ms"], qb["casadi_conic_osqp_ms"]
-    print(
-        f"QP over {qb['qps']} closed-loop problems: OSQP direct p50 {d['p50']:.3f} / p99 "
-        f"{d['p99']:.3f} ms; CasADi conic(osqp) p50 {c['p50']:.3f} / p99 {c['p99']:.3f} ms"
-    )
-    lb = result["linearization"]
-    print(f"linearisation over {lb['horizons']} pinn-offline horizons of {lb['horizon']}, "
-          f"x{lb['repeats']} ({lb['structure']} {lb['activation'] or 'user'} network, jacobian "
-          f"{lb['jacobian']}; the controller used {lb['controller_backend']}):")  # fmt: skip
-    g = lb["torch_func_ms"]
-    line = f"torch.func p50 {g['p50']:.3f} / p99 {g['p99']:.3f} ms"
-    if "exact_relu_ms" in lb:
-        e = lb["exact_relu_ms"]
-        line = (f"exact ReLU p50 {e['p50']:.3f} / p99 {e['p99']:.3f} ms; {line}; torch.func / "
-                f"exact x{lb['ratio_p50']:.1f} p50, x{lb['ratio_p99']:.1f} p99; (A, B, c) agree "
-                f"to {lb['max_relative_difference']:.0e} relative")  # fmt: skip
-    print("  " + line)
-    print(f"wrote {out / 'bench.json'}")
+    check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
+    result = run_bench(controllers, args.scenario, args.duration, _overrides(args), tau_s,
+                       args.realtime or None, _say(args))  # fmt: skip
+    path = result.write(args.out)
+    print("\n".join(result.lines()))
+    print(f"wrote {path}")
     return 0
 
 
 def _soak(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.output import output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.experiments.soak import soak
+    from mpc_pinn.experiments.output import check_output_dir
+    from mpc_pinn.experiments.soak import run_soak
 
     if not (args.minutes > 0):
         raise ConfigError(f"--minutes must be > 0, got {args.minutes!r}")
     sc, notes = _scenario(args.scenario, 60.0 * args.minutes, args.seed, args.realtime)
     for note in notes:
         _note(note)
-    overrides = _overrides(args)
-    out = output_dir(args.out, "soak")
-    say = _say(args)
-    say(f"{args.controller} on {sc.name}, {args.minutes:g} min, seed {sc.seed}")
-
-    def on_minute(row: dict[str, Any]) -> None:
-        shown = {k: v for k, v in row.items() if k not in ("minute", "t_s", "rss_mb")}
-        extra = "".join(f"  {k} {v}" for k, v in shown.items() if not k.startswith("_"))
-        say(f"minute {row['minute']}: RSS {row['rss_mb']:.0f} MB{extra}")
-
+    check_output_dir(args.out)  # the folder is made after the flight: a bad one is refused now
     interrupted: Interrupted | None = None
     try:
-        rows, summary = soak(sc, args.controller, overrides, on_minute)
+        result = run_soak(sc, args.controller, _overrides(args), _say(args))
     except Interrupted as err:  # the minutes flown are written and shown
-        interrupted, (rows, summary) = err, err.partial
-    write_json(out / "soak.json", {
-        "provenance": provenance(scenario=sc, overrides=overrides), "controller": args.controller,
-        "minutes": rows, "summary": summary,
-    })  # fmt: skip
-    head = ("min", "step p50", "p99", "max", "obs p50", "p99", "max", "upd p50", "max",
-            "updates", "RSS MB", "replay", "rmse cm")  # fmt: skip
-    print("".join(f"{h:>9}" for h in head) + "   (times in ms)")
-    for r in rows:
-        cells = (r["step_ms_p50"], r["step_ms_p99"], r["step_ms_max"], r["observe_ms_p50"],
-                 r["observe_ms_p99"], r["observe_ms_max"], r["update_ms_p50"],
-                 r["update_ms_max"])  # fmt: skip
-        print(f"{r['minute']:>9d}" + "".join(f"{c:>9.2f}" for c in cells)
-              + f"{r.get('updates', 0):>9d}{r['rss_mb']:>9.0f}"
-              + f"{r.get('replay', 0):>9d}{100 * r['pos_rmse_m']:>9.2f}")  # fmt: skip
-    mb_min = summary["log_bytes_per_step"] * 60 * sc.sim.control_hz / 2**20
-    capacity = rows[-1].get("replay_capacity", "-") if rows else "-"
-    print(
-        f"outcome {summary['outcome']}; the log's own arrays add {mb_min:.1f} MB a minute as "
-        f"they are written; learner replay capacity {capacity}; "
-        f"guard fallbacks {summary.get('model_fallbacks', '-')}, QP fallbacks "
-        f"{summary['fallbacks']}"
-    )
-    print(f"wrote {out / 'soak.json'}")
+        interrupted, result = err, err.partial
+    path = result.write(args.out)
+    print("\n".join(result.lines()))
+    print(f"wrote {path}")
     return 0 if interrupted is None else interrupted.exit_status
 
 
@@ -555,37 +396,22 @@ def _floats(text: str, option: str) -> list[float]:
 
 
 def _lagcheck(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments import lagcheck
-    from mpc_pinn.experiments.output import check_output_dir, output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
+    from mpc_pinn.experiments.lagcheck import run_lagcheck
+    from mpc_pinn.experiments.output import check_output_dir
 
-    say = _say(args)
-    controllers = _names(args.controllers, CONTROLLERS, "--controllers")
-    scenarios = args.scenarios or list(lagcheck.SCENARIOS)
+    controllers = _names(args.controllers, ALL_CONTROLLERS, "--controllers")
+    scenarios = args.scenarios or list(LAGCHECK_SCENARIOS)
     for name in scenarios:  # a bad --duration is refused naming the option
         _scenario(name, args.duration)
     taus_s = [1e-3 * v for v in _floats(args.plant_tau_ms, "--plant-tau-ms")]
     factors = _floats(args.factors, "--factors")
     overrides = _overrides(args)
     check_output_dir(args.out)  # the folder is made after the flights: a bad one is refused now
-
-    def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
-        say(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag {1e3 * plant:g} ms, "
-            f"told {1e3 * told:.3g} ms")  # fmt: skip
-
-    rows = lagcheck.lag_check(controllers, scenarios, taus_s, factors, args.duration, overrides,
-                              on_run)  # fmt: skip
-    print(f"position RMSE and max after {lagcheck.METRIC_START_S:g} s, {args.duration:g} s "
-          "flights")  # fmt: skip
-    print("\n".join(lagcheck.table(rows)))
-    crashed = sum(r["crashed"] for r in rows)
-    print(f"{crashed} of {len(rows)} runs crashed")
-    out = output_dir(args.out, "lagcheck")
-    record = provenance(overrides=overrides, duration_s=args.duration,
-                        scenarios_flown=scenarios)  # fmt: skip
-    write_json(out / "lagcheck.json", {"provenance": record, "runs": rows})
-    print(f"wrote {out / 'lagcheck.json'}")
-    return 1 if crashed else 0
+    result = run_lagcheck(controllers, scenarios, taus_s, factors, args.duration, overrides,
+                          _say(args))  # fmt: skip
+    print("\n".join(result.lines()))
+    print(f"wrote {result.write(args.out)}")
+    return 1 if result.crashed else 0
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -819,6 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     names = ", ".join(CONTROLLERS)
     known = ", ".join(shipped_scenarios())
+    tuning_seeds = ",".join(map(str, TUNING_SEEDS))
 
     cmp_ = sub.add_parser("compare", parents=[common],
                           help="every controller on the wind scenarios, ideal and realistic "
@@ -850,10 +677,12 @@ def build_parser() -> argparse.ArgumentParser:
                            help=f"default: {' and '.join(STUDY_SCENARIOS)}")  # fmt: skip
         study.add_argument("--out", help=f"output folder (default: a fresh runs/{name}-TIMESTAMP)")
         study.add_argument("--duration", type=float, help="override each scenario's duration, s")
-        study.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+        study.add_argument("--seeds", help="comma-separated scenario seeds (default: "
+                           f"{tuning_seeds})")  # fmt: skip
         study.add_argument(
             "--workers",
             type=int,
+            default=CADENCE_WORKERS if name == "cadence" else None,
             help="worker processes flying the runs ("
             + (
                 "default: 0, one after another here, as the runs' update times are measured"
@@ -911,11 +740,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "over tuning seeds, on the realistic and ideal wind scenarios",
                           )  # fmt: skip
     _add_realtime(tune)
-    tune.add_argument("scenarios", nargs="*", help="default: square_real, lemniscate_real, "
-                      "square_wind, lemniscate_wind")  # fmt: skip
+    tune.add_argument("scenarios", nargs="*",
+                      help=f"default: {', '.join(TUNING_SCENARIOS)}")  # fmt: skip
     tune.add_argument("--out", help="output folder (default: a fresh runs/tune-observers-…)")
     tune.add_argument("--duration", type=float, help="override each scenario's duration, s")
-    tune.add_argument("--seeds", help="comma-separated scenario seeds (default: 1,2,3)")
+    tune.add_argument("--seeds", help=f"comma-separated scenario seeds (default: {tuning_seeds})")
     tune.add_argument("--workers", type=int, help="worker processes flying the runs (default: "
                       "one per core; 0: one after another here)")  # fmt: skip
     tune.set_defaults(func=_tune_observers)
@@ -938,10 +767,11 @@ def build_parser() -> argparse.ArgumentParser:
                           help="a long flight with learning on, minute by minute: step and "
                           "update times, memory, buffers")  # fmt: skip
     _add_realtime(soak)
-    soak.add_argument("scenario", nargs="?", default="endurance",
-                      help="scenario file or name (default: endurance)")  # fmt: skip
-    soak.add_argument("--minutes", type=float, default=10.0, help="flight length (default: 10)")
-    soak.add_argument("--controller", default="pinn-online-dob")
+    soak.add_argument("scenario", nargs="?", default=SOAK_SCENARIO,
+                      help="scenario file or name (default: %(default)s)")  # fmt: skip
+    soak.add_argument("--minutes", type=float, default=SOAK_MINUTES,
+                      help="flight length (default: %(default)g)")  # fmt: skip
+    soak.add_argument("--controller", default=SOAK_CONTROLLER, help="default: %(default)s")
     soak.add_argument("--seed", type=int, help="the scenario's seed (default: its own)")
     soak.add_argument("--out", help="output folder (default: a fresh runs/soak-TIMESTAMP)")
     _add_set(soak)
@@ -951,10 +781,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "linearisation back-ends")  # fmt: skip
     _add_realtime(bench)
     bench.add_argument("--out", help="output folder (default: a fresh runs/bench-TIMESTAMP)")
-    bench.add_argument("--scenario", default="lemniscate_wind")
-    bench.add_argument("--duration", type=float, default=12.0,
-                       help="seconds flown per controller (576 steps)")  # fmt: skip
-    bench.add_argument("--controllers", default="pid,nominal,dob,oracle,pinn-offline,pinn-online")
+    bench.add_argument("--scenario", default=BENCH_SCENARIO, help="default: %(default)s")
+    bench.add_argument("--duration", type=float, default=BENCH_DURATION_S,
+                       help="seconds flown per controller (default: %(default)g)")  # fmt: skip
+    bench.add_argument("--controllers", default=",".join(BENCH_CONTROLLERS),
+                       help="comma-separated (default: %(default)s)")  # fmt: skip
     bench.add_argument("--motor-tau-ms", type=float, metavar="MS",
                        help="also fly every controller with a plant motor lag of MS ms that it "
                        "is told (MPCs with motor states): rows '+motors'")  # fmt: skip
@@ -965,14 +796,17 @@ def build_parser() -> argparse.ArgumentParser:
                          help="every controller against plant motor lags, told the constant "
                          "right and 30%% off")  # fmt: skip
     lag.add_argument("scenarios", nargs="*",
-                     help="default: square_calm and lemniscate_calm")  # fmt: skip
+                     help=f"default: {' and '.join(LAGCHECK_SCENARIOS)}")  # fmt: skip
     lag.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
-    lag.add_argument("--plant-tau-ms", default="0,30,50,80", metavar="MS,...",
-                     help="plant motor time constants, ms (default: 0,30,50,80)")  # fmt: skip
-    lag.add_argument("--factors", default="1,0.7,1.3", metavar="F,...",
+    taus_ms = ",".join(f"{1e3 * t:g}" for t in LAGCHECK_PLANT_TAUS_S)
+    lag.add_argument("--plant-tau-ms", default=taus_ms, metavar="MS,...",
+                     help=f"plant motor time constants, ms (default: {taus_ms})")  # fmt: skip
+    factors = ",".join(f"{f:g}" for f in LAGCHECK_FACTORS)
+    lag.add_argument("--factors", default=factors, metavar="F,...",
                      help="factors on the plant's constant that the controllers are told "
-                     "(default: 1,0.7,1.3)")  # fmt: skip
-    lag.add_argument("--duration", type=float, default=20.0, help="seconds per flight")
+                     f"(default: {factors})")  # fmt: skip
+    lag.add_argument("--duration", type=float, default=LAGCHECK_DURATION_S,
+                     help="seconds per flight (default: %(default)g)")  # fmt: skip
     lag.add_argument("--out", help="output folder (default: a fresh runs/lagcheck-TIMESTAMP)")
     _add_set(lag)
     lag.set_defaults(func=_lagcheck)

@@ -5,13 +5,18 @@ learned model's Jacobian back-ends on the horizons ``pinn-offline`` linearised a
 
 Times are wall-clock on whatever else the machine is doing: quote medians and p99s, and rerun
 when a number looks off.
+
+:func:`run_bench` does all three and returns a :class:`BenchResult`, which writes
+``bench.json`` and formats the table the command line prints.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -21,7 +26,8 @@ from mpc_pinn.control.mpc import MPCSettings
 from mpc_pinn.control.prediction import MotorStateModel
 from mpc_pinn.control.qp import LTVQP
 from mpc_pinn.errors import ConfigError
-from mpc_pinn.experiments.fly import fly
+from mpc_pinn.experiments.defaults import BENCH_CONTROLLERS, BENCH_DURATION_S, BENCH_SCENARIO
+from mpc_pinn.experiments.fly import fly, scenario_for
 from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY
 from mpc_pinn.experiments.metrics import control_period_ms
 from mpc_pinn.experiments.registry import check_overrides, resolve_settings
@@ -39,16 +45,130 @@ def _stats(values_ms: np.ndarray) -> dict[str, float]:
     }
 
 
+def _default_scenario() -> Scenario:
+    """What the benchmarks fly when not told: 12 s of lemniscate_wind."""
+    return load_scenario(BENCH_SCENARIO).with_overrides(duration_s=BENCH_DURATION_S)
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """Percentiles of a time over a flight's steps, ms."""
+
+    p50: float
+    p99: float
+    max: float
+    mean: float
+
+    @classmethod
+    def of(cls, values_ms: np.ndarray) -> Timing:
+        """The percentiles of ``values_ms`` (ms)."""
+        return cls(**_stats(np.asarray(values_ms)))
+
+
+#: A :class:`BenchEntry`'s fields that a controller may not have (left out of its JSON).
+_OPTIONAL = ("learner_updates", "learner_accepted", "learner_applied", "lin_ms", "qp_ms",
+             "estimate_ms", "observe_ms", "qp_iter_p50")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchEntry:
+    """One controller's closed-loop step times (ms) and counts over a benchmark flight.
+
+    Attributes:
+        steps: Control steps flown.
+        motor_tau_s: The plant's motor time constant the controller was told, s (0: none).
+        crashed: Whether the flight crashed.
+        step_ms: The controller's step.
+        pos_rmse_m: Tracking RMSE, m.
+        realtime_factor: Simulated time over wall time.
+        deadline_misses: Steps alone longer than a control period.
+        fallbacks: QP fallback steps.
+        controller_config: The controller's resolved settings.
+        control_ms: The control period's work: the state estimate plus the step.
+        learner_updates: The learner's updates (learning controllers only).
+        learner_accepted: Its accepted candidates.
+        learner_applied: Its candidates in use.
+        lin_ms: The MPC's linearisation (MPCs only).
+        qp_ms: The MPC's QP solve (MPCs only).
+        estimate_ms: The state estimate a step flew on (sensor read, estimator update).
+        observe_ms: The controller's ``observe`` after the step.
+        qp_iter_p50: Median OSQP iterations (MPCs only).
+    """
+
+    steps: int
+    motor_tau_s: float
+    crashed: bool
+    step_ms: Timing
+    pos_rmse_m: float
+    realtime_factor: float
+    deadline_misses: int
+    fallbacks: int
+    controller_config: Any
+    control_ms: Timing
+    learner_updates: int | None = None
+    learner_accepted: int | None = None
+    learner_applied: int | None = None
+    lin_ms: Timing | None = None
+    qp_ms: Timing | None = None
+    estimate_ms: Timing | None = None
+    observe_ms: Timing | None = None
+    qp_iter_p50: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The entry as ``bench.json`` holds it: the fields a controller has, in the file's
+        order, times as ``{p50, p99, max, mean}``.
+        """  # noqa: D205
+        order = ("steps", "motor_tau_s", "crashed", "step_ms", "pos_rmse_m", "realtime_factor",
+                 "deadline_misses", "fallbacks", "controller_config", "learner_updates",
+                 "learner_accepted", "learner_applied", "lin_ms", "qp_ms", "estimate_ms",
+                 "observe_ms", "control_ms", "qp_iter_p50")  # fmt: skip
+        out = {}
+        for name in order:
+            value = getattr(self, name)
+            if value is None and name in _OPTIONAL:
+                continue
+            out[name] = dataclasses.asdict(value) if isinstance(value, Timing) else value
+        return out
+
+    @classmethod
+    def from_dict(cls, entry: Mapping[str, Any]) -> BenchEntry:
+        """The entry of a ``bench.json`` controller (:meth:`as_dict`'s inverse)."""
+        fields = {f.name: f.type for f in dataclasses.fields(cls)}
+        return cls(**{
+            k: Timing(**v) if k.endswith("_ms") and isinstance(v, Mapping) else v
+            for k, v in entry.items() if k in fields
+        })  # fmt: skip
+
+    def line(self, name: str, width: int) -> str:
+        """The entry's line of :meth:`BenchResult.lines`'s table."""
+        s = self.step_ms
+        line = f"{name:<{width}}{s.p50:>10.2f}{s.p99:>8.2f}{s.max:>8.2f}"
+        lin, qp = self.lin_ms, self.qp_ms
+        if lin and qp:
+            line += f"{lin.p50:>9.3f}{lin.p99:>7.3f}{qp.p50:>8.3f}{qp.p99:>7.3f}"
+            line += f"{self.qp_iter_p50:>6.0f}"
+        else:
+            line += " " * 37
+        est, period, obs = self.estimate_ms, self.control_ms, self.observe_ms
+        line += f"{_p50(est):>9.3f}{period.p50:>10.2f}{period.p99:>7.2f}{_p50(obs):>9.3f}"
+        line += f"{self.deadline_misses:>8d}{self.fallbacks:>8d}{self.realtime_factor:>7.1f}"
+        return line + ("  CRASHED" if self.crashed else "")
+
+
+def _p50(timing: Timing | None) -> float:
+    return float("nan") if timing is None else timing.p50
+
+
 def bench_controllers(
-    controllers: Sequence[str] = ("pid", "nominal", "dob", "oracle", "pinn-offline", "pinn-online"),
+    controllers: Sequence[str] = BENCH_CONTROLLERS,
     scenario: Scenario | None = None,
     progress: ProgressFn | None = None,
     overrides: Mapping[str, Any] | None = None,
     motor_tau_s: float = 0.0,
-) -> dict[str, Any]:
+) -> dict[str, BenchEntry]:
     """Closed-loop step times per controller on ``scenario`` (default: 12 s of lemniscate_wind).
 
-    ``overrides`` are controller settings by dotted key (``--set``), applied where a controller
+    ``overrides`` are controller settings by dotted key, applied where a controller
     has the key. ``motor_tau_s`` > 0 (s): the plant's motors lag with this time constant and the
     controllers are told it, so the MPCs predict with motor states (17 states) and the PID
     compensates the lag; 0: the scenario's plant, controllers without motor states.
@@ -60,7 +180,7 @@ def bench_controllers(
         learner's counts for the learning controllers, the ``motor_tau_s`` the controller was
         told, and the ``controller_config``.
     """
-    sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
+    sc = scenario or _default_scenario()
     overrides = dict(overrides or {})
     check_overrides(overrides, controllers, "--set")
     settings = {name: resolve_settings(name, sc, overrides) for name in controllers}
@@ -70,34 +190,31 @@ def bench_controllers(
             raise ConfigError(f"bench motor time constant must be >= 0 s, got {motor_tau_s!r}")
         sc = dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, motor_tau_s=motor_tau_s))
         params = dataclasses.replace(sc.nominal_params(), motor_tau_s=motor_tau_s)
-    out: dict[str, Any] = {}
+    out: dict[str, BenchEntry] = {}
     for name in controllers:
         if progress:
             told = f", motor states at {1e3 * motor_tau_s:g} ms" if motor_tau_s else ""
             progress(f"flying {sc.name} with {name} ({sc.n_steps} steps{told})")
         log = fly(sc, name, settings=settings[name], params=params)
         s = log.summary()
-        entry: dict[str, Any] = {
-            "steps": log.n_steps,
-            "motor_tau_s": motor_tau_s,
-            "crashed": log.crashed,
-            "step_ms": _stats(1e3 * log.step_time_s),
-            "pos_rmse_m": s["pos_rmse_m"],
-            "realtime_factor": s["realtime_factor"],
-            "deadline_misses": s["deadline_misses"],
-            "fallbacks": s["fallbacks"],
-            "controller_config": settings[name],
-        }
-        for key in ("learner_updates", "learner_accepted", "learner_applied"):
-            if key in s:
-                entry[key] = s[key]
-        for key in ("lin_ms", "qp_ms", ESTIMATE_KEY, OBSERVE_KEY):
-            if key in log.info:
-                entry[key] = _stats(log.info[key])
-        entry["control_ms"] = _stats(control_period_ms(log))
-        if "qp_iter" in log.info:
-            entry["qp_iter_p50"] = float(np.median(log.info["qp_iter"]))
-        out[name] = entry
+        timed = {k: Timing.of(log.info[k]) for k in ("lin_ms", "qp_ms", ESTIMATE_KEY, OBSERVE_KEY)
+                 if k in log.info}  # fmt: skip
+        out[name] = BenchEntry(
+            steps=log.n_steps,
+            motor_tau_s=motor_tau_s,
+            crashed=log.crashed,
+            step_ms=Timing.of(1e3 * log.step_time_s),
+            pos_rmse_m=s["pos_rmse_m"],
+            realtime_factor=s["realtime_factor"],
+            deadline_misses=s["deadline_misses"],
+            fallbacks=s["fallbacks"],
+            controller_config=settings[name],
+            control_ms=Timing.of(control_period_ms(log)),
+            **{k: s[k] for k in ("learner_updates", "learner_accepted", "learner_applied")
+               if k in s},
+            **timed,
+            qp_iter_p50=float(np.median(log.info["qp_iter"])) if "qp_iter" in log.info else None,
+        )  # fmt: skip
     return out
 
 
@@ -132,7 +249,7 @@ def bench_qp_backends(
     are the nominal MPC's on ``scenario`` (default: 12 s of lemniscate_wind), with its settings
     after ``overrides``.
     """
-    sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
+    sc = scenario or _default_scenario()
     settings = resolve_settings("nominal", sc, overrides)
     params, direct = _record_qps(sc, settings)
     s = direct.settings
@@ -225,7 +342,7 @@ def bench_linearization(
 
     if repeats < 1:
         raise ConfigError(f"bench_linearization repeats must be >= 1, got {repeats!r}")
-    sc = scenario or load_scenario("lemniscate_wind").with_overrides(duration_s=12.0)
+    sc = scenario or _default_scenario()
     settings = resolve_settings("pinn-offline", sc, overrides)
     ctl, horizons = _record_horizons(sc, settings)
     net = ctl.pinn.net
@@ -268,3 +385,145 @@ def bench_linearization(
                 diff = max(diff, float(np.abs(m_g - m_e).max() / max(np.abs(m_e).max(), 1e-300)))
         out["max_relative_difference"] = diff
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchResult:
+    """A finished benchmark: every controller's step times, and the back-ends'.
+
+    Attributes:
+        scenario: The scenario as the caller named it (a name or a file).
+        duration_s: Seconds flown per controller (None: the scenario's own).
+        controllers: Per controller, its closed-loop times (:func:`bench_controllers`).
+        qp_backends: The QP back-ends' times (:func:`bench_qp_backends`).
+        linearization: The Jacobian back-ends' times (:func:`bench_linearization`).
+        flown: The scenario as flown, for the provenance.
+        overrides: The controller settings changed, by dotted key.
+        motor_states: Per controller, its times with the plant's motors lagging and the
+            controller told it; None if not flown.
+        motor_tau_s: That motor time constant, s; None if not flown.
+    """
+
+    scenario: str
+    duration_s: float | None
+    controllers: Mapping[str, BenchEntry]
+    qp_backends: Mapping[str, Any]
+    linearization: Mapping[str, Any]
+    flown: Scenario
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    motor_states: Mapping[str, BenchEntry] | None = None
+    motor_tau_s: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The result as ``bench.json`` holds it, less the provenance."""
+        out: dict[str, Any] = {
+            "scenario": self.scenario,
+            "duration_s": self.duration_s,
+            "controllers": {n: e.as_dict() for n, e in self.controllers.items()},
+        }
+        if self.motor_states is not None:
+            out["motor_states"] = {n: e.as_dict() for n, e in self.motor_states.items()}
+        return out | {"qp_backends": dict(self.qp_backends),
+                      "linearization": dict(self.linearization)}  # fmt: skip
+
+    def write(self, out: str | Path | None = None) -> Path:
+        """Write ``bench.json`` (provenance and :meth:`as_dict`) into ``out``; its path.
+
+        Args:
+            out: The folder (made if needed); None: a fresh ``runs/bench-TIMESTAMP``.
+        """
+        from mpc_pinn.experiments.output import output_dir, write_json
+        from mpc_pinn.experiments.provenance import provenance
+
+        record = provenance(scenario=self.flown, overrides=dict(self.overrides))
+        path = output_dir(out, "bench") / "bench.json"
+        return write_json(path, {"provenance": record, **self.as_dict()})
+
+    def lines(self) -> list[str]:
+        """The table of step times per controller (ms), what its columns are, and the QP and
+        linearisation back-ends' times.
+        """  # noqa: D205
+        rows = dict(self.controllers)
+        rows |= {f"{n} +motors": e for n, e in (self.motor_states or {}).items()}
+        cols = (("step p50", 10), ("p99", 8), ("max", 8), ("lin p50", 9), ("p99", 7),
+                ("QP p50", 8), ("p99", 7), ("iter", 6), ("est p50", 9), ("+est p50", 10),
+                ("p99", 7), ("obs p50", 9), ("misses", 8), ("fallb.", 8), ("RTF", 7))  # fmt: skip
+        width = max(18, *(len(n) + 2 for n in rows))
+        head = f"{'controller':<{width}}" + "".join(f"{h:>{w}}" for h, w in cols)
+        lines = [head + "   (times in ms)"]
+        lines += [e.line(name, width) for name, e in rows.items()]
+        lines.append(
+            "est: the state estimate a step flew on (sensor read, estimator update); +est: that "
+            "estimate plus the step; obs: the controller's observe after the step (observers, "
+            "Kalman head, and an emulated learner's training); misses: steps alone over a period"
+        )
+        if self.motor_tau_s is not None:
+            lines.append(
+                f"+motors: plant motor lag {1e3 * self.motor_tau_s:g} ms, controllers told it "
+                "(MPCs with 17-state motor-state models, the PID compensating the lag)"
+            )
+        qb = self.qp_backends
+        d, c = qb["osqp_direct_ms"], qb["casadi_conic_osqp_ms"]
+        lines.append(
+            f"QP over {qb['qps']} closed-loop problems: OSQP direct p50 {d['p50']:.3f} / p99 "
+            f"{d['p99']:.3f} ms; CasADi conic(osqp) p50 {c['p50']:.3f} / p99 {c['p99']:.3f} ms"
+        )
+        lb = self.linearization
+        lines.append(
+            f"linearisation over {lb['horizons']} pinn-offline horizons of {lb['horizon']}, "
+            f"x{lb['repeats']} ({lb['structure']} {lb['activation'] or 'user'} network, "
+            f"jacobian {lb['jacobian']}; the controller used {lb['controller_backend']}):"
+        )
+        g = lb["torch_func_ms"]
+        line = f"torch.func p50 {g['p50']:.3f} / p99 {g['p99']:.3f} ms"
+        if "exact_relu_ms" in lb:
+            e = lb["exact_relu_ms"]
+            line = (f"exact ReLU p50 {e['p50']:.3f} / p99 {e['p99']:.3f} ms; {line}; torch.func "
+                    f"/ exact x{lb['ratio_p50']:.1f} p50, x{lb['ratio_p99']:.1f} p99; (A, B, c) "
+                    f"agree to {lb['max_relative_difference']:.0e} relative")  # fmt: skip
+        lines.append("  " + line)
+        return lines
+
+
+def run_bench(
+    controllers: Sequence[str] = BENCH_CONTROLLERS,
+    scenario: str | Path | Scenario = BENCH_SCENARIO,
+    duration_s: float | None = BENCH_DURATION_S,
+    overrides: Mapping[str, Any] | None = None,
+    motor_tau_s: float | None = None,
+    realtime: bool | None = None,
+    progress: ProgressFn | None = None,
+) -> BenchResult:
+    """Time the controllers in closed loop, and the QP and linearisation back-ends.
+
+    Args:
+        controllers: Registry names.
+        scenario: A shipped scenario's name, a file, or a loaded scenario.
+        duration_s: Seconds flown per controller (None: the scenario's own).
+        overrides: Controller settings by dotted key, applied where a controller has the key.
+        motor_tau_s: Also fly every controller with the plant's motors lagging with this time
+            constant (s, > 0), the controller told it (:func:`bench_controllers`).
+        realtime: Emulate real time (None: the scenario's ``[sim] realtime``).
+        progress: Receives a line per flight.
+
+    Raises:
+        ConfigError: A bad scenario, duration, controller, setting or motor time constant,
+            before the first flight.
+    """
+    if motor_tau_s is not None and not (math.isfinite(motor_tau_s) and motor_tau_s > 0):
+        raise ConfigError(f"motor_tau_s must be a finite number > 0 s, got {motor_tau_s!r}")
+    sc, _ = scenario_for(scenario, duration_s=duration_s, realtime=realtime)
+    overrides = dict(overrides or {})
+    say = progress or (lambda msg: None)
+    controllers = list(controllers)
+    entries = bench_controllers(controllers, sc, progress=progress, overrides=overrides)
+    lagged = None
+    if motor_tau_s is not None:
+        lagged = bench_controllers(controllers, sc, progress=progress, overrides=overrides,
+                                   motor_tau_s=motor_tau_s)  # fmt: skip
+    say("QP back-ends: OSQP direct vs CasADi conic (the nominal MPC's settings)")
+    qp = bench_qp_backends(sc, overrides=overrides)
+    say("linearisation back-ends: exact ReLU vs torch.func (on pinn-offline's horizons)")
+    lin = bench_linearization(sc, overrides=overrides)
+    name = sc.name if isinstance(scenario, Scenario) else str(scenario)
+    return BenchResult(name, duration_s, entries, qp, lin, sc, overrides, lagged, motor_tau_s)

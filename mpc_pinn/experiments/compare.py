@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,36 @@ from mpc_pinn.tables import has_key
 from mpc_pinn.world.scenario import load_scenario
 
 
+@dataclass(frozen=True)
+class CompareResult:
+    """A finished comparison: one summary row per run, and the folder it was written into.
+
+    Attributes:
+        rows: One summary row per (scenario, seed, controller), with its ``log_file`` and
+            ``controller_config``.
+        folder: The output folder (``summary.json``, ``report.md``, logs and plots).
+        seeds: The seeds flown; None: each scenario's own.
+    """
+
+    rows: tuple[dict[str, Any], ...]
+    folder: Path
+    seeds: tuple[int, ...] | None = None
+
+    @property
+    def crashed(self) -> int:
+        """Runs that crashed."""
+        return sum(bool(r["crashed"]) for r in self.rows)
+
+    def table(self) -> list[str]:
+        """The runs' table (:func:`table`); over seeds, the RMSE mean ± sd (:func:`seed_table`)
+        under a heading that names them.
+        """  # noqa: D205
+        if self.seeds is None:
+            return table(self.rows)
+        heading = f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, self.seeds))}"
+        return [heading, *seed_table(self.rows)]
+
+
 def compare(
     scenarios: Sequence[str] = COMPARE_SCENARIOS,
     controllers: Sequence[str] = ALL_CONTROLLERS,
@@ -45,7 +76,7 @@ def compare(
     workers: int | None = None,
     scheduler: str | None = None,
     realtime: bool = False,
-) -> tuple[list[dict[str, Any]], Path]:
+) -> CompareResult:
     """Fly every (scenario, seed, controller); write logs, summary.json, report.md and plots.
 
     The flights are tasks of the sweep engine (:func:`~mpc_pinn.experiments.sweep.sweep`): on
@@ -75,6 +106,8 @@ def compare(
         Every settings error is raised before the first flight.
 
     Raises:
+        ConfigError: A bad scenario, controller, setting or seed, before the first flight.
+
         Interrupted: Ctrl-C or SIGTERM; ``summary.json`` then holds the finished runs' rows
             and ``"interrupted": true``, and ``partial`` is (those rows, the folder).
     """
@@ -142,7 +175,7 @@ def compare(
             if not saved.is_file():  # written by a worker that does not share this disk
                 raise MpcPinnError(
                     f"{saved}: the worker that flew {sc.name} / {name} wrote its log where "
-                    "this machine cannot read it; with --scheduler the workers must share "
+                    "this machine cannot read it; the workers of a scheduler must share "
                     "the output folder's filesystem"
                 )
             log = Log.load(saved)
@@ -161,7 +194,7 @@ def compare(
         plot_errors(group, out / f"errors_{name}.png")
         plot_step_times(group, out / f"step_times_{name}.png")
     write_text(out / "report.md", report(rows, sorted(logs), seeds))
-    return rows, out
+    return CompareResult(tuple(rows), out, None if seeds is None else tuple(seeds))
 
 
 def table(rows: Sequence[dict[str, Any]]) -> list[str]:

@@ -22,6 +22,12 @@ FLY_CONTROLLER = "pid"
 TUNING_SEEDS = (1, 2, 3)
 #: The seeds a sweep flies when none are named.
 SWEEP_SEEDS = tuple(range(10))
+#: Scenarios the observers are tuned on (``tune-observers``): the realistic suite, and the
+#: ideal one beside it.
+TUNING_SCENARIOS = ("square_real", "lemniscate_real", "square_wind", "lemniscate_wind")
+#: Worker processes of the cadence study: none, the runs fly one after another in this process
+#: (its update times are measured, and a neighbouring run would slow them).
+CADENCE_WORKERS = 0
 
 # The continual-learning study (``continual``; its arms are in experiments/arms.py).
 #: The scenario it flies when none is named: regime changes every minute or so.
@@ -38,3 +44,26 @@ STREAM_MIN = 30.0
 PROBE_EVERY_S = 10.0
 #: Non-learning controller that flies the stream's data.
 STREAM_CONTROLLER = "dob"
+
+# Motor-lag robustness (``lagcheck``, experiments/lagcheck.py).
+#: Plant motor time constants of its grid, s (0 and the range of published Crazyflie values).
+LAGCHECK_PLANT_TAUS_S: tuple[float, ...] = (0.0, 0.03, 0.05, 0.08)
+#: Factors on the plant's constant that the controller is told: right, and 30% off either way.
+LAGCHECK_FACTORS: tuple[float, ...] = (1.0, 0.7, 1.3)
+#: Its scenarios (still air: the lag alone).
+LAGCHECK_SCENARIOS: tuple[str, ...] = ("square_calm", "lemniscate_calm")
+#: Flight length of each of its runs, s.
+LAGCHECK_DURATION_S = 20.0
+
+# Step-time benchmarks (``bench``, experiments/bench.py).
+#: The controllers it times.
+BENCH_CONTROLLERS = ("pid", "nominal", "dob", "oracle", "pinn-offline", "pinn-online")
+#: The scenario it flies, and for how long, s (576 control steps).
+BENCH_SCENARIO = "lemniscate_wind"
+BENCH_DURATION_S = 12.0
+
+# The long flight with learning on (``soak``, experiments/soak.py).
+#: The scenario it flies (regime changes every minute or so), its controller, and minutes.
+SOAK_SCENARIO = "endurance"
+SOAK_CONTROLLER = "pinn-online-dob"
+SOAK_MINUTES = 10.0

@@ -11,26 +11,34 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.defaults import ALL_CONTROLLERS
+from mpc_pinn.experiments.defaults import LAGCHECK_DURATION_S as DURATION_S
+from mpc_pinn.experiments.defaults import LAGCHECK_FACTORS as NOMINAL_FACTORS
+from mpc_pinn.experiments.defaults import LAGCHECK_PLANT_TAUS_S as PLANT_TAUS_S
+from mpc_pinn.experiments.defaults import LAGCHECK_SCENARIOS as SCENARIOS
 from mpc_pinn.experiments.fly import fly, scenario_for
-from mpc_pinn.experiments.registry import (
-    CONTROLLERS,
-    check_overrides,
-    resolve_settings,
-)
+from mpc_pinn.experiments.registry import check_overrides, resolve_settings
 from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.world.scenario import Scenario, load_scenario
 
-#: Plant motor time constants of the grid, s (0 and the range of published Crazyflie values).
-PLANT_TAUS_S: tuple[float, ...] = (0.0, 0.03, 0.05, 0.08)
-#: Factors on the plant's constant that the controller is told: right, and 30% off either way.
-NOMINAL_FACTORS: tuple[float, ...] = (1.0, 0.7, 1.3)
-#: The scenarios of the grid (still air: the lag alone).
-SCENARIOS: tuple[str, ...] = ("square_calm", "lemniscate_calm")
-#: Flight length of every run, s.
-DURATION_S = 20.0
+__all__ = [
+    "DURATION_S",
+    "METRIC_START_S",
+    "NOMINAL_FACTORS",
+    "PLANT_TAUS_S",
+    "SCENARIOS",
+    "LagCheckResult",
+    "grid",
+    "lag_check",
+    "lagged",
+    "run_lagcheck",
+    "table",
+]
+
 #: Tracking metrics ignore the first this-many seconds (take-off transient), s.
 METRIC_START_S = 2.0
 
@@ -68,7 +76,7 @@ def lagged(scenario: Scenario, plant_tau_s: float, duration_s: float) -> Scenari
 
 
 def lag_check(
-    controllers: Sequence[str] = tuple(CONTROLLERS),
+    controllers: Sequence[str] = ALL_CONTROLLERS,
     scenarios: Sequence[str] = SCENARIOS,
     plant_taus_s: Sequence[float] = PLANT_TAUS_S,
     factors: Sequence[float] = NOMINAL_FACTORS,
@@ -99,7 +107,7 @@ def lag_check(
     check_overrides(overrides, controllers, "--set")
     pairs = grid(plant_taus_s, factors)
     loaded = {name: load_scenario(name) for name in scenarios}
-    for sc in loaded.values():  # a bad duration is refused as --duration, before any flight
+    for sc in loaded.values():  # a bad duration is refused before any flight
         scenario_for(sc, duration_s=duration_s)
     settings = {
         (c, s): resolve_settings(c, sc, overrides) for c in controllers for s, sc in loaded.items()
@@ -146,3 +154,82 @@ def table(rows: Sequence[Mapping[str, Any]]) -> list[str]:
             f"{r['fallbacks']} | {crashed} |"
         )
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class LagCheckResult:
+    """A finished lag check: its runs, and how to write and show them.
+
+    Attributes:
+        rows: One row per run (:func:`lag_check`).
+        duration_s: Length of every flight, s.
+        scenarios: The scenarios flown, as named.
+        overrides: The controller settings changed, by dotted key.
+    """
+
+    rows: tuple[dict[str, Any], ...]
+    duration_s: float
+    scenarios: tuple[str, ...]
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def crashed(self) -> int:
+        """Runs that crashed."""
+        return sum(bool(r["crashed"]) for r in self.rows)
+
+    def lines(self) -> list[str]:
+        """What the errors are over, the table (:func:`table`), and how many runs crashed."""
+        return [
+            f"position RMSE and max after {METRIC_START_S:g} s, {self.duration_s:g} s flights",
+            *table(self.rows),
+            f"{self.crashed} of {len(self.rows)} runs crashed",
+        ]
+
+    def write(self, out: str | Path | None = None) -> Path:
+        """Write ``lagcheck.json`` (provenance, one row per run) into ``out``; its path.
+
+        Args:
+            out: The folder (made if needed); None: a fresh ``runs/lagcheck-TIMESTAMP``.
+        """
+        from mpc_pinn.experiments.output import output_dir, write_json
+        from mpc_pinn.experiments.provenance import provenance
+
+        record = provenance(overrides=dict(self.overrides), duration_s=self.duration_s,
+                            scenarios_flown=list(self.scenarios))  # fmt: skip
+        path = output_dir(out, "lagcheck") / "lagcheck.json"
+        return write_json(path, {"provenance": record, "runs": list(self.rows)})
+
+
+def run_lagcheck(
+    controllers: Sequence[str] = ALL_CONTROLLERS,
+    scenarios: Sequence[str] = SCENARIOS,
+    plant_taus_s: Sequence[float] = PLANT_TAUS_S,
+    factors: Sequence[float] = NOMINAL_FACTORS,
+    duration_s: float = DURATION_S,
+    overrides: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+    params: CrazyflieParams | None = None,
+) -> LagCheckResult:
+    """Fly the grid (:func:`lag_check`); the result to write and show.
+
+    Args:
+        controllers: Registry names.
+        scenarios: Scenario names or files.
+        plant_taus_s: Plant motor time constants, s.
+        factors: Factors on the plant's constant the controllers are told.
+        duration_s: Length of every flight, s.
+        overrides: Controller settings by dotted key; each must exist in at least one of the
+            controllers.
+        progress: Receives a line before each run.
+        params: Nominal parameters the controllers get (default: each scenario's).
+    """
+
+    def on_run(i: int, n: int, controller: str, scenario: str, plant: float, told: float) -> None:
+        if progress is not None:
+            progress(f"[{i + 1}/{n}] {scenario} / {controller}: plant motor lag "
+                     f"{1e3 * plant:g} ms, told {1e3 * told:.3g} ms")  # fmt: skip
+
+    overrides = dict(overrides or {})
+    rows = lag_check(controllers, scenarios, plant_taus_s, factors, duration_s, overrides, on_run,
+                     params)  # fmt: skip
+    return LagCheckResult(tuple(rows), duration_s, tuple(scenarios), overrides)

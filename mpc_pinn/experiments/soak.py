@@ -9,20 +9,26 @@ Memory: the run's :class:`~mpc_pinn.experiments.log.Log` is allocated for the wh
 front and its pages are touched as steps are written, so the resident set grows by the log's
 size per minute (:func:`log_bytes_per_step`, reported beside it); everything else should stay
 flat.
+
+:func:`run_soak` returns a :class:`SoakResult`, which writes ``soak.json`` and formats the
+per-minute table.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import resource
 import sys
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mpc_pinn.control.controller import Controller
 from mpc_pinn.errors import Interrupted
+from mpc_pinn.experiments.defaults import SOAK_CONTROLLER
 from mpc_pinn.experiments.fly import fly, settings_for
 from mpc_pinn.experiments.log import OBSERVE_KEY, Log
 from mpc_pinn.experiments.metrics import position_error, summarize
@@ -50,7 +56,7 @@ def log_bytes_per_step(log: Log) -> int:
 
 def soak(
     scenario: Scenario,
-    controller: str = "pinn-online-dob",
+    controller: str = SOAK_CONTROLLER,
     overrides: Mapping[str, Any] | None = None,
     on_minute: MinuteFn | None = None,
     period_s: float = 60.0,
@@ -60,7 +66,7 @@ def soak(
     Args:
         scenario: What to fly (its ``duration_s`` sets the length).
         controller: Registry name.
-        overrides: Controller settings by dotted key (``--set``).
+        overrides: Controller settings by dotted key.
         on_minute: Called with each minute's row as the minute ends (RSS and buffers are read
             then; times and tracking are filled in from the log after the flight).
         period_s: Length of a "minute", s (shorter ones for tests).
@@ -126,3 +132,100 @@ def _pcts(values: np.ndarray) -> tuple[float, float, float]:
         float(np.percentile(values, 99)),
         float(values.max()),
     )
+
+
+def minute_line(row: Mapping[str, Any]) -> str:
+    """A minute's progress line as it ends: the memory, and the learner's buffers and updates."""
+    shown = {k: v for k, v in row.items() if k not in ("minute", "t_s", "rss_mb")}
+    extra = "".join(f"  {k} {v}" for k, v in shown.items() if not k.startswith("_"))
+    return f"minute {row['minute']}: RSS {row['rss_mb']:.0f} MB{extra}"
+
+
+@dataclasses.dataclass(frozen=True)
+class SoakResult:
+    """A soak flight read minute by minute.
+
+    Attributes:
+        rows: One row per simulated minute (:func:`soak`).
+        summary: The run's summary, with ``log_bytes_per_step``.
+        controller: The registry name flown.
+        scenario: The scenario as flown.
+        overrides: The controller settings changed, by dotted key.
+        interrupted: The signal that stopped the flight early, or None.
+    """
+
+    rows: tuple[dict[str, Any], ...]
+    summary: Mapping[str, Any]
+    controller: str
+    scenario: Scenario
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    interrupted: str | None = None
+
+    def lines(self) -> list[str]:
+        """The per-minute table (times in ms) and the outcome: log growth, buffers, fallbacks."""
+        head = ("min", "step p50", "p99", "max", "obs p50", "p99", "max", "upd p50", "max",
+                "updates", "RSS MB", "replay", "rmse cm")  # fmt: skip
+        lines = ["".join(f"{h:>9}" for h in head) + "   (times in ms)"]
+        for r in self.rows:
+            cells = (r["step_ms_p50"], r["step_ms_p99"], r["step_ms_max"], r["observe_ms_p50"],
+                     r["observe_ms_p99"], r["observe_ms_max"], r["update_ms_p50"],
+                     r["update_ms_max"])  # fmt: skip
+            lines.append(f"{r['minute']:>9d}" + "".join(f"{c:>9.2f}" for c in cells)
+                         + f"{r.get('updates', 0):>9d}{r['rss_mb']:>9.0f}"
+                         + f"{r.get('replay', 0):>9d}{100 * r['pos_rmse_m']:>9.2f}")  # fmt: skip
+        s = self.summary
+        mb_min = s["log_bytes_per_step"] * 60 * self.scenario.sim.control_hz / 2**20
+        capacity = self.rows[-1].get("replay_capacity", "-") if self.rows else "-"
+        lines.append(
+            f"outcome {s['outcome']}; the log's own arrays add {mb_min:.1f} MB a minute as "
+            f"they are written; learner replay capacity {capacity}; "
+            f"guard fallbacks {s.get('model_fallbacks', '-')}, QP fallbacks {s['fallbacks']}"
+        )
+        return lines
+
+    def write(self, out: str | Path | None = None) -> Path:
+        """Write ``soak.json`` (provenance, controller, minutes, summary) into ``out``; its path.
+
+        Args:
+            out: The folder (made if needed); None: a fresh ``runs/soak-TIMESTAMP``.
+        """
+        from mpc_pinn.experiments.output import output_dir, write_json
+        from mpc_pinn.experiments.provenance import provenance
+
+        record = provenance(scenario=self.scenario, overrides=dict(self.overrides))
+        path = output_dir(out, "soak") / "soak.json"
+        payload = {"provenance": record, "controller": self.controller,
+                   "minutes": list(self.rows), "summary": dict(self.summary)}  # fmt: skip
+        return write_json(path, payload)
+
+
+def run_soak(
+    scenario: Scenario,
+    controller: str = SOAK_CONTROLLER,
+    overrides: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> SoakResult:
+    """Fly ``controller`` over ``scenario`` (:func:`soak`); the minutes as a result.
+
+    Args:
+        scenario: What to fly (its ``duration_s`` sets the length).
+        controller: Registry name.
+        overrides: Controller settings by dotted key.
+        progress: Receives a line before the flight and one per minute (:func:`minute_line`).
+
+    Raises:
+        Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the :class:`SoakResult` of the
+            minutes flown, ``interrupted`` naming the signal.
+    """
+    say = progress or (lambda msg: None)
+    overrides = dict(overrides or {})
+    minutes = scenario.duration_s / 60.0
+    say(f"{controller} on {scenario.name}, {minutes:g} min, seed {scenario.seed}")
+    try:
+        rows, summary = soak(scenario, controller, overrides, lambda row: say(minute_line(row)))
+    except Interrupted as err:  # the minutes flown are a result too
+        rows, summary = err.partial
+        partial = SoakResult(tuple(rows), summary, controller, scenario, overrides,
+                             err.signal_name)  # fmt: skip
+        raise Interrupted(err.signal_name, partial) from err
+    return SoakResult(tuple(rows), summary, controller, scenario, overrides)

@@ -2,11 +2,21 @@
 
 * :func:`study` flies each :class:`Variant` (a registered controller with settings changed);
 * :func:`cadence_study` — ``pinn-online``'s learning cadence against the wind;
-* :func:`ablation_variants` — the PINN-MPCs' and the observer's design choices.
+* :func:`ablation_variants` — the PINN-MPCs' and the observer's design choices;
+* :func:`observer_variants` — ``dob``'s and ``offset-free``'s disturbance tuning.
+
+:func:`run_cadence`, :func:`run_ablation` and :func:`run_tune_observers` fly these over the
+tuning seeds and return a :class:`StudyResult` that writes its JSON and formats its tables::
+
+    result = run_ablation(["square_wind"], seeds=(1, 2))
+    for line in result.table():
+        print(line)
+    result.write("runs/ablation")  # ablation.json: provenance and one row per run
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -16,7 +26,12 @@ from typing import Any
 import numpy as np
 
 from mpc_pinn.errors import MpcPinnError
-from mpc_pinn.experiments.defaults import STUDY_SCENARIOS
+from mpc_pinn.experiments.defaults import (
+    CADENCE_WORKERS,
+    STUDY_SCENARIOS,
+    TUNING_SCENARIOS,
+    TUNING_SEEDS,
+)
 from mpc_pinn.experiments.fly import scenario_for
 from mpc_pinn.experiments.registry import check_overrides, entry, resolve_settings
 from mpc_pinn.experiments.runner import check_scenario
@@ -134,7 +149,31 @@ def _number(row: dict[str, Any], key: str) -> float:
     return float("nan") if value is None else float(value)
 
 
-def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+@dataclass(frozen=True)
+class Aggregate:
+    """One variant on one scenario, over the seeds.
+
+    Attributes:
+        variant: The variant's label.
+        scenario: The scenario's name.
+        runs: Runs (seeds) aggregated.
+        pos_rmse_mean_m: Mean of the runs' position RMSE, m.
+        pos_rmse_sd_m: Their sample standard deviation, m (NaN from a single run).
+    """
+
+    variant: str
+    scenario: str
+    runs: int
+    pos_rmse_mean_m: float
+    pos_rmse_sd_m: float
+
+    def mean_sd_cm(self) -> str:
+        """The RMSE as a table cell, cm: mean ± sd (the mean alone from a single run)."""
+        mean, sd = 100 * self.pos_rmse_mean_m, 100 * self.pos_rmse_sd_m
+        return f"{mean:.3f}" if self.runs < 2 else f"{mean:.3f} ± {sd:.3f}"
+
+
+def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[Aggregate]:
     """Per (variant, scenario) over seeds: RMSE mean and standard deviation (m), runs."""
     groups: dict[tuple[str, str], list[float]] = {}
     for r in rows:
@@ -142,8 +181,7 @@ def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for (variant, scenario), v in groups.items():
         sd = float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")
-        out.append({"variant": variant, "scenario": scenario, "runs": len(v),
-                    "pos_rmse_mean_m": float(np.mean(v)), "pos_rmse_sd_m": sd})  # fmt: skip
+        out.append(Aggregate(variant, scenario, len(v), float(np.mean(v)), sd))
     return out
 
 
@@ -159,7 +197,7 @@ def cadence_study(
     progress: Callable[[str], None] | None = None,
     seeds: Sequence[int | None] = (None,),
     note: Callable[[str], None] | None = None,
-    workers: int | None = 0,
+    workers: int | None = CADENCE_WORKERS,
 ) -> list[dict[str, Any]]:
     """Fly ``controller`` with each learning cadence; RMSE, updates and update time per run.
 
@@ -242,8 +280,6 @@ def ablation_variants() -> list[Variant]:
     return out
 
 
-#: Scenarios the observers are tuned for: the realistic suite, and the ideal one beside it.
-TUNING_SCENARIOS = ("square_real", "lemniscate_real", "square_wind", "lemniscate_wind")
 #: Observer gains per step tried for ``dob`` (the hybrids share its gain).
 TUNING_GAINS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 #: Random-walk intensities (m/s² per √s) tried for ``offset-free``'s disturbance states.
@@ -293,3 +329,231 @@ def best_variants(rows: Sequence[dict[str, Any]], groups: Mapping[str, Sequence[
             if best is None or mean < best[1]:
                 out[controller][group] = (variant, mean)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The studies as results: what the command line prints and writes
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    """A finished study: its runs, and how to write and show them.
+
+    Attributes:
+        name: The study's name; its JSON is ``NAME.json``.
+        rows: One row per run (:func:`study`).
+        seeds: The seeds flown (None: a scenario's own).
+        scenarios: The scenarios as flown (duration changed), for the provenance.
+        realtime: Whether the runs emulated real time; None where the study always does and
+            its provenance does not record it (the cadence study).
+        workers: Worker processes that flew the runs (None: one per core).
+    """
+
+    name: str
+    rows: tuple[dict[str, Any], ...]
+    seeds: tuple[int | None, ...]
+    scenarios: tuple[Scenario, ...]
+    realtime: bool | None = False
+    workers: int | None = None
+
+    @property
+    def scenario_names(self) -> list[str]:
+        """The scenarios of the rows, in the order flown."""
+        return list(dict.fromkeys(r["scenario"] for r in self.rows))
+
+    @property
+    def crashed(self) -> int:
+        """Runs that crashed."""
+        return sum(bool(r["crashed"]) for r in self.rows)
+
+    def aggregates(self) -> dict[tuple[str, str], Aggregate]:
+        """The RMSE over seeds per (variant, scenario)."""
+        return {(a.variant, a.scenario): a for a in aggregate(self.rows)}
+
+    def heading(self) -> str:
+        """The line above the table: what its cells are."""
+        return f"position RMSE, cm: mean ± sd over seeds {', '.join(map(str, self.seeds))}"
+
+    def table(self) -> list[str]:
+        """The heading and a Markdown table: RMSE mean ± sd (cm), variants by scenarios."""
+        means, names = self.aggregates(), self.scenario_names
+        lines = [self.heading(), "| variant | " + " | ".join(names) + " |"]
+        lines.append("|" + "---|" * (len(names) + 1))
+        for variant in dict.fromkeys(r["variant"] for r in self.rows):
+            cells = " | ".join(means[(variant, s)].mean_sd_cm() for s in names)
+            lines.append(f"| {variant} | {cells} |")
+        return lines
+
+    def write(self, out: str | Path | None = None) -> Path:
+        """Write ``NAME.json`` (provenance, one row per run) into ``out``; its path.
+
+        Args:
+            out: The folder (made if needed); None: a fresh ``runs/NAME-TIMESTAMP``.
+        """
+        from mpc_pinn.experiments.output import output_dir, write_json
+        from mpc_pinn.experiments.provenance import provenance
+
+        extra: dict[str, Any] = {"seeds": list(self.seeds)}
+        if self.realtime is not None:
+            extra["realtime"] = self.realtime
+        record = provenance(scenarios=list(self.scenarios), **extra, workers=self.workers)
+        path = output_dir(out, self.name) / f"{self.name}.json"
+        return write_json(path, {"provenance": record, "runs": list(self.rows)})
+
+
+@dataclass(frozen=True)
+class CadenceResult(StudyResult):
+    """The cadence study: its table has one line per (scenario, cadence)."""
+
+    def table(self) -> list[str]:
+        """The heading and a Markdown table: cadence, RMSE mean ± sd (cm), updates, time.
+
+        The updates are the first seed's, the accepted ones their mean over the seeds, the
+        update time (s) the median of the runs' medians.
+        """
+        means = self.aggregates()
+        lines = [
+            self.heading(),
+            "| scenario | samples / update | iterations | update every | RMSE cm "
+            "| updates (accepted, mean) | update s p50 |",
+            "|" + "---|" * 7,
+        ]
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for r in self.rows:
+            groups.setdefault((r["variant"], r["scenario"]), []).append(r)
+        for (variant, scenario), group in groups.items():
+            a, r = means[(variant, scenario)], group[0]
+            accepted = np.mean([g["accepted"] for g in group])
+            update_s = np.median([g["update_s_p50"] for g in group])
+            lines.append(
+                f"| {scenario} | {r['samples_per_update']} | {r['iterations_per_update']} | "
+                f"{r['update_period_s']:.2f} s | {a.mean_sd_cm()} | "
+                f"{r['updates']} ({accepted:.0f}) | {update_s:.3f} |"
+            )
+        return lines
+
+
+@dataclass(frozen=True)
+class ObserverTuning(StudyResult):
+    """The observer tuning: the table, and the best variant per controller and world."""
+
+    def groups(self) -> dict[str, list[str]]:
+        """The scenarios flown by world: ``realistic`` (the controllers get estimates, not the
+        true state) and ``ideal``.
+        """  # noqa: D205
+        kinds = {sc.name: sc.sensors.kind for sc in self.scenarios}
+        names = self.scenario_names
+        real = [s for s in names if kinds.get(s, "") != "perfect"]
+        return {"realistic": real, "ideal": [s for s in names if s not in real]}
+
+    def verdicts(self) -> list[str]:
+        """How many runs crashed, and the best variant per controller and scenario group."""
+        lines = []
+        if self.crashed:
+            lines.append(
+                f"{self.crashed} run(s) crashed (their variants cannot be best): see the JSON"
+            )
+        for controller, best in best_variants(self.rows, self.groups()).items():
+            for group, (variant, rmse) in best.items():
+                head = f"best {controller} on the {group} scenarios:"
+                if math.isfinite(rmse):
+                    lines.append(f"{head} {variant} ({100 * rmse:.3f} cm mean)")
+                else:
+                    lines.append(f"{head} none (every variant crashed)")
+        return lines
+
+
+def _as_flown(scenarios: Sequence[str], duration_s: float | None) -> tuple[Scenario, ...]:
+    """The scenarios with ``duration_s``, as a study's provenance records them."""
+    return tuple(scenario_for(s, duration_s=duration_s)[0] for s in scenarios)
+
+
+def run_cadence(
+    scenarios: Sequence[str] = STUDY_SCENARIOS,
+    seeds: Sequence[int | None] = TUNING_SEEDS,
+    duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+    note: Callable[[str], None] | None = None,
+    workers: int = CADENCE_WORKERS,
+) -> CadenceResult:
+    """The cadence study (:func:`cadence_study`) over ``seeds``, as a result to write and show.
+
+    Args:
+        scenarios: Scenario names or files.
+        seeds: Scenario seeds (None: a scenario's own).
+        duration_s: Replaces every scenario's duration, s.
+        progress: Receives a line per finished run.
+        note: Receives what ``duration_s`` changed in a scenario.
+        workers: Worker processes flying the runs (0: one after another in this process).
+    """
+    rows = cadence_study(scenarios, duration_s=duration_s, progress=progress, seeds=seeds,
+                         note=note, workers=workers)  # fmt: skip
+    return CadenceResult("cadence", tuple(rows), tuple(seeds), _as_flown(scenarios, duration_s),
+                         realtime=None, workers=workers)  # fmt: skip
+
+
+def _run_variants(
+    name: str,
+    kind: type[StudyResult],
+    variants: Sequence[Variant],
+    scenarios: Sequence[str],
+    seeds: Sequence[int | None],
+    duration_s: float | None,
+    progress: Callable[[str], None] | None,
+    realtime: bool,
+    note: Callable[[str], None] | None,
+    workers: int | None,
+) -> Any:
+    rows = study(variants, scenarios, seeds, duration_s, progress, realtime=realtime, note=note,
+                 workers=workers)  # fmt: skip
+    return kind(name, tuple(rows), tuple(seeds), _as_flown(scenarios, duration_s),
+                realtime=realtime, workers=workers)  # fmt: skip
+
+
+def run_ablation(
+    scenarios: Sequence[str] = STUDY_SCENARIOS,
+    seeds: Sequence[int | None] = TUNING_SEEDS,
+    duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+    realtime: bool = False,
+    note: Callable[[str], None] | None = None,
+    workers: int | None = None,
+) -> StudyResult:
+    """The ablation (:func:`ablation_variants`) over ``seeds``; ``ablation.json`` when written.
+
+    Args:
+        scenarios: Scenario names or files.
+        seeds: Scenario seeds (None: a scenario's own).
+        duration_s: Replaces every scenario's duration, s.
+        progress: Receives a line per finished run.
+        realtime: Emulate real time (wall-clock QP caps, measured learner latency).
+        note: Receives what ``duration_s`` changed in a scenario.
+        workers: Worker processes flying the runs (None: one per core; 0: in this process).
+    """
+    return _run_variants("ablation", StudyResult, ablation_variants(), scenarios, seeds,
+                         duration_s, progress, realtime, note, workers)  # fmt: skip
+
+
+def run_tune_observers(
+    scenarios: Sequence[str] = TUNING_SCENARIOS,
+    seeds: Sequence[int | None] = TUNING_SEEDS,
+    duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+    realtime: bool = False,
+    note: Callable[[str], None] | None = None,
+    workers: int | None = None,
+) -> ObserverTuning:
+    """The observer tuning (:func:`observer_variants`); ``tune-observers.json`` when written.
+
+    Args:
+        scenarios: Scenario names or files.
+        seeds: Scenario seeds (None: a scenario's own).
+        duration_s: Replaces every scenario's duration, s.
+        progress: Receives a line per finished run.
+        realtime: Emulate real time (wall-clock QP caps, measured learner latency).
+        note: Receives what ``duration_s`` changed in a scenario.
+        workers: Worker processes flying the runs (None: one per core; 0: in this process).
+    """
+    return _run_variants("tune-observers", ObserverTuning, observer_variants(), scenarios,
+                         seeds, duration_s, progress, realtime, note, workers)  # fmt: skip
