@@ -25,10 +25,13 @@ from mpc_pinn.experiments.defaults import (
     BENCH_SCENARIO,
     CADENCE_WORKERS,
     COMPARE_SCENARIOS,
+    ESTIMATE_ONLINE_S,
     LAGCHECK_DURATION_S,
     LAGCHECK_FACTORS,
     LAGCHECK_PLANT_TAUS_S,
     LAGCHECK_SCENARIOS,
+    MODELCHECK_SAMPLES,
+    OFFLINE_FLIGHT_S,
     SOAK_CONTROLLER,
     SOAK_MINUTES,
     SOAK_SCENARIO,
@@ -487,66 +490,31 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _estimate(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.estimate import run_estimate
-    from mpc_pinn.experiments.output import output_dir, write_json
-    from mpc_pinn.experiments.provenance import provenance
-    from mpc_pinn.learning.checkpoint import shipped_checkpoint
-    from mpc_pinn.learning.learner import set_torch_threads
+    from mpc_pinn.experiments.estimate import run_estimation
 
-    set_torch_threads(1)
-    out = output_dir(args.out, "estimate")
-    ckpts = {
-        "full": args.checkpoint_full or shipped_checkpoint("full"),
-        "residual": args.checkpoint_residual or shipped_checkpoint("residual"),
-    }
-    summary = run_estimate(out, ckpts, online_s=args.online_s, seed=args.seed,
-                           progress=_say(args), flight_s=args.flight_s)  # fmt: skip
-    record = provenance(checkpoints={k: str(v) for k, v in ckpts.items()},
-                        online_s=args.online_s, flight_s=args.flight_s)  # fmt: skip
-    write_json(out / "summary.json", {"provenance": record, **summary})
-    mm = lambda v: "/".join(f"{1e3 * x:.1f}" for x in v)  # noqa: E731
-    print("one-step velocity error of the offline models, still air (max | RMSE per axis, mm/s)")
-    for structure, per in summary["offline_one_step"].items():
-        a = per["all"]
-        print(f"  {structure:<9} max {mm(a['vel_max_err_mps'])} | RMSE {mm(a['vel_rmse_mps'])}")
-    print(
-        "online phase (prequential; max | RMSE per axis, mm/s; forgetting = still-air RMSE after)"
-    )
-    for r in summary["runs"]:
-        extra = ""
-        if "update_s_p50" in r:
-            extra = (f"  upd {r['update_s_p50']:.3f} s, acc/rej {r['accepted']}/{r['rejected']}, "
-                     f"replaced {r['plasticity']['units_replaced']}, dead "
-                     f"{100 * r['plasticity']['dead_unit_fraction']:.0f}%")  # fmt: skip
-        print(
-            f"  {r['wind']:<15}{r['structure']:<9}{r['variant']:<12} max {mm(r['vel_max_err_mps'])}"
-            f" | RMSE {mm(r['vel_rmse_mps'])} (2nd half {mm(r['vel_rmse_second_half_mps'])})"
-            f" | floor {mm(r['noise_floor_vel_rmse_mps'])}"
-            f" | forget {mm(r['forgetting']['vel_rmse_mps'])}{extra}"
-        )
-    if "inference_ms_p50" in summary:
-        print(
-            f"update {summary['update_s_p50']:.3f} s p50 / {summary['update_s_p99']:.3f} s p99 per "
-            f"batch; inference {summary['inference_ms_p50']:.3f} ms p50 / "
-            f"{summary['inference_ms_p99']:.3f} ms p99 per step (full PINN)"
-        )
-    print(f"wrote {out / 'summary.json'} and figures")
+    try:
+        result = run_estimation(args.out, args.checkpoint_full, args.checkpoint_residual,
+                                args.online_s, args.flight_s, args.seed, _say(args))  # fmt: skip
+    except ConfigError as err:  # its message starts with the parameter's name
+        option = {"online_s": "--online-s", "flight_s": "--flight-s"}.get(str(err).split()[0])
+        if option is None:
+            raise
+        raise ConfigError(f"{option}: {err}") from None
+    path = result.write()
+    print("\n".join(result.lines()))
+    print(f"wrote {path} and figures")
     return 0
 
 
 def _modelcheck(args: argparse.Namespace) -> int:
-    from mpc_pinn.experiments.modelcheck import plant_model_gap
+    from mpc_pinn.experiments.modelcheck import run_modelcheck
 
-    gaps = plant_model_gap(n=args.samples, seed=args.seed)
-    print(f"max gap over {args.samples} random brisk states, one 1/48 s control step:")
-    header = (("position m", 12), ("quaternion", 12), ("velocity m/s", 14), ("rate rad/s", 12))
-    print(f"{'model step':<28}" + "".join(f"{h:>{w}}" for h, w in header))
-    labels = {"plant": "plant (5 semi-impl. Euler)", "rk4": "rk4 (one step)"}
-    for name, g in gaps.items():
-        print(
-            f"{labels[name]:<28}{g.pos_m:>12.2e}{g.quat:>12.2e}{g.vel_mps:>14.2e}"
-            f"{g.omega_radps:>12.2e}"
-        )
+    try:
+        result = run_modelcheck(args.samples, args.seed)
+    except ConfigError as err:  # its message starts with the parameter's name
+        option = "--seed" if str(err).startswith("seed") else "--samples"
+        raise ConfigError(f"{option}: {err}") from None
+    print("\n".join(result.lines()))
     return 0
 
 
@@ -816,8 +784,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="output folder (default: a fresh runs/train-TIMESTAMP)")
     train.add_argument("--structure", choices=["full", "residual", "both"], default="both")
     train.add_argument("--max-iterations", type=int, default=100_000)
-    train.add_argument("--flight-s", type=float, default=20.0,
-                       help="length of each of the four data flights, s")  # fmt: skip
+    train.add_argument("--flight-s", type=float, default=OFFLINE_FLIGHT_S,
+                       help="length of each of the four data flights, s (default: "
+                       "%(default)g)")  # fmt: skip
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--activation", choices=["relu", "silu", "tanh"], default="relu",
                        help="hidden activation (relu: the MPC's exact-Jacobian fast path; silu, "
@@ -829,15 +798,17 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--out", help="output folder (default: a fresh runs/estimate-TIMESTAMP)")
     est.add_argument("--checkpoint-full", help="full-structure checkpoint (default: shipped)")
     est.add_argument("--checkpoint-residual", help="residual checkpoint (default: shipped)")
-    est.add_argument("--online-s", type=float, default=48.0, help="online flight length, s")
-    est.add_argument("--flight-s", type=float, default=20.0,
-                     help="length of each still-air flight, s")  # fmt: skip
+    est.add_argument("--online-s", type=float, default=ESTIMATE_ONLINE_S,
+                     help="online flight length, s (default: %(default)g)")  # fmt: skip
+    est.add_argument("--flight-s", type=float, default=OFFLINE_FLIGHT_S,
+                     help="length of each still-air flight, s (default: %(default)g)")  # fmt: skip
     est.add_argument("--seed", type=int, default=0)
     est.set_defaults(func=_estimate)
 
     check = sub.add_parser("modelcheck", parents=[common],
                            help="one plant step against the model's discrete steps")  # fmt: skip
-    check.add_argument("--samples", type=int, default=200)
+    check.add_argument("--samples", type=int, default=MODELCHECK_SAMPLES,
+                       help="random brisk states (default: %(default)s)")  # fmt: skip
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(func=_modelcheck)
 

@@ -250,3 +250,56 @@ def test_a_soak_prints_its_minutes_and_writes_them(tmp_path: Path) -> None:
     assert written["minutes"] == [row] and written["summary"] == summary
     assert written["provenance"]["overrides"] == {"learner.lr": 1e-3}
     assert written["provenance"]["scenario"]["duration_s"] == 60.0
+
+
+def test_the_model_check_prints_its_gaps_per_discrete_step() -> None:
+    from mpc_pinn.experiments.modelcheck import ModelCheck, StepGap
+
+    result = ModelCheck(200, {"plant": StepGap(1e-9, 2e-9, 3e-9, 4e-9),
+                              "rk4": StepGap(1e-3, 2e-3, 3e-3, 4e-3)})  # fmt: skip
+    assert result.lines() == [
+        "max gap over 200 random brisk states, one 1/48 s control step:",
+        "model step                    position m  quaternion  velocity m/s  rate rad/s",
+        "plant (5 semi-impl. Euler)      1.00e-09    2.00e-09      3.00e-09    4.00e-09",
+        "rk4 (one step)                  1.00e-03    2.00e-03      3.00e-03    4.00e-03",
+    ]
+
+
+def test_the_estimation_prints_its_errors_in_mm_per_s_and_writes_its_summary(
+    tmp_path: Path,
+) -> None:
+    from mpc_pinn.experiments.estimate import EstimateResult
+
+    v = [0.001, 0.002, 0.003]
+    offline = {"wind": "square_wind", "structure": "full", "variant": "offline",
+               "vel_max_err_mps": v, "vel_rmse_mps": v, "vel_rmse_second_half_mps": v,
+               "noise_floor_vel_rmse_mps": v, "forgetting": {"vel_rmse_mps": v}}  # fmt: skip
+    online = offline | {"variant": "online_cbp", "update_s_p50": 0.05, "accepted": 3,
+                        "rejected": 1,
+                        "plasticity": {"units_replaced": 4, "dead_unit_fraction": 0.1}}  # fmt: skip
+    summary = {"offline_one_step": {"full": {"all": {"vel_max_err_mps": v, "vel_rmse_mps": v}}},
+               "runs": [offline, online]}  # fmt: skip
+    result = EstimateResult(summary, tmp_path, {"full": "f.pt"}, 4.0, 3.0)
+    errors = "max 1.0/2.0/3.0 | RMSE 1.0/2.0/3.0 (2nd half 1.0/2.0/3.0) | floor 1.0/2.0/3.0 " \
+        "| forget 1.0/2.0/3.0"  # fmt: skip
+    assert result.lines() == [
+        "one-step velocity error of the offline models, still air (max | RMSE per axis, mm/s)",
+        "  full      max 1.0/2.0/3.0 | RMSE 1.0/2.0/3.0",
+        "online phase (prequential; max | RMSE per axis, mm/s; forgetting = still-air RMSE after)",
+        f"  square_wind    full     offline      {errors}",
+        f"  square_wind    full     online_cbp   {errors}  upd 0.050 s, acc/rej 3/1, "
+        "replaced 4, dead 10%",
+    ]
+    with_times = dataclasses.replace(result, summary=summary | {
+        "update_s_p50": 0.05, "update_s_p99": 0.07, "inference_ms_p50": 0.3,
+        "inference_ms_p99": 0.5})  # fmt: skip
+    assert with_times.lines()[-1] == (
+        "update 0.050 s p50 / 0.070 s p99 per batch; inference 0.300 ms p50 / 0.500 ms p99 per "
+        "step (full PINN)"
+    )
+    written = json.loads(result.write().read_text())
+    assert result.write() == tmp_path / "summary.json"
+    assert written["runs"] == summary["runs"] and written["offline_one_step"] == summary[
+        "offline_one_step"]  # fmt: skip
+    p = written["provenance"]
+    assert (p["checkpoints"], p["online_s"], p["flight_s"]) == ({"full": "f.pt"}, 4.0, 3.0)

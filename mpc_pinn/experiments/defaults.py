@@ -67,3 +67,13 @@ BENCH_DURATION_S = 12.0
 SOAK_SCENARIO = "endurance"
 SOAK_CONTROLLER = "pinn-online-dob"
 SOAK_MINUTES = 10.0
+
+# The offline data, the paper's estimation experiments (``train``, ``estimate``) and the
+# plant-model check (``modelcheck``).
+#: Length of each still-air flight on the paper's four trajectories, s (the offline training
+#: data, and ``estimate``'s test and replay data).
+OFFLINE_FLIGHT_S = 20.0
+#: Length of each of ``estimate``'s online flights, s.
+ESTIMATE_ONLINE_S = 48.0
+#: Random brisk states ``modelcheck`` steps the plant and the model from.
+MODELCHECK_SAMPLES = 200

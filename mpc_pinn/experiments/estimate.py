@@ -12,6 +12,9 @@
 6. Update time per batch and inference time per step.
 
 The estimator is not in the loop here: the PID flies, the models predict.
+
+:func:`run_estimation` runs them all into a folder and returns an :class:`EstimateResult`,
+which writes ``summary.json`` and formats the tables the command line prints.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +31,7 @@ import torch
 
 from mpc_pinn.control.pid import PIDController
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.experiments.defaults import ESTIMATE_ONLINE_S, OFFLINE_FLIGHT_S
 from mpc_pinn.experiments.estimate_figures import (
     plot_errors,
     plot_summary_bars,
@@ -111,11 +115,11 @@ def online_run(
 def run_estimate(
     out_dir: str | Path,
     checkpoints: dict[str, str | Path] | None = None,
-    online_s: float = 48.0,
+    online_s: float = ESTIMATE_ONLINE_S,
     seed: int = 0,
     learner: LearnerConfig | None = None,
     progress: ProgressFn | None = None,
-    flight_s: float = 20.0,
+    flight_s: float = OFFLINE_FLIGHT_S,
 ) -> dict[str, Any]:
     """Run every experiment, write figures into ``out_dir`` and return the summary.
 
@@ -235,3 +239,119 @@ def _headline(summary: dict[str, Any]) -> None:
                 summary["update_s_p99"] = r["update_s_p99"]
                 summary["inference_ms_p50"] = r["inference_ms_p50"]
                 summary["inference_ms_p99"] = r["inference_ms_p99"]
+
+
+def _mm(values: Sequence[float]) -> str:
+    """Per-axis values in m/s as mm/s, slash-separated."""
+    return "/".join(f"{1e3 * x:.1f}" for x in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimateResult:
+    """The estimation experiments' results, in the folder that holds their figures.
+
+    Attributes:
+        summary: What :func:`run_estimate` returns.
+        folder: The folder of the figures (and of ``summary.json`` when written).
+        checkpoints: The offline checkpoint per structure.
+        online_s: Length of each online flight, s.
+        flight_s: Length of each still-air flight, s.
+    """
+
+    summary: Mapping[str, Any]
+    folder: Path
+    checkpoints: Mapping[str, str | Path]
+    online_s: float
+    flight_s: float
+
+    def lines(self) -> list[str]:
+        """The offline one-step errors, each online run's errors, and the update and inference
+        times, per axis in mm/s.
+        """  # noqa: D205
+        s = self.summary
+        lines = [
+            "one-step velocity error of the offline models, still air (max | RMSE per axis, mm/s)"
+        ]
+        for structure, per in s["offline_one_step"].items():
+            a = per["all"]
+            lines.append(f"  {structure:<9} max {_mm(a['vel_max_err_mps'])} | "
+                         f"RMSE {_mm(a['vel_rmse_mps'])}")  # fmt: skip
+        lines.append(
+            "online phase (prequential; max | RMSE per axis, mm/s; forgetting = still-air RMSE "
+            "after)"
+        )
+        for r in s["runs"]:
+            extra = ""
+            if "update_s_p50" in r:
+                p = r["plasticity"]
+                extra = (f"  upd {r['update_s_p50']:.3f} s, acc/rej {r['accepted']}/"
+                         f"{r['rejected']}, replaced {p['units_replaced']}, dead "
+                         f"{100 * p['dead_unit_fraction']:.0f}%")  # fmt: skip
+            lines.append(
+                f"  {r['wind']:<15}{r['structure']:<9}{r['variant']:<12} max "
+                f"{_mm(r['vel_max_err_mps'])} | RMSE {_mm(r['vel_rmse_mps'])} (2nd half "
+                f"{_mm(r['vel_rmse_second_half_mps'])}) | floor "
+                f"{_mm(r['noise_floor_vel_rmse_mps'])} | forget "
+                f"{_mm(r['forgetting']['vel_rmse_mps'])}{extra}"
+            )
+        if "inference_ms_p50" in s:
+            lines.append(
+                f"update {s['update_s_p50']:.3f} s p50 / {s['update_s_p99']:.3f} s p99 per "
+                f"batch; inference {s['inference_ms_p50']:.3f} ms p50 / "
+                f"{s['inference_ms_p99']:.3f} ms p99 per step (full PINN)"
+            )
+        return lines
+
+    def write(self, out: str | Path | None = None) -> Path:
+        """Write ``summary.json`` (provenance and the summary); its path.
+
+        Args:
+            out: The folder (made if needed); None: :attr:`folder`, beside the figures.
+        """
+        from mpc_pinn.experiments.output import output_dir, write_json
+        from mpc_pinn.experiments.provenance import provenance
+
+        record = provenance(checkpoints={k: str(v) for k, v in self.checkpoints.items()},
+                            online_s=self.online_s, flight_s=self.flight_s)  # fmt: skip
+        folder = self.folder if out is None else output_dir(out, "estimate")
+        return write_json(folder / "summary.json", {"provenance": record, **self.summary})
+
+
+def run_estimation(
+    out: str | Path | None = None,
+    checkpoint_full: str | Path | None = None,
+    checkpoint_residual: str | Path | None = None,
+    online_s: float = ESTIMATE_ONLINE_S,
+    flight_s: float = OFFLINE_FLIGHT_S,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> EstimateResult:
+    """Every estimation experiment (:func:`run_estimate`), its figures written into ``out``.
+
+    Torch runs on one thread here (two on a busy machine slow every update).
+
+    Args:
+        out: The folder (made if needed); None: a fresh ``runs/estimate-TIMESTAMP``.
+        checkpoint_full: The full-structure offline checkpoint (default: the shipped one).
+        checkpoint_residual: The residual one (default: the shipped one).
+        online_s: Length of each online flight, s.
+        flight_s: Length of each still-air flight, s.
+        seed: Seed of the flights and learners.
+        progress: Receives one line per stage.
+
+    Raises:
+        ConfigError: A bad ``online_s`` or ``flight_s`` (the message starts with its name),
+            before the first flight.
+    """
+    from mpc_pinn.experiments.output import output_dir
+    from mpc_pinn.learning.learner import set_torch_threads
+
+    set_torch_threads(1)
+    folder = output_dir(out, "estimate")
+    ckpts: dict[str, str | Path] = {
+        "full": checkpoint_full or shipped_checkpoint("full"),
+        "residual": checkpoint_residual or shipped_checkpoint("residual"),
+    }
+    summary = run_estimate(folder, ckpts, online_s=online_s, seed=seed, progress=progress,
+                           flight_s=flight_s)  # fmt: skip
+    return EstimateResult(summary, folder, ckpts, online_s, flight_s)

@@ -9,6 +9,7 @@ import numpy as np
 
 from mpc_pinn.control.controller import Controller
 from mpc_pinn.control.pid import PIDController
+from mpc_pinn.experiments.defaults import OFFLINE_FLIGHT_S
 from mpc_pinn.experiments.log import Log
 from mpc_pinn.experiments.runner import run
 from mpc_pinn.learning.dataset import Dataset
@@ -89,7 +90,7 @@ def fly(
 
 
 def offline_flights(
-    duration_s: float = 20.0,
+    duration_s: float = OFFLINE_FLIGHT_S,
     seed: int = 0,
     trajectories: Sequence[str] = OFFLINE_TRAJECTORIES,
 ) -> Dataset:
