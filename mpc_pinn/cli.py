@@ -293,7 +293,7 @@ def _sweep(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"{row['scenario']} / {row['variant']} seed {row['seed']}")
 
     try:
-        result = run_sweep(
+        result = _flagged(run_sweep, _SWEEP_OPTIONS)(
             scenarios,
             _names(args.controllers, ALL_CONTROLLERS, "--controllers"),
             _seeds(args.seeds, SWEEP_SEEDS),
@@ -335,6 +335,27 @@ def _sweep(args: argparse.Namespace) -> int:
            else "")
     )  # fmt: skip
     return 1 if result.errors else 0
+
+
+#: The option that sets each of :func:`~mpc_pinn.experiments.sweep.run_sweep`'s parameters
+#: its messages start with.
+_SWEEP_OPTIONS = {"workers": "--workers", "resume": "--resume", "out_dir": "--out",
+                  "retry_errors": "--retry-errors", "swept": "--set"}  # fmt: skip
+
+
+def _flagged(func: Callable[..., Any], options: dict[str, str]) -> Callable[..., Any]:
+    """``func``, its ConfigErrors that start with a parameter's name prefixed with its option."""
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except ConfigError as err:
+            option = options.get(str(err).split(" ", 1)[0].rstrip(":"))
+            if option is None:
+                raise
+            raise ConfigError(f"{option}: {err}") from None
+
+    return call
 
 
 def _report(args: argparse.Namespace) -> int:

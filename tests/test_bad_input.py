@@ -221,6 +221,7 @@ def test_an_output_folder_that_cannot_be_made_is_refused(
         (["modelcheck", "--seed", "-1"], "--seed: seed must be >= 0, got -1"),
         (["sweep", "square_calm", "--workers", "0", "--duration", "-1"],
          "--duration: duration_s must be from one control step"),
+        (["sweep", "square_calm", "--workers", "-1"], "--workers: workers must be >= 0, got -1"),
         (["continual", "square_calm", "--stream-min", "1e9"],
          "--stream-min: stream_min 1000000000.0 of 60 s is more than 1e+07 control steps"),
         (["continual", "square_calm", "--minute-s", "1e-3"],

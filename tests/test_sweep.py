@@ -113,7 +113,7 @@ def test_an_interrupted_sweep_keeps_its_rows_and_resumes_without_redoing_them(
         sweep(tasks, out, workers=0, progress=stop_after_two)
     kept = ResultTable(out).read()
     assert len(kept) == 2  # written at once, not at the end
-    with pytest.raises(ConfigError, match="--resume"):
+    with pytest.raises(ConfigError, match=r"already holds 2 finished run\(s\): resume that sweep"):
         sweep(tasks, out, workers=0)
     ran: list[str] = []
     table = sweep(tasks, out, workers=0, resume=True,
@@ -170,7 +170,9 @@ def test_edited_scenario_file_or_shared_name_is_refused(tmp_path: Path) -> None:
     shutil.copyfile(mine, other)
     with pytest.raises(ConfigError, match="share the name 'square_wind'"):
         expand_grid(["square_wind", str(other)], ["pid"], [0])
-    with pytest.raises(ConfigError, match="cannot go with --scheduler"):
+    with pytest.raises(
+        ConfigError, match="workers sizes a local cluster: it cannot go with a scheduler"
+    ):
         sweep(before, tmp_path / "sw", scheduler="tcp://127.0.0.1:1", workers=1)
 
 
@@ -229,7 +231,9 @@ def test_retry_errors_reruns_only_the_failed_runs_and_the_new_row_wins(tmp_path:
     out = tmp_path / "sw"
     first = sweep(tasks, out, workers=0)
     assert sorted(first["status"]) == ["error", "ok", "ok"]
-    with pytest.raises(ConfigError, match="needs --resume"):
+    with pytest.raises(
+        ConfigError, match="retry_errors reruns the failed runs of a sweep: it needs resume"
+    ):
         sweep(tasks, out, workers=0, retry_errors=True)
     shutil.copyfile(str(shipped_scenarios()["square_wind"]), late)
     ran: list[str] = []

@@ -166,7 +166,7 @@ def expand_grid(
                     "--set")  # fmt: skip
     for key, values in sweep_values.items():
         if not values:
-            raise ConfigError(f"--set {key}: no values to sweep")
+            raise ConfigError(f"swept {key}: no values to sweep")
     if not seeds or min(seeds) < 0 or len(set(seeds)) < len(seeds):
         raise ConfigError(f"seeds must be distinct integers >= 0, got {list(seeds)}")
     from mpc_pinn.experiments.registry import resolve_settings
@@ -210,7 +210,7 @@ def expand_grid(
         twice = next(t for t in tasks if ids.count(t.task_id) > 1)
         raise ConfigError(
             f"the grid names one run twice ({twice.variant} on {twice.scenario}, seed "
-            f"{twice.seed}): a value is repeated in --set or --seeds"
+            f"{twice.seed}): a value is repeated in the swept settings or the seeds"
         )
     return tasks
 
@@ -399,13 +399,13 @@ def _read_part(path: Path) -> pd.DataFrame:
     except Exception as err:  # a foreign or damaged file: say which, lose nothing else
         raise ConfigError(
             f"{path}: not a readable part of a results table ({type(err).__name__}: {err}); "
-            "move it away and --resume runs its tasks again"
+            "move it away and a resumed sweep runs its tasks again"
         ) from err
     missing = [c for c in _PART_COLUMNS if c not in part.columns]
     if missing:  # a Parquet file, but not one a sweep wrote
         raise ConfigError(
             f"{path}: not a part of a results table (no column {missing[0]!r}); move it away "
-            "and --resume runs its tasks again"
+            "and a resumed sweep runs its tasks again"
         )
     return part
 
@@ -444,31 +444,31 @@ def sweep(
 
     Raises:
         ConfigError: The folder has rows and ``resume`` is off; ``workers`` < 0.
-        Interrupted: Ctrl-C or SIGTERM; the finished rows are written (``--resume`` finishes
+        Interrupted: Ctrl-C or SIGTERM; the finished rows are written (``resume`` finishes
             the rest) and are its ``partial`` table.
     """
     out = Path(out_dir)
     table = ResultTable(out)
     if retry_errors and not resume:
-        raise ConfigError("--retry-errors reruns the failed runs of a sweep: it needs --resume")
+        raise ConfigError("retry_errors reruns the failed runs of a sweep: it needs resume")
     rows = table.read()  # once: what is finished, and what finished ok
     done = set(rows["task_id"]) if len(rows) else set()
     if done and not resume:
         raise ConfigError(
-            f"{out} already holds {len(done)} finished run(s): pass --resume to finish that "
-            "sweep, or choose a fresh --out"
+            f"out_dir {str(out)!r} already holds {len(done)} finished run(s): resume that "
+            "sweep to finish it, or choose a fresh folder"
         )
     if workers is not None and workers < 0:
-        raise ConfigError(f"--workers must be >= 0, got {workers}")
+        raise ConfigError(f"workers must be >= 0, got {workers}")
     if workers is not None and scheduler is not None:
-        raise ConfigError("--workers sizes a local cluster: it cannot go with --scheduler")
+        raise ConfigError("workers sizes a local cluster: it cannot go with a scheduler")
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "grid.json").is_file():
         before = {t["task_id"] for t in _read_json(out / "grid.json").get("tasks", [])}
         if before != {t.task_id for t in tasks}:
             raise ConfigError(
-                f"--resume: the grid differs from the one {out} was started with (scenarios, "
-                "controllers, seeds, --set and --duration must be the same)"
+                f"resume: the grid differs from the one {out} was started with (scenarios, "
+                "controllers, seeds, settings and duration must be the same)"
             )
     skip = set(rows.loc[rows["status"] == "ok", "task_id"]) if retry_errors and done else done
     todo = [t for t in tasks if t.task_id not in skip]
