@@ -215,7 +215,8 @@ def register(
 
     A part's settings come from the recipe's settings class where it has them (``observer``,
     ``offset_free``), else from the part's defaults; ``--set`` and scenario tables reach the
-    keys the settings class has.
+    keys the settings class has. The recipe is registered in this process: a sweep's Dask
+    workers are other processes and do not know it (sweep it with ``workers=0``).
 
     Args:
         name: The new name (letters, digits, ``-``, ``_``, ``.``, ``+``).
