@@ -403,6 +403,15 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _results(args: argparse.Namespace) -> int:
+    from mpc_pinn.experiments.results_pages import write_pages
+
+    also = tuple(_names(args.also, (), "--also") or ())
+    for page in write_pages(args.sources, args.out, args.baseline, also, args.name):
+        print(f"wrote {page.markdown} and {page.table.name} ({page.runs} of {page.planned} runs)")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from mpc_pinn.experiments.bench import (
         bench_controllers,
@@ -884,6 +893,18 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--baseline", default="nominal", help="paired against (default: nominal)")
     rep.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
     rep.set_defaults(func=_report)
+
+    res = sub.add_parser("results", parents=[common],
+                         help="results pages: one Markdown page and CSV per sweep, stamped with "
+                         "its provenance (remade from the CSV alone)")  # fmt: skip
+    res.add_argument("sources", nargs="+", metavar="SOURCE",
+                     help="a sweep's --out folder, or a page's NAME.csv")  # fmt: skip
+    res.add_argument("--out", required=True, help="folder of the pages (e.g. docs/results)")
+    res.add_argument("--baseline", default="nominal", help="paired against (default: nominal)")
+    res.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
+    res.add_argument("--name", help="the page's name, with one source (default: the folder's "
+                     "name or the CSV's stem)")  # fmt: skip
+    res.set_defaults(func=_results)
 
     tune = sub.add_parser("tune-observers", parents=[common],
                           help="dob's observer gain and offset-free's disturbance walk, "
