@@ -195,7 +195,9 @@ def page_lines(
     pairs = {b: paired(df, b, METRIC) for b in baselines}
     variants = list(dict.fromkeys(df["variant"]))
     grid = source.meta.get("grid", {})
-    title = ", ".join(grid.get("scenarios") or sorted(set(df["scenario"])))
+    flown = set(df["scenario"])  # an unfinished sweep's title names what has flown
+    title = ", ".join([s for s in grid.get("scenarios", []) if s in flown]
+                      + sorted(flown - set(grid.get("scenarios", []))))  # fmt: skip
     seeds = sorted({int(s) for s in df["seed"]})
     lines = [
         f"# {source.name}: {title}, seeds {seed_ranges(seeds)}",
