@@ -185,3 +185,8 @@ def test_no_command_sets_what_is_now_the_default() -> None:
     history = ("docs/results/history.md", "docs/previous_learner.md")
     quoted = [(d, c) for d, c in _quoted() if d not in history]
     assert not [(d, c) for d, c in quoted if any(s in c for s in stale)]
+
+
+def test_the_readme_stays_a_five_minute_read() -> None:
+    # Results and reference belong in docs/; the README keeps what a newcomer needs first.
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 300
