@@ -83,7 +83,7 @@ def test_a_retrained_checkpoint_is_another_network_that_tracks_like_the_shipped_
     rounding takes training elsewhere (another stopping iteration, weights up to 0.5 apart).
     Retrained here on another seed and a tenth of the budget, the network still tracks within
     a third of the gap between the shipped network and the nominal model (full retrains, on
-    three held-out seeds: within 0.01 cm, README).
+    three held-out seeds: within 0.01 cm, docs/results/history.md).
     """
     from mpc_pinn.experiments.flights import offline_flights
     from mpc_pinn.learning.checkpoint import save_checkpoint, shipped_checkpoint

@@ -305,7 +305,7 @@ def test_a_sensor_dropout_is_flown_through_on_the_estimators_prediction(mode: st
 
 
 # ---------------------------------------------------------------------------------------------
-# Long runs (the 10-minute figures: `mpc-pinn soak`, README)
+# Long runs (the 10-minute figures: `mpc-pinn soak`, docs/results/history.md)
 # ---------------------------------------------------------------------------------------------
 def test_the_soak_reads_each_period_and_the_learners_buffers_stay_within_capacity() -> None:
     sc = load_scenario("endurance").with_overrides(duration_s=7.0)

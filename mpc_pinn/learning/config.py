@@ -239,10 +239,10 @@ class LearnerConfig:
 LOOP_TARGET_WINDOW = 8
 
 
-#: The closed loop's gate and monitor. The gate's values were chosen on tuning seeds (the
-#: README's "Choosing the gate"). The monitor's were set, not tuned: groups of 24 blocks (5 s)
-#: at 99.9%, about 12 tests a minute, so a live network as good as the frozen one falls back
-#: spuriously about once in 80 minutes.
+#: The closed loop's gate and monitor. The gate's values were chosen on tuning seeds
+#: (docs/results/history.md, with its commit). The monitor's were set, not tuned: groups of 24
+#: blocks (5 s) at 99.9%, about 12 tests a minute, so a live network as good as the frozen one
+#: falls back spuriously about once in 80 minutes.
 LOOP_GATE: Mapping[str, int | float] = MappingProxyType({
     "gate_block": 10, "gate_min_blocks": 2, "gate_max_blocks": 6, "gate_confidence": 0.7,
     "monitor_blocks": 24, "monitor_confidence": 0.999,
@@ -252,8 +252,8 @@ LOOP_GATE: Mapping[str, int | float] = MappingProxyType({
 #: Adam's learning rate of the closed loop's learning (``pinn-online``, ``pinn-online-adam``),
 #: chosen on tuning seeds 1-9 of square_real and lemniscate_real (``mpc-pinn sweep
 #: square_real lemniscate_real --seeds 1-9 --controllers pinn-online --set
-#: learner.lr=0.0005,0.001,0.002 --set learner.iterations=10,20``, README): a quarter of the
-#: paper's 2e-3; smaller steps track better under sensor noise.
+#: learner.lr=0.0005,0.001,0.002 --set learner.iterations=10,20``; docs/results/history.md): a
+#: quarter of the paper's 2e-3; smaller steps track better under sensor noise.
 LOOP_LR = 5e-4
 
 
@@ -261,7 +261,7 @@ def loop_learner_config(cbp: bool = True, lr: float = LOOP_LR) -> LearnerConfig:
     """The closed loop's learning: 10 windows per update, 20 iterations, emulated latency.
 
     The cadence was chosen by ``mpc-pinn cadence`` on tuning seeds with the previous learner
-    (docs/previous_learner.md): more frequent,
+    (the numbers: docs/previous_learner.md, made with that learner): more frequent,
     smaller updates than the paper's 100 / 200 follow the wind better. Windows of
     :data:`LOOP_TARGET_WINDOW` samples keep the estimator's noise out of the targets. The gate
     and monitor are :data:`LOOP_GATE`. ``lr`` is Adam's learning rate (:data:`LOOP_LR` by
@@ -281,8 +281,8 @@ class PINNConfig:
         checkpoint: PINN checkpoint file; empty: the shipped residual one (the nominal model
             plus a learned drag correction, so the controller starts as good as the nominal MPC).
         jacobian: How much of the network's Jacobian the linearisation uses (:class:`Jacobian`;
-            ``velocity`` by default, chosen by ``mpc-pinn ablation``, see
-            docs/previous_learner.md).
+            ``velocity`` by default, chosen by ``mpc-pinn ablation``; its last numbers:
+            docs/previous_learner.md, with the learner of then).
         jacobian_backend: How the network is linearised: ``auto`` (the exact ReLU Jacobian for
             a ReLU PINN, ``torch.func`` otherwise), ``exact_relu`` or ``torch_func``.
         motor_context: Let the network see the model's motor thrusts at the start of each
@@ -314,7 +314,7 @@ class PINNSettings(MPCSettings):
         pinn: The PINN prediction model.
         estimator_model: As the nominal MPC's, true by default: the state estimator predicts
             with the PINN (and any observer's d̂), so a better model gives a better estimate
-            (chosen on tuning seeds of the realistic scenarios, README).
+            (chosen on tuning seeds of the realistic scenarios; docs/results/history.md).
         record_prediction_error: Log, every step, the velocity error of the network in use
             and of the frozen starting network on the step just flown (m/s): against the
             estimated next state, and, as a diagnostic the controller never acts on, on the
@@ -395,7 +395,7 @@ class HeadConfig:
     step's measurement counted with variance r: the 0.05 chosen then is 0.05 / 8 in the
     present units (one window's variance, counted 8 times), the same filter. Counting each
     window once instead (disjoint windows, an update every 8 steps) tracked worse on those
-    seeds (README).
+    seeds (docs/results/history.md).
 
     Attributes:
         process_noise: Variance added to every scaled weight per control step: how fast Θ

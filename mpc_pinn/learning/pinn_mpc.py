@@ -30,7 +30,8 @@ the velocity columns (``pinn.jacobian``, :class:`~mpc_pinn.learning.config.PINNC
 Learned from closed-loop data, the network's slopes in position, attitude, rates and thrust
 are not identifiable: the controller's commands are correlated with the very disturbance they
 answer, so a regression on (x, u) credits the commands with part of the wind. Planned against
-those slopes the MPC tracks worse (``mpc-pinn ablation``; docs/previous_learner.md has the numbers).
+those slopes the MPC tracks worse (``mpc-pinn ablation`` measures it; the last numbers are
+in docs/results/history.md, with the commit they were measured at).
 """
 
 from __future__ import annotations
