@@ -247,7 +247,7 @@ def prequential(
     """
     import torch
 
-    from mpc_pinn.learning.learner import OnlineLearner
+    from mpc_pinn.learning.online import OnlineLearner
 
     x, u, y = (np.asarray(data[k], dtype=float) for k in ("x", "u", "y"))
     xt, yt = np.asarray(data["x_true"], dtype=float), np.asarray(data["y_true"], dtype=float)
