@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
@@ -124,6 +125,10 @@ class Recipe:
         model, learned = None, None
         if callable(self.model):
             model = self.model(trajectory, params, dt, settings)
+            if "torch" in sys.modules:  # a user's torch model: one thread, as the PINN's
+                from mpc_pinn.learning.learner import set_torch_threads
+
+                set_torch_threads(1)
         elif self.model is ModelKind.PINN:
             from mpc_pinn.learning.pinn_mpc import LearnedModel
 
