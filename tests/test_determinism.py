@@ -125,3 +125,20 @@ def test_realtime_is_asked_for_and_recorded() -> None:
     log = mp.fly("square_calm", "nominal", duration_s=0.5, realtime=True)
     assert log.provenance["wall_clock"] == ["mpc.osqp.time_limit_s=0.01"]
     assert log.provenance["scenario"]["sim"]["realtime"] is True
+
+
+def test_a_scenario_that_asks_for_real_time_keeps_it_and_overrides_of_it_are_flown(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "rt.toml"
+    path.write_text("duration_s = 0.5\nmetric_start_s = 0.0\n[sim]\nrealtime = true\n")
+    sc, _ = mp.scenario_for(path, realtime=False)  # False: as the scenario says, not "off"
+    assert sc.sim.realtime
+    # A sweep's task keeps the file's wish (it flies realtime=False, the grid's default).
+    (task,) = expand_grid([str(path)], ["nominal"], [0])
+    settings = mp.settings_for("nominal", mp.scenario_for(task.scenario)[0])
+    assert wall_clock(settings) == ["mpc.osqp.time_limit_s=0.01"]
+    # An override of a real-time key is what flies, not REALTIME again.
+    mine = mp.settings_for("nominal", sc, {"mpc.osqp.time_limit_s": 0.005})
+    log = mp.fly(sc, "nominal", settings=mine)
+    assert log.provenance["wall_clock"] == ["mpc.osqp.time_limit_s=0.005"]

@@ -45,7 +45,7 @@ def test_only_a_controller_that_declares_it_reads_the_truth(
         assert _comparable(blinded) == _comparable(honest)
 
 
-def test_a_registered_recipe_is_a_new_combination_of_parts() -> None:
+def test_a_registered_recipe_is_a_new_combination_of_parts(tmp_path) -> None:
     recipe = mp.register("test-pinn-offline-kalman", "pinn-offline", disturbance="kalman",
                          replace=True)  # fmt: skip
     try:
@@ -60,6 +60,9 @@ def test_a_registered_recipe_is_a_new_combination_of_parts() -> None:
                overrides={"pinn.jacobian": "none"})  # fmt: skip
         with pytest.raises(ConfigError, match=r"observer\.gain"):
             mp.fly("square_wind", "test-pinn-offline-kalman", overrides={"observer.gain": 0.5})
+        # Dask workers are other processes: they do not know the recipe, so it is refused.
+        with pytest.raises(ConfigError, match="registered in this process only"):
+            mp.sweep(["square_wind"], ["test-pinn-offline-kalman"], [0], tmp_path / "s")
     finally:
         CONTROLLERS.pop("test-pinn-offline-kalman")
 
@@ -68,7 +71,9 @@ def test_a_registered_recipe_is_a_new_combination_of_parts() -> None:
     ("kwargs", "fragment"),
     [
         ({"name": "dob"}, "'dob' is a shipped controller"),
-        ({"name": "my mpc"}, "a controller name is letters"),
+        ({"name": "my mpc"}, "a controller name is ASCII letters"),
+        ({"name": "ctrl²"}, "a controller name is ASCII letters"),
+        ({"name": "-x"}, "starting with a letter or digit"),
         ({"name": "x", "base": "pid"}, "'pid' is not an MPC recipe"),
         ({"name": "x", "base": "nowhere"}, "unknown controller 'nowhere'"),
         ({"name": "x", "disturbance": "magic"}, "disturbance must be one of"),
@@ -83,3 +88,9 @@ def test_a_bad_recipe_is_refused_naming_what_is_wrong(kwargs: dict, fragment: st
     with pytest.raises(ConfigError, match=fragment):
         mp.register(**kwargs)
     assert "x" not in CONTROLLERS
+
+
+def test_offset_free_refuses_an_estimator_model_it_could_not_use() -> None:
+    # Its filter holds d̂ as a state: handing it d̂ again would count it twice.
+    with pytest.raises(ConfigError, match="estimator_model must be false"):
+        mp.fly("square_calm", "offset-free", duration_s=0.2, overrides={"estimator_model": True})

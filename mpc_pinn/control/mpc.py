@@ -340,7 +340,9 @@ class MPCController(Controller):
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the estimator to hand it the model's correction (``estimator_model``)."""
         self._model_estimator = estimator if self.settings.estimator_model else None
-        self.disturbance_part.attach(estimator, self.settings.estimator_model)
+        self.disturbance_part.attach(
+            estimator, self.settings.estimator_model, learned=self.learned is not None
+        )
 
     def model_correction(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What this controller's model adds to the nominal one over the period just planned.

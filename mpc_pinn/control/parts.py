@@ -117,8 +117,14 @@ class DisturbancePart:
         """The estimator the controller flies with, given the scenario's (default: that one)."""
         return config
 
-    def attach(self, estimator: Estimator, estimator_model: bool) -> None:
-        """Take the estimator the runner built (``estimator_model``: it predicts with d̂)."""
+    def attach(self, estimator: Estimator, estimator_model: bool, learned: bool = False) -> None:
+        """Take the estimator the runner built.
+
+        Args:
+            estimator: The estimator.
+            estimator_model: It predicts with the controller's model (d̂, a network's change).
+            learned: The controller has a learned model.
+        """
 
     def reset(self) -> None:
         """Forget the estimate before a run."""
@@ -202,8 +208,17 @@ class KalmanDisturbance(DisturbancePart):
             config, kind="kalman", disturbance=True, disturbance_walk=self.walk
         )
 
-    def attach(self, estimator: Estimator, estimator_model: bool) -> None:
-        """Keep the filter whose d̂ the MPC predicts with."""
+    def attach(self, estimator: Estimator, estimator_model: bool, learned: bool = False) -> None:
+        """Keep the filter whose d̂ the MPC predicts with.
+
+        ``estimator_model`` hands the filter only a learned model's change (the filter holds
+        d̂ itself), so without a learned model it would do nothing: refused.
+        """
+        if estimator_model and not learned:
+            raise ConfigError(
+                f"controller {self.owner!r}: estimator_model must be false (its filter holds "
+                "the disturbance as a state already)"
+            )
         config = getattr(estimator, "config", None)
         if config is None or not config.disturbance:
             raise MpcPinnError(
@@ -288,8 +303,8 @@ class LearnedPart(Protocol):
 
         learned.before_step(t)                 # a new network from the learner, the guard
         ... linearise model, solve, act ...
-        learned.after_step(t, failure)         # a refused linearisation trips the guard
         learned.correction(x, u)               # for the estimator: the network's change
+        learned.after_step(t, failure)         # a refused linearisation trips the guard
         learned.judge(transition)              # after the step: the guard's check
         sample = learned.sample(transition, d_share)   # what the learner is given
         ... the disturbance part observes ...

@@ -1,7 +1,8 @@
 """One way to fly: a scenario and a controller's name in, a flight's Log out.
 
-Every flight of the package goes through :func:`fly` (the command line, sweep tasks, the
-studies, soak, lagcheck, the notebooks), so the scenario's ``[controller]`` and
+Every flight of a registered controller goes through :func:`fly` (the command line, sweep
+tasks, the studies, soak, lagcheck, bench, the notebooks; only the data flights of a dithered
+PID use the runner directly), so the scenario's ``[controller]`` and
 ``[controllers.NAME]`` tables, ``[sim] realtime`` and the caller's overrides are honoured in one
 place::
 
@@ -49,7 +50,8 @@ def scenario_for(
         duration_s: Replaces its duration, s (at least one control step). A duration no
             longer than the scenario's ``metric_start_s`` moves the metric start to 0 (tracking
             is then measured over the whole flight), and a note says so.
-        realtime: Replaces ``[sim] realtime`` (None: keep the scenario's).
+        realtime: True: emulate real time whatever the scenario says; False or None: keep
+            the scenario's ``[sim] realtime`` (a scenario that asks for it keeps it).
 
     Raises:
         ConfigError: A bad name, file, seed or duration, naming it.
@@ -77,8 +79,8 @@ def scenario_for(
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
         changes["seed"] = seed
-    if realtime is not None and realtime != sc.sim.realtime:
-        changes["sim"] = dataclasses.replace(sc.sim, realtime=bool(realtime))
+    if realtime and not sc.sim.realtime:
+        changes["sim"] = dataclasses.replace(sc.sim, realtime=True)
     return (sc.with_overrides(**changes) if changes else sc), notes
 
 
@@ -123,11 +125,11 @@ def fly(
         duration_s: Replaces the scenario's duration, s.
         overrides: Dotted settings keys to values (``{"mpc.horizon": 30}``), applied after
             the scenario's tables; every key must be one of the controller's.
-        settings: Resolved settings to fly with (the scenario's tables and ``overrides`` are
-            then not applied, :data:`~mpc_pinn.experiments.registry.REALTIME` is where the
-            flight emulates real time; :func:`settings_for` makes them).
-        realtime: Emulate real time (a wall-clock QP cap, measured learner latency);
-            None: the scenario's ``[sim] realtime`` (false unless the file says so).
+        settings: Resolved settings, flown as they are (the scenario's tables, ``realtime``
+            and ``overrides`` are then not applied: :func:`settings_for` on the scenario as
+            flown, :func:`scenario_for`, makes them with all three).
+        realtime: Emulate real time (a wall-clock QP cap, measured learner latency); False
+            or None: as the scenario's ``[sim] realtime`` says (false unless the file says so).
         params: The controllers' vehicle parameters, if not the scenario's ``[model]``.
         progress: Called after every control step with (steps done, steps, sim time s).
         on_build: Called with the controller once it is built (to watch its learner, say).
@@ -144,25 +146,25 @@ def fly(
         ConfigError: A bad scenario, controller name, key or value, naming it.
         Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the Log of the steps flown.
     """
-    from mpc_pinn.experiments.registry import REALTIME, controller_factory
+    from mpc_pinn.experiments.registry import controller_factory
     from mpc_pinn.experiments.runner import run
-    from mpc_pinn.tables import apply_overrides, has_key
 
     sc, _ = scenario_for(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
     if settings is None:
         settings = settings_for(controller, sc, overrides)
     elif overrides:
         raise ConfigError("fly: give settings or overrides, not both")
-    elif sc.sim.realtime:
-        mine = {k: v for k, v in REALTIME.items() if has_key(type(settings), k)}
-        settings = apply_overrides(settings, mine, "realtime")
     factory = controller_factory(controller, settings)
     if on_build is not None:
         build = factory
 
         def factory(*args: Any) -> Controller:
             built = build(*args)
-            on_build(built)
+            try:
+                on_build(built)
+            except BaseException:
+                built.close()  # no learner worker outlives a failed hook
+                raise
             return built
 
     return run(sc, factory, params=params, progress=progress, probes=probes)

@@ -240,9 +240,12 @@ def register(
         ConfigError: A bad name or part, an unknown base, or ``name`` taken (without
             ``replace``); a shipped name can never be replaced.
     """
-    if not (name and all(ch.isalnum() or ch in "-_.+" for ch in name)):
+    if not (
+        name.isascii() and name[:1].isalnum() and all(ch.isalnum() or ch in "-_.+" for ch in name)
+    ):
         raise ConfigError(
-            f"register: a controller name is letters, digits, -, _, . or +, got {name!r}"
+            f"register: a controller name is ASCII letters, digits, -, _, . or + (starting "
+            f"with a letter or digit), got {name!r}"
         )
     if name in SHIPPED:
         raise ConfigError(f"register: {name!r} is a shipped controller; choose another name")

@@ -78,25 +78,29 @@ def run(
     t_grid = np.arange(n + 1) * dt
     x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
     controller = controller_factory(traj, params, dt)
-    record = provenance(
-        scenario=scenario,
-        controller=controller.name,
-        controller_config=controller.settings,
-        wall_clock=wall_clock(controller.settings),
-    )
-    x0 = initial_state(scenario, params)
-    info_keys = tuple(controller.step_info())
-    if {ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys):
-        raise ValueError(
-            f"controller {controller.name!r} reports a step_info key the runner writes: "
-            f"{sorted({ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys))}"
+    try:  # from here on an error stops the controller's workers before it propagates
+        record = provenance(
+            scenario=scenario,
+            controller=controller.name,
+            controller_config=controller.settings,
+            wall_clock=wall_clock(controller.settings),
         )
-    probes = [*controller.probes(), *(make(controller) for make in probes)]
-    info_keys = (*info_keys, *(k for p in probes for k in p.keys), ESTIMATE_KEY, OBSERVE_KEY)
-    rec = LogBuilder(n, info_keys)
-    rec.t[:] = t_grid
-    rec.x_ref[:] = x_ref_all
-    rec.u_ff[:] = u_ff_all[:n]
+        x0 = initial_state(scenario, params)
+        info_keys = tuple(controller.step_info())
+        if {ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys):
+            raise ValueError(
+                f"controller {controller.name!r} reports a step_info key the runner writes: "
+                f"{sorted({ESTIMATE_KEY, OBSERVE_KEY} & set(info_keys))}"
+            )
+        probes = [*controller.probes(), *(make(controller) for make in probes)]
+        info_keys = (*info_keys, *(k for p in probes for k in p.keys), ESTIMATE_KEY, OBSERVE_KEY)
+        rec = LogBuilder(n, info_keys)
+        rec.t[:] = t_grid
+        rec.x_ref[:] = x_ref_all
+        rec.u_ff[:] = u_ff_all[:n]
+    except BaseException:
+        controller.close()
+        raise
     crash_reason = ""
     wall = 0.0
     try:
@@ -147,9 +151,13 @@ def run(
                 truth = Truth(x, x_next, info.external_force)
                 transition = Transition(t, x_hat, np.asarray(u, float), x_hat_next,
                                         truth if controller.needs_truth else None)  # fmt: skip
-                for probe in probes:  # before observe: the models as they flew the step
-                    for key, value in probe.observe(transition, truth).items():
-                        rec.info[key][k] = value
+                try:  # before observe: the models as they flew the step
+                    for probe in probes:
+                        for key, value in probe.observe(transition, truth).items():
+                            rec.info[key][k] = value
+                except Exception as err:  # a diagnostic failed: the run ends, the log is kept
+                    crash_reason = f"a probe failed: {type(err).__name__}: {err}"
+                    log.exception("t = %.3f s: %s", t, crash_reason)
                 tic = time.perf_counter()
                 try:
                     controller.observe(transition)

@@ -34,7 +34,7 @@ from mpc_pinn.experiments.defaults import ALL_CONTROLLERS, COMPARE_SCENARIOS, SW
 from mpc_pinn.experiments.engine import Outcome, run_all
 from mpc_pinn.experiments.output import write_json
 from mpc_pinn.experiments.provenance import jsonable, provenance
-from mpc_pinn.experiments.registry import CONTROLLERS, check_overrides, entry
+from mpc_pinn.experiments.registry import CONTROLLERS, SHIPPED, check_overrides, entry
 from mpc_pinn.tables import has_key
 
 if TYPE_CHECKING:  # pandas loads with the first table, not with the module
@@ -462,6 +462,12 @@ def sweep(
         raise ConfigError(f"workers must be >= 0, got {workers}")
     if workers is not None and scheduler is not None:
         raise ConfigError("workers sizes a local cluster: it cannot go with a scheduler")
+    own = sorted({t.controller for t in tasks} - set(SHIPPED))
+    if own and workers != 0:  # a recipe registered here is unknown to a worker process
+        raise ConfigError(
+            f"controller {own[0]!r} is registered in this process only: the workers of a Dask "
+            "cluster do not know it; sweep it with workers=0"
+        )
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "grid.json").is_file():
         before = {t["task_id"] for t in _read_json(out / "grid.json").get("tasks", [])}
