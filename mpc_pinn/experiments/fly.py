@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -76,9 +77,9 @@ def scenario_for(
                 f"metric start ({sc.metric_start_s:g} s); tracking metrics count from t = 0"
             )
     if seed is not None:
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
             raise ConfigError(f"seed must be an integer >= 0, got {seed!r}")
-        changes["seed"] = seed
+        changes["seed"] = int(seed)  # numpy's integers too, as Python's
     if realtime and not sc.sim.realtime:
         changes["sim"] = dataclasses.replace(sc.sim, realtime=True)
     return (sc.with_overrides(**changes) if changes else sc), notes
