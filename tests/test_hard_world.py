@@ -212,7 +212,7 @@ def test_every_controller_flies_the_realistic_square(name: str, flown) -> None:
 
 
 def test_seed_ranges_are_parsed_and_bad_ones_refused() -> None:
-    from mpc_pinn.cli import _seeds
+    from mpc_pinn.cli.commands import _seeds
 
     assert _seeds("0-3,7", ()) == (0, 1, 2, 3, 7)
     assert _seeds(None, (1, 2)) == (1, 2)

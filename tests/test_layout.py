@@ -73,7 +73,9 @@ def test_no_layer_imports_one_above_it() -> None:
             if isinstance(node, ast.ImportFrom) and node.module == "mpc_pinn":
                 assert {a.name for a in node.names} <= {"__version__"}, path
     # The check sees lazy imports too: the command line imports experiments inside functions.
-    assert any(t.startswith("mpc_pinn.experiments.") for t in _imports(PACKAGE / "cli.py"))
+    assert any(
+        t.startswith("mpc_pinn.experiments.") for t in _imports(PACKAGE / "cli" / "commands.py")
+    )
 
 
 def test_no_two_modules_share_a_name() -> None:

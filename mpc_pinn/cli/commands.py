@@ -1,47 +1,28 @@
-"""The ``mpc-pinn`` command line: argument parsing and printing; the work is in ``experiments``.
+"""The commands of ``mpc-pinn``: each parses its options into a library call and prints.
 
-Importing this module loads neither torch nor PyBullet (``mpc-pinn --help`` stays fast): each
-command imports what it needs when it runs.
+Each command imports what it needs when it runs, so that ``mpc-pinn --help`` loads neither
+torch nor PyBullet; the work is in ``mpc_pinn.experiments``.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import logging
 import math
-import signal
 import sys
-import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from mpc_pinn.errors import ConfigError, Interrupted, MpcPinnError
+from mpc_pinn.errors import ConfigError, Interrupted
 from mpc_pinn.experiments.defaults import (
     ALL_CONTROLLERS,
-    BENCH_CONTROLLERS,
-    BENCH_DURATION_S,
-    BENCH_SCENARIO,
-    CADENCE_WORKERS,
     COMPARE_SCENARIOS,
-    ESTIMATE_ONLINE_S,
-    LAGCHECK_DURATION_S,
-    LAGCHECK_FACTORS,
-    LAGCHECK_PLANT_TAUS_S,
     LAGCHECK_SCENARIOS,
-    MODELCHECK_SAMPLES,
-    OFFLINE_FLIGHT_S,
-    SOAK_CONTROLLER,
-    SOAK_MINUTES,
-    SOAK_SCENARIO,
     STUDY_SCENARIOS,
     SWEEP_SEEDS,
     TUNING_SCENARIOS,
     TUNING_SEEDS,
 )
-from mpc_pinn.experiments.registry import CONTROLLERS
-from mpc_pinn.world.catalog import shipped_scenarios
 
 # ---------------------------------------------------------------------------------------------
 # Shared pieces
@@ -130,7 +111,8 @@ def _names(text: str | None, default: Sequence[str] | None, option: str) -> list
     return names
 
 
-def _seed_text(seeds: tuple[int | None, ...]) -> str:
+def seed_text(seeds: tuple[int | None, ...]) -> str:
+    """Seeds for a message: ``1, 2, 3``."""
     return ", ".join(map(str, seeds))
 
 
@@ -147,7 +129,8 @@ def _progress_bar(total: int, desc: str, quiet: bool, **kwargs: Any) -> Any:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fly(args: argparse.Namespace) -> int:
+def fly_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn fly``: its exit status."""
     from mpc_pinn.experiments.fly import fly, save_flight, settings_for
     from mpc_pinn.experiments.output import output_dir
 
@@ -198,7 +181,8 @@ def _learner_line(summary: dict[str, Any]) -> str:
     )
 
 
-def _compare(args: argparse.Namespace) -> int:
+def compare_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn compare``: its exit status."""
     from mpc_pinn.experiments.compare import compare
 
     scenarios = args.scenarios or list(COMPARE_SCENARIOS)
@@ -231,7 +215,8 @@ def _compare(args: argparse.Namespace) -> int:
     return 1 if result.crashed else 0
 
 
-def _cadence(args: argparse.Namespace) -> int:
+def cadence_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn cadence``: its exit status."""
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import check_output_dir
 
@@ -244,7 +229,8 @@ def _cadence(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ablation(args: argparse.Namespace) -> int:
+def ablation_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn ablation``: its exit status."""
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import check_output_dir
 
@@ -257,7 +243,8 @@ def _ablation(args: argparse.Namespace) -> int:
     return 0
 
 
-def _tune_observers(args: argparse.Namespace) -> int:
+def tune_observers_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn tune-observers``: its exit status."""
     from mpc_pinn.experiments import studies
     from mpc_pinn.experiments.output import check_output_dir
 
@@ -272,7 +259,8 @@ def _tune_observers(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sweep(args: argparse.Namespace) -> int:
+def sweep_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn sweep``: its exit status."""
     from mpc_pinn.experiments.sweep import parse_sweep_sets, run_sweep
 
     if args.resume and not args.out:
@@ -358,7 +346,8 @@ def _flagged(func: Callable[..., Any], options: dict[str, str]) -> Callable[...,
     return call
 
 
-def _report(args: argparse.Namespace) -> int:
+def report_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn report``: its exit status."""
     from mpc_pinn.experiments.sweep_report import report
 
     lines, path = report(args.folder, args.baseline, tuple(_names(args.also, (), "--also") or ()))
@@ -367,7 +356,8 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _results(args: argparse.Namespace) -> int:
+def results_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn results``: its exit status."""
     from mpc_pinn.experiments.results_pages import write_pages
 
     also = tuple(_names(args.also, (), "--also") or ())
@@ -376,7 +366,8 @@ def _results(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bench(args: argparse.Namespace) -> int:
+def bench_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn bench``: its exit status."""
     from mpc_pinn.experiments.bench import run_bench
     from mpc_pinn.experiments.output import check_output_dir
 
@@ -396,7 +387,8 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _soak(args: argparse.Namespace) -> int:
+def soak_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn soak``: its exit status."""
     from mpc_pinn.experiments.output import check_output_dir
     from mpc_pinn.experiments.soak import run_soak
 
@@ -428,7 +420,8 @@ def _floats(text: str, option: str) -> list[float]:
     return values
 
 
-def _lagcheck(args: argparse.Namespace) -> int:
+def lagcheck_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn lagcheck``: its exit status."""
     from mpc_pinn.experiments.lagcheck import run_lagcheck
     from mpc_pinn.experiments.output import check_output_dir
 
@@ -447,7 +440,8 @@ def _lagcheck(args: argparse.Namespace) -> int:
     return 1 if result.crashed else 0
 
 
-def _train(args: argparse.Namespace) -> int:
+def train_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn train``: its exit status."""
     from mpc_pinn.experiments.estimate_figures import plot_training
     from mpc_pinn.experiments.flights import offline_flights
     from mpc_pinn.experiments.output import output_dir, write_json
@@ -519,7 +513,8 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estimate(args: argparse.Namespace) -> int:
+def estimate_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn estimate``: its exit status."""
     from mpc_pinn.experiments.estimate import run_estimation
 
     try:
@@ -536,7 +531,8 @@ def _estimate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _modelcheck(args: argparse.Namespace) -> int:
+def modelcheck_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn modelcheck``: its exit status."""
     from mpc_pinn.experiments.modelcheck import run_modelcheck
 
     try:
@@ -548,7 +544,8 @@ def _modelcheck(args: argparse.Namespace) -> int:
     return 0
 
 
-def _continual(args: argparse.Namespace) -> int:
+def continual_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn continual``: its exit status."""
     import re
 
     from mpc_pinn.experiments import continual as study
@@ -592,376 +589,3 @@ def _continual(args: argparse.Namespace) -> int:
     print(f"wrote {out / 'continual.json'}, CSV tables and figures in {out}"
           + (f"; {bad} closed-loop run(s) failed or crashed" if bad else ""))  # fmt: skip
     return 1 if bad else 0
-
-
-# ---------------------------------------------------------------------------------------------
-# Parser
-# ---------------------------------------------------------------------------------------------
-
-
-def _common() -> argparse.ArgumentParser:
-    """-v / -q, accepted before or after the subcommand."""
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
-                        help="log debug messages")  # fmt: skip
-    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
-                        help="no progress output (notes, warnings and results only)")  # fmt: skip
-    return common
-
-
-def _add_set(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--set", action="append", metavar="KEY=VALUE",
-        help="controller setting, repeatable (e.g. mpc.horizon=30, learner.lr=5e-4, "
-        "learner.mode=process, observer.gain=0.5); applied to every controller that has it",
-    )  # fmt: skip
-
-
-def _add_realtime(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--realtime", action="store_true",
-        help="emulate a real-time controller: each QP capped at 10 ms of wall time, learner "
-        "latency from measured update times (the digits then depend on the machine's load; "
-        "default: deadlines in simulated terms, the same digits anywhere)",
-    )  # fmt: skip
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``mpc-pinn``."""
-    parser = argparse.ArgumentParser(
-        prog="mpc-pinn",
-        description="Fly a simulated Crazyflie 2.0 through wind with PID, MPC and "
-        "learned-model MPC controllers.",
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    parser.add_argument("-q", "--quiet", action="store_true",
-                        help="no progress output (notes, warnings and results only)")  # fmt: skip
-    # The subcommands take the same flags, their defaults suppressed so that a flag given
-    # before the subcommand is not reset by it (their own parser objects: argparse shares
-    # action objects between parents and children).
-    common = _common()
-    sub = parser.add_subparsers(dest="command", required=True)
-    names = ", ".join(CONTROLLERS)
-    known = ", ".join(shipped_scenarios())
-    tuning_seeds = ",".join(map(str, TUNING_SEEDS))
-
-    cmp_ = sub.add_parser("compare", parents=[common],
-                          help="every controller on the wind scenarios, ideal and realistic "
-                          "(the main job)")  # fmt: skip
-    _add_realtime(cmp_)
-    cmp_.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
-                      f"{', '.join(COMPARE_SCENARIOS)}); shipped: {known}")  # fmt: skip
-    cmp_.add_argument("--seeds", help="fly each scenario with these seeds, e.g. 0-9 or 0,3,5, "
-                      "and report mean ± sd (default: each scenario's own seed)")  # fmt: skip
-    cmp_.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
-    cmp_.add_argument("--out", help="output folder (default: a fresh runs/compare-TIMESTAMP)")
-    cmp_.add_argument("--duration", type=float, help="override each scenario's duration, s")
-    cmp_.add_argument("--workers", type=int, help="worker processes flying the runs in "
-                      "parallel (default: one per core; 0: one after another here)")  # fmt: skip
-    cmp_.add_argument("--scheduler", help="address of a running Dask scheduler whose "
-                      "workers share the output folder's filesystem (they write the logs); "
-                      "default: a local cluster")  # fmt: skip
-    _add_set(cmp_)
-    cmp_.set_defaults(func=_compare)
-
-    for name, func, text in (
-        ("cadence", _cadence, "pinn-online's learning cadence against the wind"),
-        ("ablation", _ablation, "the PINN-MPCs' and the observer's design choices"),
-    ):
-        study = sub.add_parser(name, parents=[common], help=f"{text}, over tuning seeds")
-        if name != "cadence":  # cadence always emulates real time: latency is what it weighs
-            _add_realtime(study)
-        study.add_argument("scenarios", nargs="*",
-                           help=f"default: {' and '.join(STUDY_SCENARIOS)}")  # fmt: skip
-        study.add_argument("--out", help=f"output folder (default: a fresh runs/{name}-TIMESTAMP)")
-        study.add_argument("--duration", type=float, help="override each scenario's duration, s")
-        study.add_argument("--seeds", help="comma-separated scenario seeds (default: "
-                           f"{tuning_seeds})")  # fmt: skip
-        study.add_argument(
-            "--workers",
-            type=int,
-            default=CADENCE_WORKERS if name == "cadence" else None,
-            help="worker processes flying the runs ("
-            + (
-                "default: 0, one after another here, as the runs' update times are measured"
-                if name == "cadence"
-                else "default: one per core; 0: one after another here"
-            )
-            + ")",
-        )
-        study.set_defaults(func=func)
-
-    sw = sub.add_parser("sweep", parents=[common],
-                        help="scenarios x controllers x seeds x setting values on Dask, with "
-                        "confidence intervals and paired differences")  # fmt: skip
-    _add_realtime(sw)
-    sw.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
-                    f"{', '.join(COMPARE_SCENARIOS)})")  # fmt: skip
-    sw.add_argument("--seeds", help="seeds: a-b, a,b,c or both (default: 0-9)")
-    sw.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
-    sw.add_argument("--set", action="append", metavar="KEY=V1,V2",
-                    help="controller setting, repeatable: one value is fixed, several are "
-                    "swept (e.g. observer.gain=0.1,0.5,0.9); applied to every controller "
-                    "that has the key")  # fmt: skip
-    sw.add_argument("--duration", type=float, help="override each scenario's duration, s")
-    sw.add_argument("--out", help="sweep folder (default: a fresh runs/sweep-TIMESTAMP)")
-    sw.add_argument("--resume", action="store_true",
-                    help="finish the sweep in --out: run only the tasks without a row")  # fmt: skip
-    sw.add_argument("--retry-errors", action="store_true",
-                    help="with --resume, also rerun the runs that failed")  # fmt: skip
-    sw.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
-                    "local cluster, one single-threaded worker per core)")  # fmt: skip
-    sw.add_argument("--workers", type=int, help="worker processes of the local cluster "
-                    "(default: one per core; 0: run in this process, without Dask)")  # fmt: skip
-    sw.add_argument(
-        "--save-logs",
-        action="store_true",
-        help="keep every run's log in "
-        "OUT/logs (the workers write them: with --scheduler, on their disk)",
-    )
-    sw.add_argument("--baseline", default="nominal", help="paired differences against this "
-                    "variant: a controller, or with swept keys e.g. 'dob observer.gain=0.5' "
-                    "(default: nominal)")  # fmt: skip
-    sw.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
-    sw.set_defaults(func=_sweep)
-
-    rep = sub.add_parser("report", parents=[common],
-                         help="the table, report.md and plots of a sweep folder, from its "
-                         "results alone")  # fmt: skip
-    rep.add_argument("folder", help="a sweep's --out folder")
-    rep.add_argument("--baseline", default="nominal", help="paired against (default: nominal)")
-    rep.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
-    rep.set_defaults(func=_report)
-
-    res = sub.add_parser("results", parents=[common],
-                         help="results pages: one Markdown page and CSV per sweep, stamped with "
-                         "its provenance (remade from the CSV alone)")  # fmt: skip
-    res.add_argument("sources", nargs="+", metavar="SOURCE",
-                     help="a sweep's --out folder, or a page's NAME.csv")  # fmt: skip
-    res.add_argument("--out", required=True, help="folder of the pages (e.g. docs/results)")
-    res.add_argument("--baseline", default="nominal", help="paired against (default: nominal)")
-    res.add_argument("--also", help="further baselines, comma-separated (e.g. dob)")
-    res.add_argument("--name", help="the page's name, with one source (default: the folder's "
-                     "name or the CSV's stem)")  # fmt: skip
-    res.set_defaults(func=_results)
-
-    tune = sub.add_parser("tune-observers", parents=[common],
-                          help="dob's observer gain and offset-free's disturbance walk, "
-                          "over tuning seeds, on the realistic and ideal wind scenarios",
-                          )  # fmt: skip
-    _add_realtime(tune)
-    tune.add_argument("scenarios", nargs="*",
-                      help=f"default: {', '.join(TUNING_SCENARIOS)}")  # fmt: skip
-    tune.add_argument("--out", help="output folder (default: a fresh runs/tune-observers-…)")
-    tune.add_argument("--duration", type=float, help="override each scenario's duration, s")
-    tune.add_argument("--seeds", help=f"comma-separated scenario seeds (default: {tuning_seeds})")
-    tune.add_argument("--workers", type=int, help="worker processes flying the runs (default: "
-                      "one per core; 0: one after another here)")  # fmt: skip
-    tune.set_defaults(func=_tune_observers)
-
-    fly = sub.add_parser("fly", parents=[common], help="fly one scenario with one controller")
-    _add_realtime(fly)
-    fly.add_argument("scenario", nargs="?", default="square_wind",
-                     help=f"scenario TOML file, or a shipped name ({known}); "
-                     "default square_wind")  # fmt: skip
-    fly.add_argument("--controller", default="pid", choices=list(CONTROLLERS))
-    fly.add_argument("--out", help="output folder (default: a fresh runs/SCENARIO_CONTROLLER-"
-                     "TIMESTAMP)")  # fmt: skip
-    fly.add_argument("--duration", type=float, help="override the scenario's duration, s")
-    fly.add_argument("--seed", type=int, help="override the scenario's seed")
-    fly.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    _add_set(fly)
-    fly.set_defaults(func=_fly)
-
-    soak = sub.add_parser("soak", parents=[common],
-                          help="a long flight with learning on, minute by minute: step and "
-                          "update times, memory, buffers")  # fmt: skip
-    _add_realtime(soak)
-    soak.add_argument("scenario", nargs="?", default=SOAK_SCENARIO,
-                      help="scenario file or name (default: %(default)s)")  # fmt: skip
-    soak.add_argument("--minutes", type=float, default=SOAK_MINUTES,
-                      help="flight length (default: %(default)g)")  # fmt: skip
-    soak.add_argument("--controller", default=SOAK_CONTROLLER, help="default: %(default)s")
-    soak.add_argument("--seed", type=int, help="the scenario's seed (default: its own)")
-    soak.add_argument("--out", help="output folder (default: a fresh runs/soak-TIMESTAMP)")
-    _add_set(soak)
-    soak.set_defaults(func=_soak)
-    bench = sub.add_parser("bench", parents=[common],
-                           help="time the controllers' steps in closed loop, and the QP and "
-                           "linearisation back-ends")  # fmt: skip
-    _add_realtime(bench)
-    bench.add_argument("--out", help="output folder (default: a fresh runs/bench-TIMESTAMP)")
-    bench.add_argument("--scenario", default=BENCH_SCENARIO, help="default: %(default)s")
-    bench.add_argument("--duration", type=float, default=BENCH_DURATION_S,
-                       help="seconds flown per controller (default: %(default)g)")  # fmt: skip
-    bench.add_argument("--controllers", default=",".join(BENCH_CONTROLLERS),
-                       help="comma-separated (default: %(default)s)")  # fmt: skip
-    bench.add_argument("--motor-tau-ms", type=float, metavar="MS",
-                       help="also fly every controller with a plant motor lag of MS ms that it "
-                       "is told (MPCs with motor states): rows '+motors'")  # fmt: skip
-    _add_set(bench)
-    bench.set_defaults(func=_bench)
-
-    lag = sub.add_parser("lagcheck", parents=[common],
-                         help="every controller against plant motor lags, told the constant "
-                         "right and 30%% off")  # fmt: skip
-    lag.add_argument("scenarios", nargs="*",
-                     help=f"default: {' and '.join(LAGCHECK_SCENARIOS)}")  # fmt: skip
-    lag.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
-    taus_ms = ",".join(f"{1e3 * t:g}" for t in LAGCHECK_PLANT_TAUS_S)
-    lag.add_argument("--plant-tau-ms", default=taus_ms, metavar="MS,...",
-                     help=f"plant motor time constants, ms (default: {taus_ms})")  # fmt: skip
-    factors = ",".join(f"{f:g}" for f in LAGCHECK_FACTORS)
-    lag.add_argument("--factors", default=factors, metavar="F,...",
-                     help="factors on the plant's constant that the controllers are told "
-                     f"(default: {factors})")  # fmt: skip
-    lag.add_argument("--duration", type=float, default=LAGCHECK_DURATION_S,
-                     help="seconds per flight (default: %(default)g)")  # fmt: skip
-    lag.add_argument("--out", help="output folder (default: a fresh runs/lagcheck-TIMESTAMP)")
-    _add_set(lag)
-    lag.set_defaults(func=_lagcheck)
-
-    train = sub.add_parser("train", parents=[common],
-                           help="train the PINN offline from physics and flown data")  # fmt: skip
-    train.add_argument("--out", help="output folder (default: a fresh runs/train-TIMESTAMP)")
-    train.add_argument("--structure", choices=["full", "residual", "both"], default="both")
-    train.add_argument("--max-iterations", type=int, default=100_000)
-    train.add_argument("--flight-s", type=float, default=OFFLINE_FLIGHT_S,
-                       help="length of each of the four data flights, s (default: "
-                       "%(default)g)")  # fmt: skip
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--activation", choices=["relu", "silu", "tanh"], default="relu",
-                       help="hidden activation (relu: the MPC's exact-Jacobian fast path; silu, "
-                       "tanh: smooth, linearised with torch.func)")  # fmt: skip
-    train.set_defaults(func=_train)
-
-    est = sub.add_parser("estimate", parents=[common],
-                         help="the paper's estimation experiments, and more")  # fmt: skip
-    est.add_argument("--out", help="output folder (default: a fresh runs/estimate-TIMESTAMP)")
-    est.add_argument("--checkpoint-full", help="full-structure checkpoint (default: shipped)")
-    est.add_argument("--checkpoint-residual", help="residual checkpoint (default: shipped)")
-    est.add_argument("--online-s", type=float, default=ESTIMATE_ONLINE_S,
-                     help="online flight length, s (default: %(default)g)")  # fmt: skip
-    est.add_argument("--flight-s", type=float, default=OFFLINE_FLIGHT_S,
-                     help="length of each still-air flight, s (default: %(default)g)")  # fmt: skip
-    est.add_argument("--seed", type=int, default=0)
-    est.set_defaults(func=_estimate)
-
-    check = sub.add_parser("modelcheck", parents=[common],
-                           help="one plant step against the model's discrete steps")  # fmt: skip
-    check.add_argument("--samples", type=int, default=MODELCHECK_SAMPLES,
-                       help="random brisk states (default: %(default)s)")  # fmt: skip
-    check.add_argument("--seed", type=int, default=0)
-    check.set_defaults(func=_modelcheck)
-
-    from mpc_pinn.experiments import defaults as cd
-    from mpc_pinn.experiments.arms import LOOP_ARMS, STREAM_ARMS
-
-    cont = sub.add_parser("continual", parents=[common],
-                          help="continual backprop against Adam, a frozen model and resets: "
-                          "closed loop and a long stream, per minute")  # fmt: skip
-    cont.add_argument("scenario", nargs="?", default=cd.CONTINUAL_SCENARIO,
-                      help="scenario file or name (default: %(default)s)")  # fmt: skip
-    cont.add_argument("--seeds", help="closed-loop (and stream) seeds: a-b, a,b,c (default: "
-                      f"{_seed_text(cd.CONTINUAL_SEEDS)}; tune on others, e.g. "
-                      f"{_seed_text(cd.TUNING_SEEDS)})")  # fmt: skip
-    cont.add_argument("--stream-seeds", help="the stream's seeds, if not --seeds")
-    cont.add_argument("--arms", help="closed-loop arms, comma-separated (default: all of "
-                      f"{', '.join(LOOP_ARMS)})")  # fmt: skip
-    cont.add_argument("--stream-arms", help="stream arms, comma-separated (default: all "
-                      f"of {', '.join(STREAM_ARMS)})")  # fmt: skip
-    cont.add_argument("--no-loop", action="store_true", help="skip the closed loop")
-    cont.add_argument("--no-stream", action="store_true", help="skip the stream")
-    cont.add_argument("--duration", type=float, help="flight duration (closed loop, and "
-                      "each flight of the stream), s")  # fmt: skip
-    cont.add_argument("--stream-min", type=float, default=cd.STREAM_MIN,
-                      help="stream length, minutes (default %(default)g)")  # fmt: skip
-    cont.add_argument("--minute-s", type=float, default=cd.MINUTE_S,
-                      help="length of a minute of the tables, s (default %(default)g)")  # fmt: skip
-    cont.add_argument("--last-minutes", type=int, default=cd.LAST_MINUTES,
-                      help="minutes at the end the comparisons are over (default "
-                      "%(default)s)")  # fmt: skip
-    cont.add_argument("--probe-every-s", type=float, default=cd.PROBE_EVERY_S,
-                      help="stream time between plasticity probes, s (default %(default)g; 0: "
-                      "none)")  # fmt: skip
-    cont.add_argument("--stream-controller", default=cd.STREAM_CONTROLLER,
-                      help="non-learning controller flying the stream (default: "
-                      "%(default)s)")  # fmt: skip
-    cont.add_argument("--set", action="append", metavar="KEY=V1,V2",
-                      help="setting, repeatable: one value is fixed, several are swept (e.g. "
-                      "learner.replacement_rate=1e-5,1e-4,1e-3); applied to every arm that has "
-                      "the key (the stream takes learner.* only)")  # fmt: skip
-    cont.add_argument("--workers", type=int, help="worker processes of the local Dask "
-                      "cluster (default: one per core; 0: one after another here, without "
-                      "Dask)")  # fmt: skip
-    cont.add_argument("--scheduler", help="address of a running Dask scheduler (default: a "
-                      "local cluster); its workers must see --out")  # fmt: skip
-    cont.add_argument("--out", help="output folder (default: a fresh runs/continual-TIMESTAMP)")
-    cont.add_argument("--resume", action="store_true",
-                      help="finish an interrupted study in --out")  # fmt: skip
-    cont.set_defaults(func=_continual)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``mpc-pinn`` console script."""
-    import os
-
-    from mpc_pinn.experiments import ONE_THREAD_ENV
-
-    for key, value in ONE_THREAD_ENV.items():  # before any command imports numpy
-        os.environ.setdefault(key, value)
-    if "MPLBACKEND" not in os.environ:  # the commands write figures to files, never to a window
-        import matplotlib
-
-        matplotlib.use("Agg")
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
-    from mpc_pinn.experiments.provenance import recording_command
-
-    command = ["mpc-pinn", *(sys.argv[1:] if argv is None else argv)]
-    try:
-        # Log lines above the progress bars, not inside them.
-        args.command = command
-        with logging_redirect_tqdm(), recording_command(command), _interruptible():
-            return args.func(args)
-    except MpcPinnError as err:
-        print(f"mpc-pinn: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as err:  # before or after the work that saves partial results
-        sig = getattr(err, "signal_name", "SIGINT")
-        print(f"mpc-pinn: interrupted ({sig})", file=sys.stderr)
-        return Interrupted(sig).exit_status
-
-
-@contextlib.contextmanager
-def _interruptible() -> Iterator[None]:
-    """Ctrl-C and SIGTERM raise :class:`~mpc_pinn.errors.Interrupted` (naming the signal), so
-    that the long commands save what they finished; the handlers are restored after.
-    """  # noqa: D205
-    if threading.current_thread() is not threading.main_thread():  # signals need the main one
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        # While the partial results are saved: more SIGTERMs are ignored, a second Ctrl-C
-        # aborts the save (the user insists).
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        raise Interrupted(signal.Signals(signum).name)
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
