@@ -29,6 +29,10 @@ its correction to the filter (:meth:`Estimator.set_model_correction`): an accele
 angular acceleration added to the prediction over the next command's period, so the filter
 predicts with the controller's model and a better model gives a better estimate.
 
+Command delay: with a told delay D (``params.command_delay_s``) a command sent at t moves the
+predicted motors from t + D on, as the plant's do; a model correction still covers the period
+from t, the one the controller computed it for.
+
 Latency: with ``compensate_latency`` a measurement is applied at its sample time and the
 estimate predicted forward to the present with the commands sent since (a short command
 history is kept); without it a measurement is applied when it arrives, as if it were current.
@@ -45,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from mpc_pinn.control.delay import delay_steps
 from mpc_pinn.errors import ConfigError, InputError
 from mpc_pinn.tables import Word, check_enums
 from mpc_pinn.vehicle.motors import physics_step_gain
@@ -329,6 +334,8 @@ class KalmanEstimator(Estimator):
         self.h = h = 1.0 / self.physics_hz
         self._sample_s = sample_interval_steps(sensor, physics_hz) * h
         self._latency_steps = sensor.latency_steps
+        # A command sent at step k reaches the motors at k + this (the told delay).
+        self._delay_steps = delay_steps(params.command_delay_s, h)
         self._motor_gain = physics_step_gain(params.motor_tau_s, h)
         self._mix = params.mixing_matrix
         self._inertia = np.asarray(params.inertia)
@@ -360,8 +367,10 @@ class KalmanEstimator(Estimator):
         self._present: _Filter | None = None
         self._cmd_k: list[int] = []
         self._cmd_u: list[np.ndarray] = []
-        # Per command: the controller's model correction (accel, alpha) over its period.
-        self._cmd_c: list[tuple[np.ndarray, np.ndarray]] = []
+        # The controller's model corrections (accel, alpha), each from the step of the command
+        # it came with to the next one: the period it was computed for (not delayed).
+        self._corr_k: list[int] = []
+        self._corr_c: list[tuple[np.ndarray, np.ndarray]] = []
         self._no_correction = (np.zeros(3), np.zeros(3))
         self._next_c = self._no_correction
         self._stats = {
@@ -397,10 +406,11 @@ class KalmanEstimator(Estimator):
             thrust=self.params.hover_input(),
         )
         self._present = self._filter.copy()
-        # Until the first command the motors are held at hover.
+        # Until the first command (and its delay) the motors are held at hover.
         self._cmd_k = [0]
         self._cmd_u = [self.params.hover_input()]
-        self._cmd_c = [self._no_correction]
+        self._corr_k = [0]
+        self._corr_c = [self._no_correction]
         self._next_c = self._no_correction
         for key in self._stats:
             self._stats[key] = 0.0
@@ -408,21 +418,25 @@ class KalmanEstimator(Estimator):
 
     def command(self, t: float, u: np.ndarray) -> None:
         """Thrusts ``u`` (N) sent at ``t`` (s); clipped to [0, F_max] as the motors do."""
-        k = self._step(t)
+        k_sent = self._step(t)
+        k = k_sent + self._delay_steps
         u = np.clip(check_input(u), 0.0, self._f_max)
         if k < self._cmd_k[-1]:
             raise InputError(f"command at t = {t!r} s is older than the previous command")
         correction, self._next_c = self._next_c, self._no_correction
-        if k == self._cmd_k[-1]:
-            self._cmd_u[-1] = u
-            self._cmd_c[-1] = correction
-        else:
-            self._cmd_k.append(k)
-            self._cmd_u.append(u)
-            self._cmd_c.append(correction)
+        for ks, vs, k_new, v in ((self._cmd_k, self._cmd_u, k, u),
+                                 (self._corr_k, self._corr_c, k_sent, correction)):  # fmt: skip
+            if k_new == ks[-1]:
+                vs[-1] = v
+            else:
+                ks.append(k_new)
+                vs.append(v)
 
     def set_model_correction(self, accel: np.ndarray, alpha: np.ndarray) -> None:
-        """Add ``accel`` (world, m/s²) and ``alpha`` (body, rad/s²) over the next command."""
+        """Add ``accel`` (world, m/s²) and ``alpha`` (body, rad/s²) over the next period.
+
+        The period from the next command's sending to the one after (delay or not).
+        """
         accel, alpha = (np.asarray(a, dtype=float) for a in (accel, alpha))
         if accel.shape != (3,) or alpha.shape != (3,):
             raise InputError(
@@ -508,11 +522,11 @@ class KalmanEstimator(Estimator):
 
     def _prune_commands(self, k: int) -> None:
         """Drop the commands that no step from ``k`` on needs (keep the one in force at k)."""
-        i = bisect.bisect_right(self._cmd_k, k) - 1
-        if i > 0:
-            del self._cmd_k[:i]
-            del self._cmd_u[:i]
-            del self._cmd_c[:i]
+        for ks, vs in ((self._cmd_k, self._cmd_u), (self._corr_k, self._corr_c)):
+            i = bisect.bisect_right(ks, k) - 1
+            if i > 0:
+                del ks[:i]
+                del vs[:i]
 
     def _propagate(self, f: _Filter, k_to: int, with_cov: bool) -> None:
         """Predict ``f`` forward to physics step ``k_to`` with the commands in force."""
@@ -521,13 +535,16 @@ class KalmanEstimator(Estimator):
         h, gain, p = self.h, self._motor_gain, self.params
         jx, jy, jz = self._inertia.tolist()
         i = bisect.bisect_right(self._cmd_k, f.k) - 1
+        j = bisect.bisect_right(self._corr_k, f.k) - 1
         while f.k < k_to:
             while i + 1 < len(self._cmd_k) and self._cmd_k[i + 1] <= f.k:
                 i += 1
+            while j + 1 < len(self._corr_k) and self._corr_k[j + 1] <= f.k:
+                j += 1
             # The plant moves the thrusts towards the command before applying them.
             f.thrust = f.thrust + gain * (self._cmd_u[i] - f.thrust)
             wrench = self._mix @ f.thrust
-            accel, alpha = self._cmd_c[i]
+            accel, alpha = self._corr_c[j]
             acc = _rotmat_col_z(f.q) * (wrench[0] / p.mass) + accel
             acc[2] -= p.gravity
             f.x = self._F @ f.x + np.outer(self._G, acc)

@@ -37,6 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.control.controller import Controller, Probe, ReferenceWindow, Transition
+from mpc_pinn.control.delay import CommandDelay
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig
 from mpc_pinn.control.parts import (
     DisturbancePart,
@@ -154,8 +155,10 @@ def _nominal_model(
 
 
 def rigid_params(params: CrazyflieParams) -> CrazyflieParams:
-    """``params`` without the motor lag (the rigid-body part a 13-state model needs)."""
-    return dataclasses.replace(params, motor_tau_s=0.0) if params.motor_tau_s else params
+    """``params`` without the motor lag and the command delay (what a 13-state model needs)."""
+    if not (params.motor_tau_s or params.command_delay_s):
+        return params
+    return dataclasses.replace(params, motor_tau_s=0.0, command_delay_s=0.0)
 
 
 def motor_lag(params: CrazyflieParams, dt: float, substeps: int) -> MotorLag | None:
@@ -234,6 +237,13 @@ class MPCController(Controller):
         self.qp = LTVQP(
             params, c.horizon, c.weights, c.floor_z, c.osqp, nx=self.model.nx, pattern=pattern
         )
+        #: The told command delay's commands in flight (None without one).
+        self.delay: CommandDelay | None = None
+        self._partial: dict[int, tuple[NominalModel, MotorLag | None]] = {}
+        if params.command_delay_s > 0:
+            self.delay = CommandDelay(
+                params.command_delay_s, dt, c.model_substeps, params.hover_input()
+            )
         self._fallback_pid = PIDController(trajectory, params, dt)
         self._ref = ReferenceWindow(trajectory, params, dt)
         self._e = np.asarray(self.model.disturbance_matrix)
@@ -257,6 +267,8 @@ class MPCController(Controller):
         self._fallback_pid.reset(t0, x0)
         if self.motor is not None:
             self.motor.reset()
+        if self.delay is not None:
+            self.delay.reset()
         self.disturbance_part.reset()
         self._counts = {
             "fallback_shifted": 0, "fallback_pid": 0, "qp_failures": 0, "qp_inaccurate": 0,
@@ -305,9 +317,12 @@ class MPCController(Controller):
         if self.learned is not None:
             self.learned.before_step(t)
         n = self.config.horizon
-        x_ref, u_ff = self._ref.window(t, n + 1)
+        lead = 0.0 if self.delay is None else self.delay.delay_s
+        x_ref, u_ff = self._ref.window(t + lead, n + 1)
         tic = time.perf_counter()
         z = self.model_state(x)
+        if self.delay is not None:
+            z = self.through_delay(z)
         xs_lin, us_lin = self._linearisation_points(z, x_ref, u_ff)
         a, b, c = self.model.linearize(xs_lin, us_lin)
         c = c + self._e @ self.disturbance()
@@ -329,13 +344,53 @@ class MPCController(Controller):
         else:
             u = self._fallback(t, x, sol)
         self._u_prev = u
-        if self.motor is not None:
+        acting = u
+        if self.delay is not None:
+            self.delay.push(u)
+            acting = self.delay.effective()
+            if self.motor is not None:
+                self.motor.advance_segments(
+                    [(v, self._partial_model(k)[1]) for v, k in self.delay.acting()]
+                )
+        elif self.motor is not None:
             self.motor.advance(u)
-        if self._model_estimator is not None:
-            self._model_estimator.set_model_correction(*self.model_correction(x, u))
+        if self._model_estimator is not None:  # over this period: what acts in it
+            self._model_estimator.set_model_correction(*self.model_correction(x, acting))
         if self.learned is not None:
             self.learned.after_step(t, self.last_failure)
         return u
+
+    def through_delay(self, z: np.ndarray) -> np.ndarray:
+        """The model state at t + D from ``z`` at t, over the commands in flight.
+
+        Whole periods by the prediction model itself with d̂ (as the QP predicts); a stretch
+        of fewer physics steps by the nominal model over those steps with d̂ (the learned
+        correction, defined per period, is left out of it).
+        """
+        assert self.delay is not None
+        d = self.disturbance()
+        shift = self._e @ d
+        for u, steps in self.delay.ahead():
+            if steps == self.delay.substeps:
+                z = self.model.step(z, u) + shift
+                continue
+            model, lag = self._partial_model(steps)
+            if lag is None:
+                z = model.step(z, u, d)
+            else:
+                f = z[NX:]
+                z = np.concatenate((model.step(z[:NX], lag.mean(f, u), d), lag.end(f, u)))
+        return z
+
+    def _partial_model(self, steps: int) -> tuple[NominalModel, MotorLag | None]:
+        """The nominal model and motor lag over ``steps`` physics steps (cached)."""
+        if steps not in self._partial:
+            h = self.dt / self.config.model_substeps
+            rigid = rigid_params(self.params)
+            model = NominalModel(rigid, steps * h, "plant", steps, horizon=1, jit=False)
+            lag = motor_lag(self.params, steps * h, steps) if self.motor is not None else None
+            self._partial[steps] = (model, lag)
+        return self._partial[steps]
 
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the estimator to hand it the model's correction (``estimator_model``)."""
@@ -368,6 +423,8 @@ class MPCController(Controller):
         The learner's sample is taken before the disturbance estimate moves (a hybrid learns
         against the d̂ it predicted with).
         """
+        if self.delay is not None:  # what acted over the step, not what was sent
+            transition = dataclasses.replace(transition, u=self.delay.effective())
         sample = None
         if self.learned is not None:
             self.learned.judge(transition)

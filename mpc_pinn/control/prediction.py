@@ -305,6 +305,13 @@ class MotorEstimate:
         self.thrust_at_step = self.thrust
         self.thrust = self.lag.end(self.thrust, np.asarray(u, dtype=float))
 
+    def advance_segments(self, segments: list[tuple[np.ndarray, MotorLag]]) -> None:
+        """A period of several commands in turn (a told command delay), each over its lag."""
+        self.thrust_at_step = f = self.thrust
+        for u, lag in segments:
+            f = lag.end(f, np.asarray(u, dtype=float))
+        self.thrust = f
+
     def mean_last(self, u: np.ndarray) -> np.ndarray:
         """Mean thrust (N) over the last period under command ``u``, from its start thrust."""
         return self.lag.mean(self.thrust_at_step, np.asarray(u, dtype=float))

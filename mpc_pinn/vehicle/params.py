@@ -42,6 +42,10 @@ class CrazyflieParams:
         motor_tau_s: Time constant of the first-order lag from commanded to actual motor
             thrust, s; 0: the motors respond at once. Controllers whose parameters have a
             non-zero constant predict with motor states (:mod:`mpc_pinn.vehicle.motors`).
+        command_delay_s: Time from a controller sending a command to the motors receiving
+            it, s (radio link and firmware), a whole number of physics steps; 0: at once.
+            Controllers told a delay plan from the state it leads to
+            (:mod:`mpc_pinn.control.delay`); the plant's own is ``[sim] command_delay_steps``.
 
     """
 
@@ -55,6 +59,7 @@ class CrazyflieParams:
     collision_radius: float = 0.06
     collision_height: float = 0.025
     motor_tau_s: float = 0.0
+    command_delay_s: float = 0.0
     _mix: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -73,6 +78,11 @@ class CrazyflieParams:
         if not (math.isfinite(self.motor_tau_s) and self.motor_tau_s >= 0.0):
             raise ConfigError(
                 f"CrazyflieParams.motor_tau_s must be finite and >= 0 s, got {self.motor_tau_s!r}"
+            )
+        if not (math.isfinite(self.command_delay_s) and self.command_delay_s >= 0.0):
+            raise ConfigError(
+                "CrazyflieParams.command_delay_s must be finite and >= 0 s, got "
+                f"{self.command_delay_s!r}"
             )
         if len(self.inertia) != 3 or not all(math.isfinite(i) and i > 0 for i in self.inertia):
             raise ConfigError(

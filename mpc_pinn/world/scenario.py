@@ -28,6 +28,7 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     sigma_n = 0.006
     [model]                  # the controllers' nominal CrazyflieParams, changed
     motor_tau_s = 0.045
+    command_delay_s = 0.0208 # the command delay they are told (whole physics steps), s
     [plant]                  # the simulated vehicle: nominal parameters times these
     mass_factor = 1.1
     inertia_factor = 1.2     # or [fx, fy, fz]
@@ -58,8 +59,8 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     mode = "frozen"
 
 The plant's motor lag, thrust-rate limit and command delay are ``[sim]`` keys (``motor_tau_s``,
-``thrust_rate_limit``, ``command_delay_steps``); ``[model] motor_tau_s`` is only what the
-controllers are told.
+``thrust_rate_limit``, ``command_delay_steps``); ``[model] motor_tau_s`` and
+``command_delay_s`` are only what the controllers are told.
 """
 
 from __future__ import annotations
