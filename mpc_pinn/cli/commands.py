@@ -23,6 +23,7 @@ from mpc_pinn.experiments.defaults import (
     TUNING_SCENARIOS,
     TUNING_SEEDS,
 )
+from mpc_pinn.world.catalog import expand_suites
 
 # ---------------------------------------------------------------------------------------------
 # Shared pieces
@@ -268,7 +269,7 @@ def sweep_command(args: argparse.Namespace) -> int:
     if args.retry_errors and not args.resume:
         raise ConfigError("--retry-errors reruns the failed runs of a sweep: it needs --resume")
     fixed, swept = parse_sweep_sets(args.set or [])
-    scenarios = args.scenarios or COMPARE_SCENARIOS
+    scenarios = expand_suites(args.scenarios or COMPARE_SCENARIOS)
     for name in scenarios:  # a bad --duration is refused naming the option
         _scenario(name, args.duration)
     also = tuple(_names(args.also, (), "--also") or ())

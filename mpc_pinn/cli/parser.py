@@ -129,8 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="scenarios x controllers x seeds x setting values on Dask, with "
                         "confidence intervals and paired differences")  # fmt: skip
     _add_realtime(sw)
-    sw.add_argument("scenarios", nargs="*", help="scenario files or names (default: "
-                    f"{', '.join(COMPARE_SCENARIOS)})")  # fmt: skip
+    sw.add_argument("scenarios", nargs="*", help="scenario files or names, or a suite (stress: "
+                    f"its scenarios; default: {', '.join(COMPARE_SCENARIOS)})")  # fmt: skip
     sw.add_argument("--seeds", help="seeds: a-b, a,b,c or both (default: 0-9)")
     sw.add_argument("--controllers", help=f"comma-separated (default: all of {names})")
     sw.add_argument("--set", action="append", metavar="KEY=V1,V2",

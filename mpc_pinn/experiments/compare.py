@@ -31,6 +31,7 @@ from mpc_pinn.experiments.runner import check_scenario
 from mpc_pinn.experiments.sweep import SweepProgress, Task, sweep
 from mpc_pinn.files import write_text
 from mpc_pinn.tables import has_key
+from mpc_pinn.world.catalog import expand_suites
 from mpc_pinn.world.scenario import load_scenario
 
 
@@ -114,7 +115,7 @@ def compare(
     overrides = dict(overrides or {})
     check_overrides(overrides, controllers, "--set")  # also refuses an unknown controller
     loaded = []
-    for s in scenarios:
+    for s in expand_suites(scenarios):  # "stress": the suite's scenarios
         base = load_scenario(s)
         check_scenario(base)
         for seed in seeds if seeds is not None else (None,):

@@ -589,11 +589,13 @@ def run_sweep(
     """
     from mpc_pinn.experiments.output import check_output_dir, output_dir
     from mpc_pinn.experiments.runner import check_scenario
+    from mpc_pinn.world.catalog import expand_suites
     from mpc_pinn.world.scenario import load_scenario
 
     if resume and out is None:
         raise ConfigError("resume needs the folder of the sweep to finish")
     check_output_dir(out)
+    scenarios = expand_suites(scenarios)  # "stress": the suite's scenarios
     for name in scenarios:
         check_scenario(load_scenario(name))
     fixed, swept = dict(fixed or {}), {k: list(v) for k, v in (swept or {}).items()}

@@ -58,6 +58,10 @@ values are refused with a :class:`ConfigError` that names the key and the file. 
     duration_s = 0.1         # or "frozen" (the last values repeated as if fresh)
     mode = "frozen"
 
+A file may start from another: ``base = "square_real"`` (a shipped name, or a file beside this
+one) takes that scenario's tables and this file's keys change them; a table merges key by key,
+any other value (an array of tables such as ``[[events]]`` too) replaces the base's.
+
 The plant's motor lag, thrust-rate limit and command delay are ``[sim]`` keys (``motor_tau_s``,
 ``thrust_rate_limit``, ``command_delay_steps``); ``[model] motor_tau_s`` and
 ``command_delay_s`` are only what the controllers are told.
@@ -80,7 +84,7 @@ import numpy as np
 from mpc_pinn.errors import ConfigError, InputError, check_event
 from mpc_pinn.tables import Word, build, check_enums
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
-from mpc_pinn.world.catalog import shipped_scenarios
+from mpc_pinn.world.catalog import SUITES, all_scenarios, shipped_scenarios, suite_scenarios
 from mpc_pinn.world.dryden import DrydenTurbulence
 from mpc_pinn.world.forces import (
     DEFAULT_DRAG_COEFFS,
@@ -506,17 +510,27 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path | Traversable:
     path = Path(name_or_path)
     if path.is_file():
         return path
-    shipped = shipped_scenarios()
+    shipped = all_scenarios()
     if path.suffix in ("", ".toml") and path.parent == Path(".") and path.stem in shipped:
         return shipped[path.stem]
-    raise ConfigError(f"no scenario file {str(name_or_path)!r}; shipped scenarios: {list(shipped)}")
+    suites = {suite: list(suite_scenarios(suite)) for suite in SUITES}
+    raise ConfigError(
+        f"no scenario file {str(name_or_path)!r}; shipped scenarios: {list(shipped_scenarios())}; "
+        f"suites: {suites}"
+    )
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file (a path, or the name of a shipped one)."""
     path = resolve_scenario_path(name_or_path)
+    data = _with_base(_read_toml(path), path, ())
+    stem = path.name.removesuffix(".toml")
+    return scenario_from_dict(data, source=str(path), default_name=stem)
+
+
+def _read_toml(path: Path | Traversable) -> dict[str, Any]:
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))  # TOML is UTF-8, whatever the locale
+        return tomllib.loads(path.read_text(encoding="utf-8"))  # TOML is UTF-8, whatever the locale
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from err
     except UnicodeDecodeError as err:
@@ -525,8 +539,43 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         ) from None
     except OSError as err:  # no permission to read it, a file removed since it was found
         raise ConfigError(f"{path}: cannot be read: {err.strerror or err}") from None
-    stem = path.name.removesuffix(".toml")
-    return scenario_from_dict(data, source=str(path), default_name=stem)
+
+
+def _with_base(
+    data: dict[str, Any], path: Path | Traversable, seen: tuple[str, ...]
+) -> dict[str, Any]:
+    """``data`` over its ``base`` scenario's table, if it names one (module docstring).
+
+    A table merges into the base's key by key; any other value, arrays of tables such as
+    ``[[events]]`` included, replaces the base's. The base's own ``base`` is followed too.
+    """
+    if "base" not in data:
+        return data
+    data = dict(data)
+    base = data.pop("base")
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: 'base' must be a scenario name or file, got {base!r}")
+    beside = Path(str(path)).parent / base
+    base_path = beside if isinstance(path, Path) and beside.is_file() else None
+    if base_path is None:
+        try:
+            base_path = resolve_scenario_path(base)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: base {base!r}: {err}") from None
+    if str(base_path) in seen or str(base_path) == str(path):
+        raise ConfigError(f"{path}: base {base!r} leads back to itself")
+    parent = _with_base(_read_toml(base_path), base_path, (*seen, str(path)))
+    parent.pop("name", None)
+    return _merged(parent, data)
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        old = out.get(key)
+        both = isinstance(old, dict) and isinstance(value, dict)
+        out[key] = _merged(old, value) if both else value
+    return out
 
 
 def scenario_from_dict(
