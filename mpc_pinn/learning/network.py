@@ -27,6 +27,7 @@ in float64.
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections.abc import Callable
@@ -206,6 +207,22 @@ class PINN(nn.Module):
                 state[key] = torch.cat((state[key], state[key][NX:n][:context]))
         wide.load_state_dict(state)
         return wide
+
+    def for_vehicle(self, params: CrazyflieParams) -> PINN:
+        """A copy whose nominal part is the vehicle ``params``; weights and normalisation kept.
+
+        The copy computes the same network output :meth:`network` (a function of the physical
+        state and thrusts, N: the input normalisation is part of that function, stored with the
+        weights, not derived from the parameters) and the physics uses ``params``: the
+        ``residual`` structure's prediction is then ``params``' nominal step plus the same
+        learned correction; a ``full`` network's prediction does not change (its parameters
+        serve only the physics loss). Whether a checkpoint trained for other parameters may be
+        flown so is :func:`~mpc_pinn.learning.checkpoint.fit_to_vehicle`'s decision.
+        """
+        net = copy.deepcopy(self)
+        net.params = params
+        net.nominal = TorchDynamics(params)
+        return net
 
     # ------------------------------------------------------------------------------------------
     @property
