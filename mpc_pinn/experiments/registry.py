@@ -136,6 +136,7 @@ class Recipe:
             learned = LearnedModel(
                 settings, dt, learner=settings.learner if learns else None,
                 head=settings.head if self.learner is LearnerKind.HEAD else None, name=self.name,
+                params=params,
             )  # fmt: skip
         disturbance = disturbance_part(self.disturbance, settings)
         try:

@@ -25,6 +25,14 @@ Motor states (``params.motor_tau_s > 0``): the MPC predicts with the PINN inside
 mean actual thrust of each period instead of the command, and the learner is given that same
 effective thrust as the sample's input (it is what acted on the vehicle), never the command.
 
+The vehicle: the network's physics (nominal) part, and so the learner's physics loss and the
+guard's and the estimator's nominal model, is the controller's vehicle (``params``, a
+scenario's ``[model]``), never the checkpoint's own parameters. A checkpoint trained for other
+parameters serves as a correction on top of the configured vehicle where its structure allows
+and is refused otherwise (:func:`~mpc_pinn.learning.checkpoint.fit_to_vehicle` has the rule);
+the differences are logged once (INFO) and recorded in the flight's provenance
+(:meth:`LearnedModel.provenance`).
+
 The MPC sees the learned correction's value at every horizon point, but of its Jacobian only
 the velocity columns (``pinn.jacobian``, :class:`~mpc_pinn.learning.config.PINNConfig`).
 Learned from closed-loop data, the network's slopes in position, attitude, rates and thrust
@@ -40,21 +48,34 @@ import copy
 import dataclasses
 import logging
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from mpc_pinn.control.controller import Transition, Truth
-from mpc_pinn.control.mpc import STATUS_NONFINITE_MODEL, STATUS_SINGULAR_MODEL, nominal_model
+from mpc_pinn.control.mpc import (
+    STATUS_NONFINITE_MODEL,
+    STATUS_SINGULAR_MODEL,
+    nominal_model,
+    rigid_params,
+)
 from mpc_pinn.errors import ConfigError, MpcPinnError
-from mpc_pinn.learning.checkpoint import load_checkpoint, shipped_checkpoint
+from mpc_pinn.learning.checkpoint import (
+    describe_differences,
+    fit_to_vehicle,
+    load_checkpoint,
+    shipped_checkpoint,
+    vehicle_differences,
+)
 from mpc_pinn.learning.config import HeadConfig, LearnerConfig, PINNSettings
 from mpc_pinn.learning.guard import ModelGuard
 from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
 from mpc_pinn.learning.pinn_model import PINNModel
+from mpc_pinn.vehicle.params import CrazyflieParams
 from mpc_pinn.vehicle.state import NU, OMEGA, VEL
 
 if TYPE_CHECKING:
@@ -90,6 +111,14 @@ class LearnedModel:
             ``residual`` checkpoint, whose correction is linear in the output layer. A new
             network from the learner restarts the filter from its own output layer.
         name: The controller's name, for messages.
+        params: The controller's vehicle (the ``params`` the MPC is built with): the network's
+            physics part, the learner's and the guard's nominal model. None: the checkpoint's
+            own parameters, and then :meth:`bind` refuses a controller of another vehicle.
+
+    Raises:
+        ConfigError: The checkpoint cannot serve this controller: another control period or
+            number of substeps, or trained for another vehicle where its structure does not
+            allow a correction (:func:`~mpc_pinn.learning.checkpoint.fit_to_vehicle`).
     """
 
     def __init__(
@@ -99,6 +128,7 @@ class LearnedModel:
         learner: LearnerConfig | None = None,
         head: HeadConfig | None = None,
         name: str = "",
+        params: CrazyflieParams | None = None,
     ) -> None:
         if head is not None and learner is None:
             raise ConfigError(f"controller {name!r}: a Kalman head needs a learner")
@@ -109,6 +139,8 @@ class LearnedModel:
         path = settings.pinn.checkpoint or shipped_checkpoint(DEFAULT_STRUCTURE)
         net, _ = load_checkpoint(path)
         self.checkpoint = str(path)
+        # As the provenance names it: the shipped one by its name, not by where it is installed.
+        self._checkpoint_name = settings.pinn.checkpoint or f"shipped:{Path(path).name}"
         # The network was trained for one step: the plant's substeps at its own period.
         if abs(net.dt - dt) > 1e-12:
             raise ConfigError(
@@ -127,6 +159,19 @@ class LearnedModel:
                 f"controller {name!r} needs a residual PINN checkpoint, got a "
                 f"{net.structure.value!r} one ({self.checkpoint})"
             )
+        #: The vehicle parameters the checkpoint was trained for (its ``params``).
+        self.checkpoint_params = net.params
+        #: The vehicle the network's physics part is (the controller's, without the motor lag).
+        self.params = rigid_params(params if params is not None else net.params)
+        net, differences = fit_to_vehicle(net, self.params, f"PINN checkpoint {path}")
+        #: The parameters that differed: name -> (the checkpoint's, the configured value).
+        self.vehicle_differences = differences
+        if differences:
+            log.info(
+                "controller %r: PINN checkpoint %s was trained for another vehicle (%s); it "
+                "predicts with the configured vehicle's physics plus its learned correction",
+                name, path, describe_differences(differences),
+            )  # fmt: skip
         if settings.pinn.motor_context and not net.context:
             net = net.with_context()
         nominal = nominal_model(net.params, net.dt, "plant", net.substeps, mpc.horizon, mpc.jit)
@@ -156,8 +201,20 @@ class LearnedModel:
         self.head: KalmanHead | None = None
 
     def bind(self, owner: MPCController) -> None:
-        """Serve ``owner``: its motor estimate feeds the network; then the learner starts."""
+        """Serve ``owner``: its motor estimate feeds the network; then the learner starts.
+
+        Raises:
+            ConfigError: ``owner`` flies another vehicle than the network's physics part (a
+                model built without the controller's ``params``).
+        """
         self.owner = owner
+        differs = vehicle_differences(self.params, owner.params)
+        if differs:
+            named = ", ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in differs.items())
+            raise ConfigError(
+                f"controller {self.name!r}: its learned model's physics is another vehicle than "
+                f"the controller's ({named}); build the LearnedModel with the controller's params"
+            )
         if self.pinn.nu > NU and owner.motor is None:
             raise ConfigError(
                 f"controller {self.name!r}: a network with motor context (pinn.motor_context, "
@@ -395,6 +452,34 @@ class LearnedModel:
         if self.head is not None:
             out |= {"head_updates": self.head.updates, "head_skipped": self.head.skipped}
         return out
+
+    def provenance(self) -> dict[str, Any]:
+        """What the flight's provenance records of the learned model (the runner adds it).
+
+        ``learned_model``: the checkpoint (its path as the settings give it, or
+        ``shipped:<file name>`` for the shipped one), its structure, period and substeps, the
+        vehicle parameters it was trained for (``checkpoint_params``), and those that differ
+        from the configured vehicle (``differs``: name -> the checkpoint's and the configured
+        value; empty when the checkpoint was trained for this vehicle; the motor lag is never
+        compared).
+        """
+        net = self.pinn.net
+        fields = dataclasses.fields(self.checkpoint_params)
+        return {
+            "learned_model": {
+                "checkpoint": self._checkpoint_name,
+                "structure": str(net.structure),
+                "dt": net.dt,
+                "substeps": net.substeps,
+                "checkpoint_params": {
+                    f.name: getattr(self.checkpoint_params, f.name) for f in fields if f.init
+                },
+                "differs": {
+                    k: {"checkpoint": a, "configured": b}
+                    for k, (a, b) in self.vehicle_differences.items()
+                },
+            }
+        }
 
     def probes(self) -> list[TruePredictionErrors]:
         """With ``record_prediction_error``: the live and frozen errors on the true states."""
