@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import mpc_pinn as mp
 from mpc_pinn.control.mpc import MPCController, rigid_params
 from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import ConfigError
@@ -141,6 +142,16 @@ def test_a_learned_model_of_another_vehicle_is_refused_by_the_controller() -> No
     with pytest.raises(ConfigError, match=r"another vehicle.*mass 0\.027 vs 0\.03"):
         MPCController(sc.build_trajectory(), sc.nominal_params(), sc.sim.dt, settings,
                       learned=learned, name="pinn-offline")  # fmt: skip
+
+
+def test_the_flights_provenance_records_the_checkpoints_parameters() -> None:
+    log = mp.fly(scenario(), "pinn-offline", duration_s=0.5)
+    record = log.provenance["learned_model"]
+    assert record["checkpoint"] == "shipped:pinn_offline_residual.pt"
+    assert record["structure"] == "residual"
+    assert record["checkpoint_params"]["mass"] == 0.027
+    assert record["differs"] == {"mass": {"checkpoint": 0.027, "configured": MASS}}
+    assert not log.crashed
 
 
 def test_vehicle_differences_leave_out_the_motor_lag() -> None:

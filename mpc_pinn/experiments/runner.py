@@ -79,11 +79,13 @@ def run(
     x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
     controller = controller_factory(traj, params, dt)
     try:  # from here on an error stops the controller's workers before it propagates
+        learned = getattr(controller, "learned", None)  # a learned part records its checkpoint
         record = provenance(
             scenario=scenario,
             controller=controller.name,
             controller_config=controller.settings,
             wall_clock=wall_clock(controller.settings),
+            **(learned.provenance() if hasattr(learned, "provenance") else {}),
         )
         x0 = initial_state(scenario, params)
         info_keys = tuple(controller.step_info())
