@@ -115,10 +115,20 @@ def _delayed(scenario: str, steps: int, told: bool) -> Scenario:
 def test_told_one_period_of_delay_dob_flies_where_untold_it_tips_over() -> None:
     """lemniscate_real with 5 physics steps (one control period) of command delay, seed 1, 6 s.
 
-    Measured: told, 2.6 cm; untold, a tilt crash at 4.1 s.
+    Untold, the motor lag identification takes the delay for a slower motor and the flight
+    degrades; without it, the vehicle tips over.
     """
     told = mp.fly(_delayed("lemniscate_real", 5, True), "dob", seed=1, duration_s=6.0)
     assert not told.crashed, told.crash_reason
     assert told.summary()["pos_rmse_m"] < 0.04
     untold = mp.fly(_delayed("lemniscate_real", 5, False), "dob", seed=1, duration_s=6.0)
-    assert untold.crashed
+    assert not untold.crashed, untold.crash_reason
+    assert untold.controller_summary["motor_tau_id_ms"] > 45.0
+    blind = mp.fly(
+        _delayed("lemniscate_real", 5, False),
+        "dob",
+        seed=1,
+        duration_s=6.0,
+        overrides={"actuator.identify": False},
+    )
+    assert blind.crashed

@@ -151,6 +151,9 @@ class Estimator(ABC):
     def command(self, t: float, u: np.ndarray) -> None:
         """Motor thrusts ``u`` (N, (4,)) sent at ``t`` (s), held until the next command."""
 
+    def set_motor_time_constant(self, tau_s: float) -> None:
+        """Predict the motors with the time constant ``tau_s`` (s) from now on (identified)."""
+
     def set_model_correction(self, accel: np.ndarray, alpha: np.ndarray) -> None:
         """What the controller's model adds to the nominal one over the next command's period.
 
@@ -431,6 +434,10 @@ class KalmanEstimator(Estimator):
             else:
                 ks.append(k_new)
                 vs.append(v)
+
+    def set_motor_time_constant(self, tau_s: float) -> None:
+        """Predict the motors with the time constant ``tau_s`` (s) from now on (identified)."""
+        self._motor_gain = physics_step_gain(tau_s, self.h)
 
     def set_model_correction(self, accel: np.ndarray, alpha: np.ndarray) -> None:
         """Add ``accel`` (world, m/s²) and ``alpha`` (body, rad/s²) over the next period.

@@ -36,6 +36,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mpc_pinn.control.actuator import ActuatorConfig, MotorLagIdentifier
 from mpc_pinn.control.controller import Controller, Probe, ReferenceWindow, Transition
 from mpc_pinn.control.delay import CommandDelay
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig
@@ -102,10 +103,12 @@ class MPCSettings:
             model's correction to the nominal one (the observer's d̂, a learned network's
             output) is handed to the filter (:meth:`MPCController.model_correction`); false:
             the filter predicts with the nominal model alone.
+        actuator: Identification of the motor time constant in flight (with motor states).
     """
 
     mpc: MPCConfig = field(default_factory=MPCConfig)
     estimator_model: bool = False
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
 
     def __post_init__(self) -> None:
         if not isinstance(self.estimator_model, bool):
@@ -237,6 +240,11 @@ class MPCController(Controller):
         self.qp = LTVQP(
             params, c.horizon, c.weights, c.floor_z, c.osqp, nx=self.model.nx, pattern=pattern
         )
+        #: The motor time constant's identification (None without motor states or if off).
+        self.actuator: MotorLagIdentifier | None = None
+        if self.motor is not None and self.settings.actuator.identify:
+            self.actuator = MotorLagIdentifier(self.settings.actuator, params, dt, c.model_substeps)
+        self._estimator: Estimator | None = None
         #: The told command delay's commands in flight (None without one).
         self.delay: CommandDelay | None = None
         self._partial: dict[int, tuple[NominalModel, MotorLag | None]] = {}
@@ -269,6 +277,9 @@ class MPCController(Controller):
             self.motor.reset()
         if self.delay is not None:
             self.delay.reset()
+        if self.actuator is not None:
+            self.actuator.reset()
+            self._fly_motor_tau(self.params.motor_tau_s)
         self.disturbance_part.reset()
         self._counts = {
             "fallback_shifted": 0, "fallback_pid": 0, "qp_failures": 0, "qp_inaccurate": 0,
@@ -393,7 +404,11 @@ class MPCController(Controller):
         return self._partial[steps]
 
     def attach_estimator(self, estimator: Estimator) -> None:
-        """Keep the estimator to hand it the model's correction (``estimator_model``)."""
+        """Keep the estimator to hand it the model's correction (``estimator_model``).
+
+        And, with the motor lag identified, the motor time constant flown.
+        """
+        self._estimator = estimator if self.actuator is not None else None
         self._model_estimator = estimator if self.settings.estimator_model else None
         self.disturbance_part.attach(
             estimator, self.settings.estimator_model, learned=self.learned is not None
@@ -436,6 +451,33 @@ class MPCController(Controller):
         self._info |= self.disturbance_part.info()
         if self.learned is not None:
             self.learned.learn(sample)
+        if self.actuator is not None:  # last: the step above was judged with the old lag
+            n = self.config.model_substeps
+            acting = self.delay.acting() if self.delay is not None else [(transition.u, n)]
+            if self.actuator.observe(transition.x, transition.x_next, acting):
+                self._fly_motor_tau(
+                    self.actuator.tau_s, self.actuator.thrust[self.actuator.current]
+                )
+
+    def _fly_motor_tau(self, tau_s: float, thrust: np.ndarray | None = None) -> None:
+        """Predict with the motor time constant ``tau_s`` (s) from now on, motors at ``thrust``.
+
+        The motor states, the motor estimate (and the fallback PID's), the command delay's
+        stretches and the estimator's motors all take it.
+        """
+        assert self.motor is not None and isinstance(self.model, MotorStateModel)
+        if tau_s != self.model.lag.tau_s:
+            lag = MotorLag(tau_s, self.dt, self.config.model_substeps)
+            self.model.set_lag(lag)
+            self.motor.lag = lag
+            if self._fallback_pid.motor is not None:
+                self._fallback_pid.motor.lag = lag
+            self._partial.clear()
+            log.info("%s: motor time constant %.1f ms from the body rates", self.name, 1e3 * tau_s)
+        if thrust is not None:
+            self.motor.set(thrust)
+        if self._estimator is not None:
+            self._estimator.set_motor_time_constant(tau_s)
 
     def probes(self) -> list[Probe]:
         """The learned part's diagnostics against the truth, if any."""
@@ -515,6 +557,8 @@ class MPCController(Controller):
         out["fallbacks"] = self._counts["fallback_shifted"] + self._counts["fallback_pid"]
         out["qp_failure_status"] = dict(self._fail_status)
         out["horizon"] = self.config.horizon
+        if self.actuator is not None:
+            out |= self.actuator.summary()
         if self.learned is not None:
             out |= self.learned.summary()
         return out

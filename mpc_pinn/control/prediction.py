@@ -204,6 +204,14 @@ class MotorStateModel:
         self._keep_end = (1.0 - lag.alpha) * np.eye(NU)  # ∂f⁺/∂f
         self._gain_end = lag.alpha * np.eye(NU)  # ∂f⁺/∂u
 
+    def set_lag(self, lag: MotorLag) -> None:
+        """Predict with the motor lag ``lag`` from now on (an identified constant)."""
+        if abs(lag.dt - self.dt) > 1e-12:
+            raise ConfigError(f"motor lag over {lag.dt!r} s for a model over {self.dt!r} s")
+        self.lag = lag
+        self._keep_end = (1.0 - lag.alpha) * np.eye(NU)
+        self._gain_end = lag.alpha * np.eye(NU)
+
     @property
     def disturbance_matrix(self) -> np.ndarray:
         """E (17, 3): the base model's E; an acceleration does not move the motors."""

@@ -70,9 +70,9 @@ VERSION = 1
 #: these only: mass, inertia, gravity, and the mixer's arm and km / kf).
 DYNAMICS_FIELDS = ("mass", "inertia", "arm", "kf", "km", "gravity")
 
-#: Parameters never compared between a checkpoint and the configured vehicle: the motor lag is
-#: not part of the rigid body (``control.mpc.rigid_params``).
-UNCOMPARED_FIELDS = ("motor_tau_s",)
+#: Parameters never compared between a checkpoint and the configured vehicle: the motor lag and
+#: the command delay are not part of the rigid body (``control.mpc.rigid_params``).
+UNCOMPARED_FIELDS = ("motor_tau_s", "command_delay_s")
 
 #: How far (in the checkpoint's thrust input standard deviations) the configured vehicle's hover
 #: thrust may lie from the mean thrust the network was fitted on, for the network to serve as a
