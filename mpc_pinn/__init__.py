@@ -35,11 +35,15 @@ _LAZY = {
     "Log": "mpc_pinn.experiments.log:Log",
     "ResultTable": "mpc_pinn.experiments.sweep:ResultTable",
     "ConfigError": "mpc_pinn.errors:ConfigError",
+    "Plant": "mpc_pinn.world.bridge:Plant",
+    "PlantStep": "mpc_pinn.world.bridge:PlantStep",
 }
 
 __all__ = [
     "ConfigError",
     "Log",
+    "Plant",
+    "PlantStep",
     "ResultTable",
     "__version__",
     "controllers",
@@ -59,6 +63,7 @@ if TYPE_CHECKING:
     from mpc_pinn.experiments.registry import register
     from mpc_pinn.experiments.sweep import ResultTable
     from mpc_pinn.experiments.sweep import run_sweep as sweep
+    from mpc_pinn.world.bridge import Plant, PlantStep
     from mpc_pinn.world.scenario import load_scenario
 
 

@@ -11,6 +11,13 @@ place::
     log = mp.fly("square_real", "pinn-online-dob", seed=3, overrides={"observer.gain": 0.2})
     print(log.summary()["pos_rmse_m"])
 
+``plant=`` flies the same controller, estimator and learner on a simulator or vehicle of the
+caller's instead of the scenario's PyBullet plant (:class:`~mpc_pinn.world.bridge.Plant`,
+``docs/plants.md``)::
+
+    log = mp.fly("square_calm", "dob", plant=MyPlant())  # reset, step, close
+    print(log.provenance["plant"])  # {"type": "__main__.MyPlant", "source": "caller"}
+
 Settings resolve in this order: the controller's defaults, the scenario's tables,
 :data:`~mpc_pinn.experiments.registry.REALTIME` where the flight emulates real time, then
 ``overrides`` (:func:`~mpc_pinn.experiments.registry.resolve_settings`).
@@ -33,6 +40,7 @@ if TYPE_CHECKING:
     from mpc_pinn.experiments.log import Log
     from mpc_pinn.experiments.runner import ProgressFn
     from mpc_pinn.vehicle.params import CrazyflieParams
+    from mpc_pinn.world.bridge import Plant
     from mpc_pinn.world.scenario import Scenario
 
 
@@ -116,6 +124,7 @@ def fly(
     progress: ProgressFn | None = None,
     on_build: Callable[[Controller], None] | None = None,
     probes: Sequence[Callable[[Controller], Probe]] = (),
+    plant: Plant | None = None,
 ) -> Log:
     """Fly ``scenario`` with the registered ``controller``; the flight's Log.
 
@@ -138,24 +147,41 @@ def fly(
             :class:`~mpc_pinn.control.controller.Probe` the runner feeds the plant's true
             states after every step (the controller never sees them); what a probe returns is
             logged per step and its summary added to the run's.
+        plant: A simulator or vehicle of your own to fly on instead of the scenario's PyBullet
+            plant: an object with ``reset(seed, x0) -> x``, ``step(u) -> (x_next, report)``
+            (``report.states``: the state after each physics step, shape
+            (``sc.sim.substeps``, 13)) and ``close()``
+            (:class:`~mpc_pinn.world.bridge.Plant`, ``docs/plants.md``). The scenario still
+            gives the trajectory, sensors, estimator, rates, duration, seed and crash limits;
+            its wind, drag and other plant tables do not fly. The flight closes the plant.
+            The provenance's ``plant`` names its type.
 
     Returns:
         The Log: true, measured and estimated states, commands, timing, and the controller's
         summary; ``log.summary()`` has the run's metrics, ``log.provenance`` its inputs.
 
     Raises:
-        ConfigError: A bad scenario, controller name, key or value, naming it.
+        ConfigError: A bad scenario, controller name, key or value, or a ``plant`` without
+            ``reset``, ``step`` and ``close``, naming it.
+        InputError: ``plant.reset`` returned no valid 13-state.
         Interrupted: Ctrl-C or SIGTERM; its ``partial`` is the Log of the steps flown.
     """
     from mpc_pinn.experiments.registry import controller_factory
     from mpc_pinn.experiments.runner import run
+    from mpc_pinn.world.bridge import check_plant, close_plant
 
-    sc, _ = scenario_for(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
-    if settings is None:
-        settings = settings_for(controller, sc, overrides)
-    elif overrides:
-        raise ConfigError("fly: give settings or overrides, not both")
-    factory = controller_factory(controller, settings)
+    if plant is not None:  # before anything is built
+        check_plant(plant)
+    try:  # the plant is the flight's from here: closed however it ends
+        sc, _ = scenario_for(scenario, seed=seed, duration_s=duration_s, realtime=realtime)
+        if settings is None:
+            settings = settings_for(controller, sc, overrides)
+        elif overrides:
+            raise ConfigError("fly: give settings or overrides, not both")
+        factory = controller_factory(controller, settings)
+    except BaseException:
+        close_plant(plant)
+        raise
     if on_build is not None:
         build = factory
 
@@ -168,7 +194,7 @@ def fly(
                 raise
             return built
 
-    return run(sc, factory, params=params, progress=progress, probes=probes)
+    return run(sc, factory, params=params, progress=progress, probes=probes, plant=plant)
 
 
 def save_flight(

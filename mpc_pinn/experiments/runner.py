@@ -1,4 +1,4 @@
-"""The closed loop: a scenario's simulator, a controller, and a Log of everything."""
+"""The closed loop: a scenario's plant (its simulator or the caller's), a controller, a Log."""
 
 from __future__ import annotations
 
@@ -18,6 +18,14 @@ from mpc_pinn.experiments.registry import wall_clock
 from mpc_pinn.tables import build
 from mpc_pinn.vehicle.params import CRAZYFLIE, CrazyflieParams
 from mpc_pinn.vehicle.state import check_input, check_state
+from mpc_pinn.world.bridge import (
+    Plant,
+    check_plant,
+    close_plant,
+    limit_crash,
+    plant_name,
+    read_step,
+)
 from mpc_pinn.world.scenario import Scenario
 from mpc_pinn.world.sensors import Sensor
 from mpc_pinn.world.trajectories import flatness_reference
@@ -43,47 +51,67 @@ def run(
     params: CrazyflieParams | None = None,
     progress: ProgressFn | None = None,
     probes: Sequence[Callable[[Controller], Probe]] = (),
+    plant: Plant | None = None,
 ) -> Log:
     """Fly ``scenario`` with a controller built by ``controller_factory(traj, params, dt)``.
 
-    The plant is built from the scenario's plant parameters, the controller from the nominal
-    ones (``params``; default :meth:`Scenario.nominal_params`), here and nowhere else. Each
-    control step the sensor's measurements reach the estimator, the controller gets the
-    estimate, and its command goes to the plant::
+    The plant is built from the scenario's plant parameters (or is ``plant``), the controller
+    from the nominal ones (``params``; default :meth:`Scenario.nominal_params`), here and
+    nowhere else. Each control step the sensor's measurements reach the estimator, the
+    controller gets the estimate, and its command goes to the plant::
 
         y = sensor.read(t);  x̂ = estimator.update(t, y);  u = controller.step(t, x̂)
-        estimator.command(t, u);  plant steps (the sensor samples every physics step)
+        estimator.command(t, u);  plant.step(u) (the sensor samples every physics step)
         probes.observe(transition, truth);  controller.observe(Transition(t, x̂, u, x̂_next))
+
+    ``plant``: a simulator or vehicle of the caller's (:class:`~mpc_pinn.world.bridge.Plant`:
+    ``reset``, ``step``, ``close``; ``docs/plants.md``) flown instead of the scenario's
+    PyBullet plant. The scenario still gives the trajectory, sensors, estimator, rates, duration,
+    seed and crash limits (``[sim] floor_z``, ``max_tilt_deg``); its wind, drag, ``[plant]``
+    deviations, battery, motor lag and plant events are the PyBullet plant's and do not fly.
+    The provenance's ``plant`` names the plant's type and whether the scenario built it. Either
+    plant is closed when the run ends, however it ends.
 
     The plant's true states and force reach the controller (``Transition.truth``) only if it
     declares :attr:`~mpc_pinn.control.controller.Controller.needs_truth` (the oracle); the
     controller's probes and those made by ``probes`` (each called with the controller once
     built: diagnostics against the truth) get them from the runner instead.
 
-    The run stops early if the vehicle crashes or the controller returns an invalid command;
-    either way the returned Log holds every step flown (true state, measurement, estimate,
+    The run stops early if the vehicle crashes, the controller returns an invalid command, or
+    the plant fails or returns an invalid step (a state of the wrong shape, not finite, or a
+    quaternion off unit norm: :func:`~mpc_pinn.world.bridge.read_step`); either way the
+    returned Log holds every step flown (true state, measurement, estimate,
     command) and says why it ended. Its ``provenance`` records the resolved scenario and the
     controller's resolved settings.
 
     Raises:
+        ConfigError: ``plant`` lacks ``reset``, ``step`` or ``close``.
+        InputError: ``plant.reset`` returned no valid 13-state (nothing was flown).
         Interrupted: Ctrl-C (or SIGTERM, where the application turns it into
             :class:`~mpc_pinn.errors.Interrupted`) during the flight; its ``partial`` is the
             Log of the steps flown, marked ``interrupted``, with the controller's summary.
     """
-    params = scenario.nominal_params() if params is None else params
-    traj = scenario.build_trajectory()
-    n = scenario.n_steps
-    dt = scenario.sim.dt
-    h = scenario.sim.physics_dt
-    t_grid = np.arange(n + 1) * dt
-    x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
-    controller = controller_factory(traj, params, dt)
+    if plant is not None:
+        check_plant(plant)
+    try:  # the caller's plant is the run's from here: closed however the run ends
+        params = scenario.nominal_params() if params is None else params
+        traj = scenario.build_trajectory()
+        n = scenario.n_steps
+        dt = scenario.sim.dt
+        h = scenario.sim.physics_dt
+        t_grid = np.arange(n + 1) * dt
+        x_ref_all, u_ff_all = flatness_reference(traj.flat(t_grid), params)
+        controller = controller_factory(traj, params, dt)
+    except BaseException:
+        close_plant(plant)
+        raise
     try:  # from here on an error stops the controller's workers before it propagates
         record = provenance(
             scenario=scenario,
             controller=controller.name,
             controller_config=controller.settings,
             wall_clock=wall_clock(controller.settings),
+            plant=plant_record(plant),
         )
         x0 = initial_state(scenario, params)
         info_keys = tuple(controller.step_info())
@@ -99,6 +127,7 @@ def run(
         rec.x_ref[:] = x_ref_all
         rec.u_ff[:] = u_ff_all[:n]
     except BaseException:
+        close_plant(plant)
         controller.close()
         raise
     crash_reason = ""
@@ -113,12 +142,14 @@ def run(
         )
         controller.attach_estimator(estimator)
         sensor = Sensor(scenario.sensors, scenario.sim.physics_hz, scenario.sensor_faults())
-        sim = scenario.build_sim()
+        sim: Plant = scenario.build_sim() if plant is None else plant
     except BaseException:
+        close_plant(plant)
         controller.close()
         raise
+    plant_label = plant_name(sim)
     try:
-        x = sim.reset(scenario.seed, x0)
+        x = check_state(sim.reset(scenario.seed, x0), f"plant {plant_label}'s reset state")
         sensor.reset(np.random.default_rng(sensor_seed(scenario.seed)), 0.0, x)
         estimator.reset(0.0, x)
         x_hat = _timed_estimate(estimator, sensor, 0.0, rec, 0)
@@ -144,9 +175,30 @@ def run(
                     break
                 rec.step_time_s[k] = time.perf_counter() - tic
                 estimator.command(t, u)
-                x_next, info = sim.step(u)
-                for i, x_sub in enumerate(info.states):
-                    sensor.sample(t + (i + 1) * h, x_sub)
+                try:
+                    x_next, info = read_step(sim.step(u), scenario.sim.substeps)
+                except InputError as err:
+                    crash_reason = (
+                        f"plant {plant_label} returned an invalid step at t = {t:.3f} s: {err}"
+                    )
+                    log.error("%s", crash_reason)
+                    break
+                except Exception as err:  # as for the controller: the log so far is kept
+                    crash_reason = f"plant {plant_label} failed: {type(err).__name__}: {err}"
+                    log.exception("t = %.3f s: %s", t, crash_reason)
+                    break
+                if not info.crashed:  # the scenario's limits, on any plant
+                    info.crash_reason = limit_crash(
+                        info.states, t, h, scenario.sim.floor_z, scenario.sim.max_tilt_deg
+                    )
+                    info.crashed = bool(info.crash_reason)
+                try:
+                    for i, x_sub in enumerate(info.states):
+                        sensor.sample(t + (i + 1) * h, x_sub)
+                except InputError:
+                    if not info.crashed:
+                        raise
+                    # A crashed plant's last states need not be numbers: measured up to there.
                 x_hat_next = _timed_estimate(estimator, sensor, (k + 1) * dt, rec, k + 1)
                 truth = Truth(x, x_next, info.external_force)
                 transition = Transition(t, x_hat, np.asarray(u, float), x_hat_next,
@@ -197,8 +249,10 @@ def run(
         if sensor.faults:
             summary |= {f"sensor_{key}": n for key, n in sensor.fault_counts.items()}
     finally:
-        sim.close()
-        controller.close()
+        try:
+            close_plant(sim)
+        finally:
+            controller.close()
     _log_fallbacks(scenario.name, controller.name, summary)
     result = rec.finish(
         scenario=scenario.name,
@@ -217,6 +271,18 @@ def run(
     if interrupted is not None:
         raise Interrupted.carrying(interrupted, result) from interrupted
     return result
+
+
+def plant_record(plant: Plant | None) -> dict[str, Any]:
+    """The provenance's ``plant``: its type and whether the scenario built it (PyBullet).
+
+    ``{"type": "mpc_pinn.world.simulator.QuadSim", "source": "scenario"}`` for the scenario's
+    own plant; ``{"type": "module.QualName", "source": "caller"}`` for a plant given to
+    :func:`run`, whose flight is then not a flight of the scenario's PyBullet world.
+    """
+    if plant is None:
+        return {"type": "mpc_pinn.world.simulator.QuadSim", "source": "scenario"}
+    return {"type": plant_name(plant), "source": "caller"}
 
 
 def estimator_config(scenario: Scenario) -> EstimatorConfig:
