@@ -160,7 +160,7 @@ def read_step(result: Any, substeps: int) -> tuple[np.ndarray, PlantStep]:
     x_next, report = result
     crashed = bool(getattr(report, "crashed", False))
     reason = str(getattr(report, "crash_reason", "") or "")
-    x_next = np.asarray(x_next, dtype=float)
+    x_next = _floats(x_next, "next state")
     if x_next.shape != (NX,):
         raise InputError(f"next state must have shape ({NX},), got {x_next.shape}")
     if not hasattr(report, "states"):
@@ -168,9 +168,9 @@ def read_step(result: Any, substeps: int) -> tuple[np.ndarray, PlantStep]:
             f"the step's report ({type(report).__name__}) has no `states`: the 13-state after "
             f"each physics step, shape ({substeps}, {NX})"
         )
-    states = np.asarray(report.states, dtype=float)
-    rows_ok = 1 <= states.shape[0] <= substeps if crashed else states.shape[0] == substeps
-    if states.ndim != 2 or states.shape[1] != NX or not rows_ok:
+    states = _floats(report.states, "states")
+    rows = states.shape[0] if states.ndim == 2 and states.shape[1] == NX else -1
+    if not (1 <= rows <= substeps if crashed else rows == substeps):
         raise InputError(
             f"states must have shape ({substeps}, {NX}): the state after each of the control "
             f"period's {substeps} physics steps, got {states.shape}"
@@ -235,11 +235,18 @@ def _check_rows(states: np.ndarray) -> None:
         )
 
 
+def _floats(value: Any, what: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{what} must be numbers, got {type(value).__name__}: {err}") from None
+
+
 def _optional(report: Any, name: str, n: int) -> np.ndarray:
     value = getattr(report, name, None)
     if value is None:
         return _unknown(n)
-    arr = np.asarray(value, dtype=float)
+    arr = _floats(value, f"the report's {name}")
     if arr.shape != (n,):
         raise InputError(f"the report's {name} must have shape ({n},), got {arr.shape}")
     return arr
