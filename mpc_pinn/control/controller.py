@@ -191,6 +191,13 @@ class Controller(ABC):
         """Diagnostics against the truth the runner should feed (default: none)."""
         return []
 
+    def provenance(self) -> dict[str, Any]:
+        """What the flight's provenance should record of the controller's parts (default: none).
+
+        Called once, when the flight starts (a learned model's checkpoint, for one).
+        """
+        return {}
+
     def step_info(self) -> dict[str, float]:
         """Numbers about the last ``step`` to log (same keys every step)."""
         return {}

@@ -483,6 +483,10 @@ class MPCController(Controller):
         """The learned part's diagnostics against the truth, if any."""
         return self.learned.probes() if self.learned is not None else []
 
+    def provenance(self) -> dict[str, Any]:
+        """The learned part's record (its checkpoint), if any."""
+        return self.learned.provenance() if self.learned is not None else {}
+
     def _linearisation_points(
         self, z: np.ndarray, x_ref: np.ndarray, u_ff: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

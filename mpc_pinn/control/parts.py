@@ -354,6 +354,10 @@ class LearnedPart(Protocol):
         """Diagnostics the runner feeds with the truth (never the controller)."""
         ...
 
+    def provenance(self) -> dict[str, Any]:
+        """What the flight's provenance records of the learned model (its checkpoint)."""
+        ...
+
     def close(self) -> None:
         """Stop any worker."""
         ...

@@ -106,14 +106,13 @@ def run(
         close_plant(plant)
         raise
     try:  # from here on an error stops the controller's workers before it propagates
-        learned = getattr(controller, "learned", None)  # a learned part records its checkpoint
         record = provenance(
             scenario=scenario,
             controller=controller.name,
             controller_config=controller.settings,
             wall_clock=wall_clock(controller.settings),
             plant=plant_record(plant),
-            **(learned.provenance() if hasattr(learned, "provenance") else {}),
+            **controller.provenance(),
         )
         x0 = initial_state(scenario, params)
         info_keys = tuple(controller.step_info())
