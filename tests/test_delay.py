@@ -132,3 +132,23 @@ def test_told_one_period_of_delay_dob_flies_where_untold_it_tips_over() -> None:
         overrides={"actuator.identify": False},
     )
     assert blind.crashed
+
+
+def test_told_two_periods_of_delay_the_pid_flies_where_untold_it_tips_over() -> None:
+    """lemniscate_real with 10 physics steps of delay, seed 1, 4 s (untold: a crash at 1.8 s)."""
+    told = mp.fly(_delayed("lemniscate_real", 10, True), "pid", seed=1, duration_s=4.0)
+    assert not told.crashed, told.crash_reason
+    assert told.summary()["pos_rmse_m"] < 0.05
+    untold = mp.fly(_delayed("lemniscate_real", 10, False), "pid", seed=1, duration_s=4.0)
+    assert untold.crashed
+
+
+def test_the_mpcs_fallback_pid_knows_the_commands_the_mpc_sent() -> None:
+    ctrl = _controller(5 * H)
+    x = make_state(pos=np.array([0.0, 0.0, 1.0]))
+    ctrl.reset(0.0, x)
+    sent = [ctrl.step(k * DT, x) for k in range(3)]
+    pid_delay = ctrl._fallback_pid.delay
+    assert pid_delay is not None
+    np.testing.assert_array_equal(pid_delay.ahead()[-1][0], sent[-1])
+    ctrl.close()

@@ -15,12 +15,17 @@ the step's outcome, not u_k.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 
 import numpy as np
 
+from mpc_pinn.control.prediction import NominalModel
 from mpc_pinn.errors import ConfigError
+from mpc_pinn.vehicle.motors import MotorLag
+from mpc_pinn.vehicle.params import CrazyflieParams
+from mpc_pinn.vehicle.state import NX
 
 #: Slack on D / h being a whole number of physics steps (0.0208 s is 5 steps of 1/240 s).
 _STEP_TOL = 0.05
@@ -104,3 +109,52 @@ class CommandDelay:
         if len(segments) == 1:
             return segments[0][0]
         return sum(u * steps for u, steps in segments) / self.substeps
+
+
+class Stretches:
+    """The nominal rigid body (and motors) over a stretch of physics steps under one command.
+
+    What a controller told a delay predicts the commands in flight with, where its own model
+    does not (a stretch shorter than its period, or a controller without a model).
+
+    Args:
+        params: Nominal vehicle parameters (``motor_tau_s`` > 0 adds the motors).
+        dt: Control period, s.
+        substeps: Physics steps per control period.
+    """
+
+    def __init__(self, params: CrazyflieParams, dt: float, substeps: int) -> None:
+        self.h = dt / substeps
+        self.tau_s = params.motor_tau_s
+        self._rigid = dataclasses.replace(params, motor_tau_s=0.0, command_delay_s=0.0)
+        self._models: dict[int, NominalModel] = {}
+        self._lags: dict[int, MotorLag] = {}
+
+    def set_motor_tau(self, tau_s: float) -> None:
+        """Predict the motors with the time constant ``tau_s`` (s) from now on (identified)."""
+        if tau_s != self.tau_s:
+            self.tau_s = tau_s
+            self._lags.clear()
+
+    def lag(self, steps: int) -> MotorLag:
+        """The motor lag over ``steps`` physics steps."""
+        if steps not in self._lags:
+            self._lags[steps] = MotorLag(self.tau_s, steps * self.h, steps)
+        return self._lags[steps]
+
+    def step(
+        self, z: np.ndarray, u: np.ndarray, steps: int, accel: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``z`` (13, or 17 with the motor thrusts) after ``steps`` physics steps under ``u``.
+
+        ``accel``: an external acceleration held over them (m/s², world).
+        """
+        if steps not in self._models:
+            self._models[steps] = NominalModel(
+                self._rigid, steps * self.h, "plant", steps, horizon=1, jit=False
+            )
+        model = self._models[steps]
+        if z.shape[0] == NX:
+            return model.step(z, u, accel)
+        lag, f = self.lag(steps), z[NX:]
+        return np.concatenate((model.step(z[:NX], lag.mean(f, u), accel), lag.end(f, u)))

@@ -38,7 +38,7 @@ import numpy as np
 
 from mpc_pinn.control.actuator import ActuatorConfig, MotorLagIdentifier
 from mpc_pinn.control.controller import Controller, Probe, ReferenceWindow, Transition
-from mpc_pinn.control.delay import CommandDelay
+from mpc_pinn.control.delay import CommandDelay, Stretches
 from mpc_pinn.control.estimator import Estimator, EstimatorConfig
 from mpc_pinn.control.parts import (
     DisturbancePart,
@@ -247,7 +247,7 @@ class MPCController(Controller):
         self._estimator: Estimator | None = None
         #: The told command delay's commands in flight (None without one).
         self.delay: CommandDelay | None = None
-        self._partial: dict[int, tuple[NominalModel, MotorLag | None]] = {}
+        self._stretches = Stretches(params, dt, c.model_substeps)
         if params.command_delay_s > 0:
             self.delay = CommandDelay(
                 params.command_delay_s, dt, c.model_substeps, params.hover_input()
@@ -355,13 +355,15 @@ class MPCController(Controller):
         else:
             u = self._fallback(t, x, sol)
         self._u_prev = u
+        if self._info["fallback"] != FALLBACK_PID:  # the PID took its own command
+            self._fallback_pid.sent(u)
         acting = u
         if self.delay is not None:
             self.delay.push(u)
             acting = self.delay.effective()
             if self.motor is not None:
                 self.motor.advance_segments(
-                    [(v, self._partial_model(k)[1]) for v, k in self.delay.acting()]
+                    [(v, self._stretches.lag(k)) for v, k in self.delay.acting()]
                 )
         elif self.motor is not None:
             self.motor.advance(u)
@@ -384,24 +386,9 @@ class MPCController(Controller):
         for u, steps in self.delay.ahead():
             if steps == self.delay.substeps:
                 z = self.model.step(z, u) + shift
-                continue
-            model, lag = self._partial_model(steps)
-            if lag is None:
-                z = model.step(z, u, d)
             else:
-                f = z[NX:]
-                z = np.concatenate((model.step(z[:NX], lag.mean(f, u), d), lag.end(f, u)))
+                z = self._stretches.step(z, u, steps, d)
         return z
-
-    def _partial_model(self, steps: int) -> tuple[NominalModel, MotorLag | None]:
-        """The nominal model and motor lag over ``steps`` physics steps (cached)."""
-        if steps not in self._partial:
-            h = self.dt / self.config.model_substeps
-            rigid = rigid_params(self.params)
-            model = NominalModel(rigid, steps * h, "plant", steps, horizon=1, jit=False)
-            lag = motor_lag(self.params, steps * h, steps) if self.motor is not None else None
-            self._partial[steps] = (model, lag)
-        return self._partial[steps]
 
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the estimator to hand it the model's correction (``estimator_model``).
@@ -470,9 +457,8 @@ class MPCController(Controller):
             lag = MotorLag(tau_s, self.dt, self.config.model_substeps)
             self.model.set_lag(lag)
             self.motor.lag = lag
-            if self._fallback_pid.motor is not None:
-                self._fallback_pid.motor.lag = lag
-            self._partial.clear()
+            self._fallback_pid.set_motor_tau(tau_s)
+            self._stretches.set_motor_tau(tau_s)
             log.info("%s: motor time constant %.1f ms from the body rates", self.name, 1e3 * tau_s)
         if thrust is not None:
             self.motor.set(thrust)

@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mpc_pinn.control.controller import Controller, ReferenceWindow
+from mpc_pinn.control.delay import CommandDelay, Stretches
 from mpc_pinn.control.prediction import MotorEstimate
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.motors import MotorLag
@@ -126,9 +127,14 @@ class PIDController(Controller):
         self._ref = ReferenceWindow(trajectory, params, dt)
         #: The open-loop motor-thrust estimate (None without a nominal motor lag).
         self.motor: MotorEstimate | None = None
+        substeps = max(1, round(dt / _PHYSICS_DT))
         if params.motor_tau_s > 0:
-            substeps = max(1, round(dt / _PHYSICS_DT))
             self.motor = MotorEstimate(MotorLag(params.motor_tau_s, dt, substeps), params)
+        #: The told command delay's commands in flight (None without one).
+        self.delay: CommandDelay | None = None
+        self._stretches = Stretches(params, dt, substeps)
+        if params.command_delay_s > 0:
+            self.delay = CommandDelay(params.command_delay_s, dt, substeps, params.hover_input())
 
     def reset(self, t0: float, x0: np.ndarray) -> None:
         """Zero the integrator (and the motor estimate: hover thrust)."""
@@ -136,10 +142,30 @@ class PIDController(Controller):
         self._saturated = 0
         if self.motor is not None:
             self.motor.reset()
+        if self.delay is not None:
+            self.delay.reset()
+
+    def set_motor_tau(self, tau_s: float) -> None:
+        """Invert (and predict) the motor lag of the time constant ``tau_s`` (s) from now on."""
+        if self.motor is not None:
+            self.motor.lag = MotorLag(tau_s, self.dt, self.motor.lag.substeps)
+            self._stretches.set_motor_tau(tau_s)
 
     def step(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Motor thrusts (N) for state ``x`` at time ``t`` (s)."""
+        """Motor thrusts (N) for state ``x`` at time ``t`` (s).
+
+        Told a command delay D, the law acts on the state at t + D predicted over the commands
+        in flight (the nominal model), against the reference then, and inverts the motor lag
+        from the motor thrusts predicted for then.
+        """
         p = self.params
+        f_hat = None if self.motor is None else self.motor.thrust
+        if self.delay is not None:
+            z = x if f_hat is None else np.concatenate((x, f_hat))
+            for u_sent, steps in self.delay.ahead():
+                z = self._stretches.step(z, u_sent, steps)
+            x, t = z[:13], t + self.delay.delay_s
+            f_hat = None if f_hat is None else z[13:]
         flat = self.trajectory.flat(t)
         x_ref = self._ref.window(t, 1)[0][0]
         e_p = x_ref[POS] - x[POS]
@@ -162,14 +188,26 @@ class PIDController(Controller):
         e_w = w - rot.T @ rot_d @ w_d
         torque = self._inertia * (-self._kr * e_r - self._kw * e_w) + np.cross(w, self._inertia * w)
         u = self._mix_inv @ np.concatenate([[thrust], torque])
-        if self.motor is not None:
-            f_hat = self.motor.thrust
+        if self.motor is not None and f_hat is not None:
             u = f_hat + (u - f_hat) / self.motor.lag.alpha
         u_clip = np.clip(u, 0.0, p.max_thrust)
         self._saturated += int(np.any(u_clip != u))
-        if self.motor is not None:
-            self.motor.advance(u_clip)
+        self.sent(u_clip)
         return u_clip
+
+    def sent(self, u: np.ndarray) -> None:
+        """The command ``u`` (N) went to the motors this period: the estimates take it.
+
+        Sent by this law, or by the MPC whose fallback it is.
+        """
+        if self.delay is not None:
+            self.delay.push(u)
+            if self.motor is not None:
+                self.motor.advance_segments(
+                    [(v, self._stretches.lag(k)) for v, k in self.delay.acting()]
+                )
+        elif self.motor is not None:
+            self.motor.advance(u)
 
     def summary(self) -> dict[str, Any]:
         """Steps whose mixer output had to be clipped to [0, F_max]."""
