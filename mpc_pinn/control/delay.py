@@ -143,11 +143,16 @@ class Stretches:
         return self._lags[steps]
 
     def step(
-        self, z: np.ndarray, u: np.ndarray, steps: int, accel: np.ndarray | None = None
+        self,
+        z: np.ndarray,
+        u: np.ndarray,
+        steps: int,
+        accel: np.ndarray | None = None,
+        alpha: np.ndarray | None = None,
     ) -> np.ndarray:
         """``z`` (13, or 17 with the motor thrusts) after ``steps`` physics steps under ``u``.
 
-        ``accel``: an external acceleration held over them (m/s², world).
+        ``accel`` (m/s², world) and ``alpha`` (rad/s², body): accelerations held over them.
         """
         if steps not in self._models:
             self._models[steps] = NominalModel(
@@ -155,6 +160,6 @@ class Stretches:
             )
         model = self._models[steps]
         if z.shape[0] == NX:
-            return model.step(z, u, accel)
+            return model.step(z, u, accel, alpha)
         lag, f = self.lag(steps), z[NX:]
-        return np.concatenate((model.step(z[:NX], lag.mean(f, u), accel), lag.end(f, u)))
+        return np.concatenate((model.step(z[:NX], lag.mean(f, u), accel, alpha), lag.end(f, u)))

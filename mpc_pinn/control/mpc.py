@@ -53,13 +53,14 @@ from mpc_pinn.control.prediction import (
     MotorStateModel,
     NominalModel,
     PredictionModel,
+    rate_disturbance_matrix,
     with_motor_states,
 )
 from mpc_pinn.control.qp import LTVQP, MPCConfig, QPSolution
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.motors import MotorLag
 from mpc_pinn.vehicle.params import CrazyflieParams
-from mpc_pinn.vehicle.state import NU, NX
+from mpc_pinn.vehicle.state import NU, NX, QUAT
 from mpc_pinn.world.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
@@ -255,7 +256,8 @@ class MPCController(Controller):
         self._fallback_pid = PIDController(trajectory, params, dt)
         self._ref = ReferenceWindow(trajectory, params, dt)
         self._e = np.asarray(self.model.disturbance_matrix)
-        self.disturbance_part.bind(self._e, dt, params.mass, self.name)
+        self._e_rate = rate_disturbance_matrix(self.model)
+        self.disturbance_part.bind(self._e, dt, params.mass, self.name, self._e_rate)
         self._info = {
             "lin_ms": 0.0, "qp_ms": 0.0, "qp_iter": 0.0, "qp_ok": 1.0, "fallback": 0.0,
         }  # fmt: skip
@@ -336,7 +338,7 @@ class MPCController(Controller):
             z = self.through_delay(z)
         xs_lin, us_lin = self._linearisation_points(z, x_ref, u_ff)
         a, b, c = self.model.linearize(xs_lin, us_lin)
-        c = c + self._e @ self.disturbance()
+        c = c + self._shift()
         lin_s = time.perf_counter() - tic
         fault = linearisation_fault(a, b, c)
         if fault is None:
@@ -381,14 +383,18 @@ class MPCController(Controller):
         correction, defined per period, is left out of it).
         """
         assert self.delay is not None
-        d = self.disturbance()
-        shift = self._e @ d
+        d, alpha = self.disturbance(), self.disturbance_part.rate_estimate()
+        shift = self._shift()
         for u, steps in self.delay.ahead():
             if steps == self.delay.substeps:
                 z = self.model.step(z, u) + shift
             else:
-                z = self._stretches.step(z, u, steps, d)
+                z = self._stretches.step(z, u, steps, d, alpha)
         return z
+
+    def _shift(self) -> np.ndarray:
+        """E d̂ + E_α d̂_α: what the assumed disturbance adds to each predicted step (nx,)."""
+        return self._e @ self.disturbance() + self._e_rate @ self.disturbance_part.rate_estimate()
 
     def attach_estimator(self, estimator: Estimator) -> None:
         """Keep the estimator to hand it the model's correction (``estimator_model``).
@@ -413,7 +419,8 @@ class MPCController(Controller):
             assumed disturbance (where the estimator does not hold it itself), plus the learned
             model's change.
         """
-        accel, alpha = self.disturbance_part.estimator_share(), np.zeros(3)
+        accel = self.disturbance_part.estimator_share()
+        alpha = self.disturbance_part.rate_estimate().copy()
         if self.learned is None:
             return accel, alpha
         d_accel, d_alpha = self.learned.correction(x, u)
@@ -432,7 +439,8 @@ class MPCController(Controller):
             self.learned.judge(transition)
             share = None
             if getattr(self.settings, "observer_in_target", False):
-                share = self._e[:NX] @ self.disturbance()
+                share = self._shift()[:NX]
+                share[QUAT] = 0.0  # the target stays a unit quaternion (E_α turns it a little)
             sample = self.learned.sample(transition, share)
         self.disturbance_part.observe(transition, self.predict_transition)
         self._info |= self.disturbance_part.info()

@@ -29,7 +29,7 @@ import numpy as np
 
 from mpc_pinn.errors import ConfigError, MpcPinnError
 from mpc_pinn.tables import Word
-from mpc_pinn.vehicle.state import NX, VEL
+from mpc_pinn.vehicle.state import NX, OMEGA, VEL
 
 if TYPE_CHECKING:
     from mpc_pinn.control.controller import Transition
@@ -70,13 +70,19 @@ class ObserverConfig:
 
     Attributes:
         gain: Observer gain L per step, in (0, 1]: d̂ ← (1 − L) d̂ + L a_resid.
+        rate_gain: Gain of the same law on the body rates, in [0, 1]: an angular acceleration
+            d̂_α (an unmodelled torque, a motor losing thrust) from the rates' residual;
+            0: none estimated.
     """
 
     gain: float = DEFAULT_OBSERVER_GAIN
+    rate_gain: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gain) and 0 < self.gain <= 1):
             raise ConfigError(f"ObserverConfig.gain must be in (0, 1], got {self.gain!r}")
+        if not (math.isfinite(self.rate_gain) and 0 <= self.rate_gain <= 1):
+            raise ConfigError(f"ObserverConfig.rate_gain must be in [0, 1], got {self.rate_gain!r}")
 
 
 @dataclass(frozen=True)
@@ -109,9 +115,15 @@ class DisturbancePart:
     #: The part reads the plant's true states (``Transition.truth``): only the oracle may.
     needs_truth: ClassVar[bool] = False
 
-    def bind(self, e: np.ndarray, dt: float, mass: float, owner: str) -> None:
-        """Take the model's E (nx, 3), the control period (s), the mass (kg), the owner's name."""
+    def bind(
+        self, e: np.ndarray, dt: float, mass: float, owner: str, e_rate: np.ndarray | None = None
+    ) -> None:
+        """Take the model's E (nx, 3), the control period (s), the mass (kg), the owner's name.
+
+        And its E_α (nx, 3) of an angular acceleration (zeros if not given).
+        """
         self.e, self.dt, self.mass, self.owner = np.asarray(e), dt, mass, owner
+        self.e_rate = np.zeros_like(self.e) if e_rate is None else np.asarray(e_rate)
 
     def estimator_config(self, config: EstimatorConfig) -> EstimatorConfig:
         """The estimator the controller flies with, given the scenario's (default: that one)."""
@@ -131,6 +143,10 @@ class DisturbancePart:
 
     def estimate(self) -> np.ndarray:
         """d̂, m/s² (3,)."""
+        return np.zeros(3)
+
+    def rate_estimate(self) -> np.ndarray:
+        """d̂_α, the angular acceleration assumed (body, rad/s², (3,)); default none."""
         return np.zeros(3)
 
     def estimator_share(self) -> np.ndarray:
@@ -164,26 +180,40 @@ class Observer(DisturbancePart):
 
     def __init__(self, config: ObserverConfig) -> None:
         self.gain = config.gain
+        self.rate_gain = config.rate_gain
         self._d_hat = np.zeros(3)
+        self._alpha_hat = np.zeros(3)
 
     def reset(self) -> None:
-        """Zero d̂."""
+        """Zero d̂ and d̂_α."""
         self._d_hat = np.zeros(3)
+        self._alpha_hat = np.zeros(3)
 
     def estimate(self) -> np.ndarray:
         """d̂, m/s²."""
         return self._d_hat
 
+    def rate_estimate(self) -> np.ndarray:
+        """d̂_α, rad/s² (zero with ``rate_gain`` 0)."""
+        return self._alpha_hat
+
     def observe(self, transition: Transition, predict: Predictor) -> None:
-        """Update d̂ from the measured velocity (the true force is not read)."""
-        pred = predict(transition) + self.e[:NX] @ self._d_hat
+        """Update d̂ (and d̂_α) from the measured velocity and rates (the truth is not read)."""
+        pred = predict(transition) + self.e[:NX] @ self._d_hat + self.e_rate[:NX] @ self._alpha_hat
         innovation = transition.x_next[VEL] - pred[VEL]
         self._d_hat = self._d_hat + self.gain * innovation / self.dt
+        if self.rate_gain:
+            rates = transition.x_next[OMEGA] - pred[OMEGA]
+            self._alpha_hat = self._alpha_hat + self.rate_gain * rates / self.dt
 
     def info(self) -> dict[str, float]:
-        """d̂ per axis, m/s²."""
+        """d̂ per axis, m/s² (and d̂_α per body axis, rad/s², where it is estimated)."""
         d = self._d_hat
-        return {"d_hat_x": d[0], "d_hat_y": d[1], "d_hat_z": d[2]}
+        out = {"d_hat_x": d[0], "d_hat_y": d[1], "d_hat_z": d[2]}
+        if self.rate_gain:
+            a = self._alpha_hat
+            out |= {"alpha_hat_x": a[0], "alpha_hat_y": a[1], "alpha_hat_z": a[2]}
+        return out
 
 
 class KalmanDisturbance(DisturbancePart):

@@ -3,7 +3,10 @@
 A model predicts the next state over one control period and linearises that prediction along a
 horizon: ``x_{k+1} ≈ A_k x_k + B_k u_k + c_k``. External accelerations (a disturbance estimate,
 or the oracle's true unmodelled acceleration) enter affinely through :attr:`disturbance_matrix`
-``E`` (nx × 3): ``x_{k+1} += E d``; the MPC adds it to ``c_k``.
+``E`` (nx × 3): ``x_{k+1} += E d``; the MPC adds it to ``c_k``. An angular acceleration (an
+unmodelled torque: a motor losing thrust) enters the same way through a model's
+``rate_disturbance_matrix`` (nx × 3, body rad/s²), where it has one (a model without it is
+told none).
 
 A model's state has ``nx`` entries: the 13 of the rigid body, or 17 for a model with motor
 states (:class:`MotorStateModel`: the actual thrusts after the 13). Its input is always the
@@ -101,26 +104,31 @@ class NominalModel:
         x = ca.SX.sym("x", NX)
         u = ca.SX.sym("u", NU)
         d = ca.SX.sym("d", 3)
-        xd = self._discrete(x, u, d)
-        self._step = FastFunction(ca.Function("step", [x, u, d], [xd]))
+        r = ca.SX.sym("r", 3)
+        xd = self._discrete(x, u, d, r)
+        self._step = FastFunction(ca.Function("step", [x, u, d, r], [xd]))
         a_mat, b_mat = ca.jacobian(xd, x), ca.jacobian(xd, u)
         c_vec = xd - ca.mtimes(a_mat, x) - ca.mtimes(b_mat, u)
         zero = ca.DM.zeros(3)
-        lin_out = ca.substitute([a_mat, b_mat, c_vec], [d], [zero])
+        lin_out = ca.substitute([a_mat, b_mat, c_vec], [d, r], [zero, zero])
         lin = ca.Function("lin", [x, u], [ca.densify(e) for e in lin_out])
         self._lin1 = compile_function(lin, jit)
         self._lin_maps: dict[int, FastFunction] = {}
         self._zero3 = np.zeros(3)
         self._linearize_fn(horizon)
         # E is exactly constant: d enters the velocity update linearly and nothing else.
-        e_fn = ca.Function("E", [x, u, d], [ca.jacobian(xd, d)])
-        self._dist = np.asarray(e_fn(np.r_[0, 0, 1, 1, np.zeros(9)], params.hover_input(), zero))
+        e_fn = ca.Function("E", [x, u, d, r], [ca.jacobian(xd, d), ca.jacobian(xd, r)])
+        at = (np.r_[0, 0, 1, 1, np.zeros(9)], params.hover_input(), zero, zero)
+        self._dist, self._rate_dist = (np.asarray(e) for e in e_fn(*at))
         self._dist.setflags(write=False)
+        # Not exactly constant (an angular acceleration turns the attitude, which the thrust
+        # follows), so the MPC's stages take it at hover: the part that moves the rates.
+        self._rate_dist.setflags(write=False)
 
-    def _discrete(self, x: ca.SX, u: ca.SX, d: ca.SX) -> ca.SX:
+    def _discrete(self, x: ca.SX, u: ca.SX, d: ca.SX, r: ca.SX) -> ca.SX:
         if self.integrator is Integrator.PLANT:
-            return ca_plant(x, u, self.params, self.dt, self.substeps, accel=d)
-        return ca_rk4(x, u, self.params, self.dt, accel=d)
+            return ca_plant(x, u, self.params, self.dt, self.substeps, accel=d, alpha=r)
+        return ca_rk4(x, u, self.params, self.dt, accel=d, alpha=r)
 
     def _linearize_fn(self, n: int) -> FastFunction:
         if n not in self._lin_maps:
@@ -132,10 +140,25 @@ class NominalModel:
         """E (13, 3): next-state change per m/s² of constant external acceleration."""
         return self._dist
 
-    def step(self, x: np.ndarray, u: np.ndarray, accel: np.ndarray | None = None) -> np.ndarray:
-        """Next state from ``x`` (13,), thrusts ``u`` (4,, N) and external acceleration (m/s²)."""
+    @property
+    def rate_disturbance_matrix(self) -> np.ndarray:
+        """E_α (13, 3): next-state change per rad/s² of angular acceleration (body), at hover."""
+        return self._rate_dist
+
+    def step(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        accel: np.ndarray | None = None,
+        alpha: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Next state from ``x`` (13,), thrusts ``u`` (4,, N) and external accelerations.
+
+        ``accel`` (world, m/s²) and ``alpha`` (body, rad/s²) held over the period.
+        """
         d = self._zero3 if accel is None else accel
-        return self._step(x, u, d)[0]
+        r = self._zero3 if alpha is None else alpha
+        return self._step(x, u, d, r)[0]
 
     def linearize(
         self, xs: np.ndarray, us: np.ndarray
@@ -197,10 +220,11 @@ class MotorStateModel:
                 f"motor thrusts at the period's start; {type(base).__name__} takes {base_nu}"
             )
         self._context = base_nu == 2 * NU
-        dist = np.zeros((NX_MOTOR, 3))
-        dist[:NX] = base.disturbance_matrix
-        dist.setflags(write=False)
-        self._dist = dist
+        self._dist, self._rate_dist = np.zeros((NX_MOTOR, 3)), np.zeros((NX_MOTOR, 3))
+        self._dist[:NX] = base.disturbance_matrix
+        self._rate_dist[:NX] = rate_disturbance_matrix(base)
+        self._dist.setflags(write=False)
+        self._rate_dist.setflags(write=False)
         self._keep_end = (1.0 - lag.alpha) * np.eye(NU)  # ∂f⁺/∂f
         self._gain_end = lag.alpha * np.eye(NU)  # ∂f⁺/∂u
 
@@ -216,6 +240,11 @@ class MotorStateModel:
     def disturbance_matrix(self) -> np.ndarray:
         """E (17, 3): the base model's E; an acceleration does not move the motors."""
         return self._dist
+
+    @property
+    def rate_disturbance_matrix(self) -> np.ndarray:
+        """E_α (17, 3): the base model's; an angular acceleration does not move the motors."""
+        return self._rate_dist
 
     @property
     def jacobian_pattern(self) -> tuple[np.ndarray, np.ndarray]:
@@ -268,6 +297,12 @@ class MotorStateModel:
         """
         mean = self.lag.mean(f, u)
         return np.concatenate((mean, f), axis=-1) if self._context else mean
+
+
+def rate_disturbance_matrix(model: PredictionModel) -> np.ndarray:
+    """``model``'s E_α (nx, 3), or zeros for a model that has none (told no torque)."""
+    e = getattr(model, "rate_disturbance_matrix", None)
+    return np.zeros((model.nx, 3)) if e is None else np.asarray(e)
 
 
 def with_motor_states(model: PredictionModel, lag: MotorLag | None) -> PredictionModel:

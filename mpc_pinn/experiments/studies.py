@@ -284,13 +284,25 @@ def ablation_variants() -> list[Variant]:
 TUNING_GAINS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 #: Random-walk intensities (m/s² per √s) tried for ``offset-free``'s disturbance states.
 TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+#: The observer's gain on the body rates (an angular-acceleration estimate), with ``gain`` as
+#: the scenario sets it.
+TUNING_RATE_GAINS = (0.02, 0.05, 0.1, 0.2, 0.3)
 
 
 def observer_variants(
-    gains: Sequence[float] = TUNING_GAINS, walks: Sequence[float] = TUNING_WALKS
+    gains: Sequence[float] = TUNING_GAINS,
+    walks: Sequence[float] = TUNING_WALKS,
+    rate_gains: Sequence[float] = TUNING_RATE_GAINS,
 ) -> list[Variant]:
-    """``dob``'s observer gain and ``offset-free``'s random walk, each over its grid."""
+    """``dob``'s observer gain and rate gain, ``offset-free``'s random walk, each over its grid.
+
+    One setting varies at a time, the others as the scenario sets them.
+    """
     out = [Variant(f"dob gain={g:g}", "dob", {"observer.gain": g}, {"gain": g}) for g in gains]
+    out += [
+        Variant(f"dob rate_gain={r:g}", "dob", {"observer.rate_gain": r}, {"rate_gain": r})
+        for r in rate_gains
+    ]
     out += [
         Variant(
             f"offset-free walk={w:g}",

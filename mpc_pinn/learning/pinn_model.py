@@ -375,6 +375,11 @@ class PINNModel:
         """E (13, 3) of the nominal model: a constant acceleration's effect on the next state."""
         return self.nominal.disturbance_matrix
 
+    @property
+    def rate_disturbance_matrix(self) -> np.ndarray:
+        """E_α (13, 3) of the nominal model: an angular acceleration's effect on the next state."""
+        return self.nominal.rate_disturbance_matrix
+
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next state (13,) from ``x`` (13,) and ``u`` (:attr:`nu`,); as :meth:`PINN.forward`.
 

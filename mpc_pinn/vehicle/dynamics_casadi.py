@@ -70,8 +70,18 @@ def ca_quat_exp(phi: ca.SX) -> ca.SX:
     return ca.vertcat(ca.cos(theta / 2), half_sinc * phi)
 
 
-def ca_continuous(x: ca.SX, u: ca.SX, params: CrazyflieParams, accel: ca.SX | None = None) -> ca.SX:
-    """Continuous dynamics ẋ = f̄(x, u) (+ external acceleration ``accel`` on v̇, m/s²)."""
+def ca_continuous(
+    x: ca.SX,
+    u: ca.SX,
+    params: CrazyflieParams,
+    accel: ca.SX | None = None,
+    alpha: ca.SX | None = None,
+) -> ca.SX:
+    """Continuous dynamics ẋ = f̄(x, u).
+
+    Plus an external acceleration ``accel`` on v̇ (world, m/s²) and an angular one ``alpha`` on
+    ω̇ (body, rad/s²: an unmodelled torque over the inertia).
+    """
     q, v, w = x[3:7], x[7:10], x[10:13]
     wrench = ca.mtimes(ca.DM(params.mixing_matrix), u)
     thrust, torque = wrench[0], wrench[1:4]
@@ -84,17 +94,24 @@ def ca_continuous(x: ca.SX, u: ca.SX, params: CrazyflieParams, accel: ca.SX | No
     w_dot = ca.mtimes(jinv, torque - ca.cross(w, ca.mtimes(jm, w)))
     if accel is not None:
         v_dot = v_dot + accel
+    if alpha is not None:
+        w_dot = w_dot + alpha
     return ca.vertcat(v, q_dot, v_dot, w_dot)
 
 
 def ca_rk4(
-    x: ca.SX, u: ca.SX, params: CrazyflieParams, dt: float, accel: ca.SX | None = None
+    x: ca.SX,
+    u: ca.SX,
+    params: CrazyflieParams,
+    dt: float,
+    accel: ca.SX | None = None,
+    alpha: ca.SX | None = None,
 ) -> ca.SX:
-    """One RK4 step of length ``dt`` (s), quaternion renormalised; ``accel`` held (m/s²)."""
-    k1 = ca_continuous(x, u, params, accel)
-    k2 = ca_continuous(x + dt / 2 * k1, u, params, accel)
-    k3 = ca_continuous(x + dt / 2 * k2, u, params, accel)
-    k4 = ca_continuous(x + dt * k3, u, params, accel)
+    """One RK4 step of length ``dt`` (s), quaternion renormalised; ``accel``, ``alpha`` held."""
+    k1 = ca_continuous(x, u, params, accel, alpha)
+    k2 = ca_continuous(x + dt / 2 * k1, u, params, accel, alpha)
+    k3 = ca_continuous(x + dt / 2 * k2, u, params, accel, alpha)
+    k4 = ca_continuous(x + dt * k3, u, params, accel, alpha)
     xn = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     q = xn[3:7] / ca.norm_2(xn[3:7])
     return ca.vertcat(xn[0:3], q, xn[7:13])
@@ -107,14 +124,16 @@ def ca_plant(
     dt: float,
     substeps: int,
     accel: ca.SX | None = None,
+    alpha: ca.SX | None = None,
 ) -> ca.SX:
     """``substeps`` semi-implicit Euler steps of ``dt / substeps``, as PyBullet integrates.
 
-    ``accel`` is an external acceleration (m/s², world) held over the step.
+    ``accel`` (m/s², world) and ``alpha`` (rad/s², body) are external accelerations held
+    over the step.
     """
     h = dt / substeps
     for _ in range(substeps):
-        xd = ca_continuous(x, u, params, accel)
+        xd = ca_continuous(x, u, params, accel, alpha)
         v = x[7:10] + h * xd[7:10]
         w = x[10:13] + h * xd[10:13]
         p = x[0:3] + h * v
