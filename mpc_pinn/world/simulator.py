@@ -18,6 +18,12 @@ this order of computation:
 * applies the external disturbance force at the centre of mass (world frame): drag from the
   airspeed (wind velocity minus vehicle velocity) and the actual thrusts, plus any direct force.
 
+PyBullet then integrates the rigid body over the physics step h: one semi-implicit Euler step
+(velocities, then positions with the new velocities), as the controllers' nominal model
+predicts, or ``SimConfig.integrator_substeps`` steps of h / k with the forces and torques of
+the physics step held (fixed in the world frame): a plant integrated unlike the controllers'
+model, closer to continuous-time motion.
+
 The plant's parameters (:func:`~mpc_pinn.world.plant.plant_params`) are the nominal ones times
 the :class:`~mpc_pinn.world.plant.PlantConfig` factors; the controllers never see them.
 
@@ -72,6 +78,9 @@ _PYBULLET_SPEED_CAP = 99.9
 # An event at at_s fires at the first physics step starting at t >= at_s - this: the clock sums
 # 1/240 s steps and reaches 1.0 s as 0.99999999999999 s.
 _EVENT_SLACK_S = 1e-9
+#: Most rigid-body integration steps per physics step (``SimConfig.integrator_substeps``): 64
+#: at 240 Hz is a 15 kHz integrator; its gap to the nominal model is within 2% of 32's.
+MAX_INTEGRATOR_SUBSTEPS = 64
 
 
 class WindVelocity(Protocol):
@@ -123,6 +132,14 @@ class SimConfig:
             wall time (:data:`~mpc_pinn.experiments.registry.REALTIME`). Such a flight depends
             on the host's speed and load; false (the default) keeps every deadline in simulated
             terms, so a run gives the same digits on any machine.
+        integrator_substeps: Rigid-body integration steps per physics step (PyBullet's
+            ``numSubSteps``), in [1, 64]. 1 (the default) is one semi-implicit Euler step per
+            physics step, exactly what the controllers' nominal model predicts; k > 1
+            integrates the rigid body k times finer, close to continuous-time motion, while
+            motor lag, forces, wind and sensing stay on the physics grid (the forces and
+            torques, fixed in the world frame when applied, are held over the k integration
+            steps). A plant integrated unlike the controllers' model shows estimator and model
+            errors that the exactly matching one hides.
     """
 
     physics_hz: float = 240.0
@@ -135,6 +152,7 @@ class SimConfig:
     thrust_rate_limit: float | None = None
     command_delay_steps: int = 0
     realtime: bool = False
+    integrator_substeps: int = 1
     substeps: int = field(init=False)
 
     def __post_init__(self) -> None:
@@ -173,6 +191,12 @@ class SimConfig:
             )
         if not isinstance(self.realtime, bool):
             raise ConfigError(f"SimConfig.realtime must be true or false, got {self.realtime!r}")
+        k = self.integrator_substeps
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_INTEGRATOR_SUBSTEPS:
+            raise ConfigError(
+                f"SimConfig.integrator_substeps must be an integer in [1, "
+                f"{MAX_INTEGRATOR_SUBSTEPS}], got {k!r}"
+            )
         object.__setattr__(self, "substeps", round(ratio))
 
     @property
@@ -359,7 +383,11 @@ class QuadSim:
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -self.params.gravity, physicsClientId=c)
         pb.setTimeStep(self.config.physics_dt, physicsClientId=c)
-        pb.setPhysicsEngineParameter(numSubSteps=0, physicsClientId=c)
+        # numSubSteps 0: one step of h per stepSimulation; k: k steps of h / k, in each of
+        # which the forces applied before stepSimulation act (Bullet clears them after the
+        # k, and adds gravity once for all k; tests/test_plant_integration.py checks both).
+        k = self.config.integrator_substeps
+        pb.setPhysicsEngineParameter(numSubSteps=0 if k == 1 else k, physicsClientId=c)
         self._plane = _plane_collision(c)
         pos, quat, vel, omega = pybullet_from_state(x0)
         self._body = pb.loadURDF(
