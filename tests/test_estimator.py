@@ -107,10 +107,12 @@ def _fly(
         est.command(t, u)
         for i in range(SUBSTEPS):
             thrust = thrust + gain * (u - thrust)
-            x = np.asarray(step(x, thrust)).ravel()
-            # A constant external acceleration, integrated as the plant does (v first).
-            x[7:10] += a_ext * H
-            x[0:3] += a_ext * H * H
+            x_next = np.asarray(step(x, thrust)).ravel()
+            x_next[7:10] += a_ext * H  # a constant external acceleration
+            # Positions as continuous motion under the step's held acceleration (the filter's
+            # model; the nominal step's semi-implicit Euler moves them by v' h).
+            x_next[0:3] = x[0:3] + 0.5 * H * (x[7:10] + x_next[7:10])
+            x = x_next
             sensor.sample((k * SUBSTEPS + i + 1) * H, x)
     return Flight(np.arange(n) * DT, np.array(xs), np.array(xhs), ms, est, sensor, ds)
 

@@ -3,7 +3,10 @@ estimator's discretisation on it.
 
 The nominal model and the package's own plant take one semi-implicit Euler step per physics
 step; ``integrator_substeps = k`` has PyBullet integrate each physics step in k steps with the
-step's forces held, close to continuous-time motion.
+step's forces held, close to continuous-time motion. The Kalman filter's (p, v, d) model is
+continuous motion under accelerations held over the step, so on such a plant it does not blame
+the integration on its disturbance states (a semi-implicit filter did: d̂ ≈ −0.5 × the
+acceleration on the 8-substep plant).
 """
 
 from __future__ import annotations
@@ -14,14 +17,18 @@ from functools import cache
 import numpy as np
 import pytest
 
+from mpc_pinn.control.estimator import EstimatorConfig, make_estimator
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.vehicle.dynamics_casadi import casadi_function
 from mpc_pinn.vehicle.params import CRAZYFLIE
 from mpc_pinn.vehicle.state import make_state
 from mpc_pinn.world.scenario import load_scenario
+from mpc_pinn.world.sensors import Sensor, SensorConfig
 from mpc_pinn.world.simulator import QuadSim, SimConfig
 
 P = CRAZYFLIE
+#: Rocking flight: roll AMP·sin(W1 t), pitch AMP·sin(W2 t) (about 1.8 m/s² rms).
+AMP, W1, W2 = 0.3, 2 * math.pi * 0.8, 2 * math.pi * 0.55
 PUSH_N = (0.006, -0.004, 0.003)
 
 
@@ -137,3 +144,65 @@ def test_a_scenario_sets_the_integrator_substeps(tmp_path) -> None:
     )
     assert load_scenario(path).sim.integrator_substeps == 8
     assert SimConfig().integrator_substeps == 1
+
+
+def _rocking(t: float) -> np.ndarray:
+    """Open-loop thrusts that rock the vehicle about roll and pitch at about constant height."""
+    j = P.inertia
+    tx = -j[0] * AMP * W1**2 * math.sin(W1 * t)
+    ty = -j[1] * AMP * W2**2 * math.sin(W2 * t)
+    tilt = math.cos(AMP * math.sin(W1 * t)) * math.cos(AMP * math.sin(W2 * t))
+    return np.linalg.solve(P.mixing_matrix, [P.weight / tilt, tx, ty, 0.0])
+
+
+def _disturbance_flight(k: int, duration_s: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Fly the rocking commands with a constant push on a plant of ``k`` substeps, sensed
+    noise-free; the filter's d̂ minus the true push, and the true mean acceleration, per control
+    step (d̂ at a step's end against that step's acceleration) after the first second.
+    """
+    cfg = SimConfig(integrator_substeps=k)
+    g = P.gravity
+    # Rates and velocity with which the rocking stays near its start (test_estimator's flight).
+    x0 = make_state(
+        pos=np.array([0.0, 0.0, 1.0]),
+        vel=np.array([-g * AMP / W2, g * AMP / W1, 0.0]),
+        omega=np.array([AMP * W1, AMP * W2, 0.0]),
+    )
+    sensor_cfg = SensorConfig(kind="full")
+    est_cfg = EstimatorConfig(kind="kalman", disturbance=True, disturbance_walk=8.0)
+    est = make_estimator(est_cfg, sensor_cfg, P, cfg.dt, cfg.physics_hz)
+    sensor = Sensor(sensor_cfg, cfg.physics_hz)
+    d_hat, xs = [], []
+    with QuadSim(cfg, P, force_disturbance=ConstantForce(PUSH_N)) as sim:
+        x = sim.reset(0, x0)
+        sensor.reset(np.random.default_rng(0), 0.0, x)
+        est.reset(0.0, x)
+        xs.append(x)
+        for i in range(round(duration_s * cfg.control_hz)):
+            t = i * cfg.dt
+            est.update(t, sensor.read(t))
+            d_hat.append(est.disturbance)
+            u = _rocking(t)
+            est.command(t, u)
+            x, info = sim.step(u)
+            for j, state in enumerate(info.states):
+                sensor.sample(t + (j + 1) * cfg.physics_dt, state)
+            xs.append(x)
+    v = np.array(xs)[:, 7:10]
+    accel = np.diff(v, axis=0) / cfg.dt
+    err = np.array(d_hat)[1:] - np.asarray(PUSH_N) / P.mass
+    late = slice(round(cfg.control_hz), None)
+    return err[late], accel[:-1][late]
+
+
+@pytest.mark.parametrize("k", [8, 1])
+def test_the_filter_finds_the_push_not_the_acceleration(k: int) -> None:
+    err, accel = _disturbance_flight(k)
+    assert np.sqrt(np.mean(accel**2)) > 1.0  # a flight that accelerates (~1.8 m/s² rms)
+    # d̂ − d regressed on the acceleration: the semi-implicit filter of before gave −0.51 on
+    # the 8-substep plant (rms error 0.9 m/s² for a 0.22 m/s² push); now 0.003 (k = 8) and
+    # −0.011 (k = 1: the package's plant, a h²/2 per step off the filter's positions).
+    slope = float(np.sum(err * accel) / np.sum(accel * accel))
+    assert abs(slope) < 0.05, slope
+    assert float(np.sqrt(np.mean(err**2))) < 0.05, err
+    np.testing.assert_allclose(err.mean(axis=0), 0.0, atol=0.02)

@@ -14,13 +14,22 @@ Two kinds (:class:`EstimatorConfig` ``kind``):
   nominal model at the physics step h, shared by the three axes (same model, noise and
   measurement times, so one covariance serves all three)::
 
-      v' = v + (a + d) h,   p' = p + v' h = p + v h + (a + d) h²
+      v' = v + (a + d) h,   p' = p + v h + (a + d) h² / 2 = p + (v + v') h / 2
       a  = R(q̂) (0, 0, ΣF / m) − g e3
 
-  (the plant's own semi-implicit Euler step, so that a noise-free sensor is tracked exactly),
   with F the motor thrusts the commands imply through the nominal first-order lag (motors start
-  at hover thrust), and the optional disturbance d (world, m/s²) a random walk. Measured
-  position (and velocity, if the sensor has it) update the filter. Attitude: a Mahony-style
+  at hover thrust), and the optional disturbance d (world, m/s²) a random walk. This is
+  continuous-time motion under accelerations held over each physics step, as the simulator
+  applies its forces: the known one, the unmodelled white one and d's random walk, whose step
+  increments are held over the step too (the process noise :meth:`KalmanEstimator.__init__`
+  builds). Transition and process noise then agree that a step's position change is
+  ``(v + v') h / 2`` whatever the acceleration, so that no state is moved to explain how the
+  plant integrates within a step. (A semi-implicit Euler transition, ``p' = p + v' h``, with
+  noise acting within the step blamed a continuous-time plant's ``(v' − v) h / 2`` per step on
+  d: d̂ ≈ −0.6 × the acceleration with near noise-free position and velocity.) On the
+  package's own plant, one semi-implicit Euler step per physics step (``[sim]
+  integrator_substeps = 1``), positions differ from this model by ``a h² / 2`` per step.
+  Measured position (and velocity, if the sensor has it) update the filter. Attitude: a Mahony-style
   complementary filter; between gyro samples the rates are predicted by the nominal rotational
   dynamics with the commanded torques, at a gyro sample they are reset to gyro − b̂.
 
@@ -334,22 +343,20 @@ class KalmanEstimator(Estimator):
         self._inertia = np.asarray(params.inertia)
         self._f_max = params.max_thrust
         n = 3 if config.disturbance else 2
-        # Transition of (p, v, d) per axis (semi-implicit Euler), and the acceleration input.
-        self._F = np.array([[1.0, h, h * h], [0.0, 1.0, h], [0.0, 0.0, 1.0]])[:n, :n]
-        self._G = np.array([h * h, h, 0.0])[:n]
-        # Discrete process noise of white acceleration (psd σa²) and of d's random walk
-        # (psd σd²) over one step: ∫ Φ(s) Qc Φ(s)ᵀ ds.
+        # Transition of (p, v, d) per axis and the acceleration input: exact for continuous
+        # motion under an acceleration held over the step (zero-order hold).
+        self._F = np.array([[1.0, h, h * h / 2], [0.0, 1.0, h], [0.0, 0.0, 1.0]])[:n, :n]
+        self._G = np.array([h * h / 2, h, 0.0])[:n]
+        # Process noise per step, held over the step as the known acceleration is: white
+        # acceleration of psd σa² (variance σa² / h per step) and d's random-walk increment
+        # (variance σd² h), both entering as G does. So the noise, like F and G, keeps
+        # p' − p = (v + v') h / 2; noise acting within the step (∫ Φ(s) Qc Φ(s)ᵀ ds) does not,
+        # and the filter then blames a plant's other integration on d (module docstring).
         qa = config.accel_noise**2
         qd = config.disturbance_walk**2 if config.disturbance else 0.0  # none without d
-        q_acc = qa * np.array([[h**3 / 3, h**2 / 2, 0.0], [h**2 / 2, h, 0.0], [0.0, 0.0, 0.0]])
-        q_dist = qd * np.array(
-            [
-                [h**5 / 20, h**4 / 8, h**3 / 6],
-                [h**4 / 8, h**3 / 3, h**2 / 2],
-                [h**3 / 6, h**2 / 2, h],
-            ]
-        )
-        self._Q = (q_acc + q_dist)[:n, :n]
+        g_acc = np.array([h * h / 2, h, 0.0])
+        g_dist = np.array([h * h / 2, h, 1.0])
+        self._Q = (qa / h * np.outer(g_acc, g_acc) + qd * h * np.outer(g_dist, g_dist))[:n, :n]
         self._r_pos = max(sensor.pos_noise_m, POS_NOISE_FLOOR_M) ** 2
         self._r_vel = max(sensor.vel_noise_mps, VEL_NOISE_FLOOR_MPS) ** 2
         init = [POS_NOISE_FLOOR_M**2, VEL_NOISE_FLOOR_MPS**2, config.disturbance_init**2]
