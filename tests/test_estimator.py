@@ -70,6 +70,7 @@ class Flight:
     estimator: KalmanEstimator | PerfectEstimator
     sensor: Sensor
     disturbance: list[np.ndarray | None] = field(default_factory=list)
+    rate_disturbance: list[np.ndarray | None] = field(default_factory=list)
 
 
 def _fly(
@@ -80,6 +81,7 @@ def _fly(
     ext_acc: tuple[float, float, float] = (0.0, 0.0, 0.0),
     est_params: CrazyflieParams = PLANT,
     told_acc: tuple[float, float, float] | None = None,
+    ext_alpha: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Flight:
     """Fly the rocking commands on the nominal plant (with PLANT's motor lag) in the loop order
     of the runner: read, update, command, then the physics steps with a sample after each."""
@@ -93,7 +95,7 @@ def _fly(
     est.reset(0.0, x)
     thrust = PLANT.hover_input()
     n = round(duration * CONTROL_HZ)
-    xs, xhs, ms, ds = [], [], [], []
+    xs, xhs, ms, ds, alphas = [], [], [], [], []
     for k in range(n):
         t = k * DT
         got = sensor.read(t)
@@ -101,6 +103,7 @@ def _fly(
         xhs.append(est.update(t, got))
         xs.append(x)
         ds.append(est.disturbance)
+        alphas.append(est.rate_disturbance)
         u = _commands(PLANT, t)
         if told_acc is not None:  # a controller's model that knows the push
             est.set_model_correction(np.asarray(told_acc), np.zeros(3))
@@ -109,12 +112,13 @@ def _fly(
             thrust = thrust + gain * (u - thrust)
             x_next = np.asarray(step(x, thrust)).ravel()
             x_next[7:10] += a_ext * H  # a constant external acceleration
+            x_next[10:13] += np.asarray(ext_alpha) * H  # and angular acceleration (body)
             # Positions as continuous motion under the step's held acceleration (the filter's
             # model; the nominal step's semi-implicit Euler moves them by v' h).
             x_next[0:3] = x[0:3] + 0.5 * H * (x[7:10] + x_next[7:10])
             x = x_next
             sensor.sample((k * SUBSTEPS + i + 1) * H, x)
-    return Flight(np.arange(n) * DT, np.array(xs), np.array(xhs), ms, est, sensor, ds)
+    return Flight(np.arange(n) * DT, np.array(xs), np.array(xhs), ms, est, sensor, ds, alphas)
 
 
 def _attitude_error(x: np.ndarray, x_hat: np.ndarray) -> np.ndarray:
@@ -244,6 +248,26 @@ def test_disturbance_states_converge_to_a_constant_external_acceleration() -> No
     assert bias_without[0] > 3 * bias_with[0], (bias_with, bias_without)
 
 
+def test_rate_states_converge_to_a_constant_angular_acceleration() -> None:
+    """A steady torque (a motor losing thrust) as d̂_α; without one, d̂_α stays near zero."""
+    alpha = (4.0, -3.0, 1.5)  # rad/s², body
+    cfg = replace(MOCAP, gyro_bias_rps=0.0)
+    est_cfg = EstimatorConfig(kind="kalman", rate_disturbance=True)
+    f = _fly(cfg, est_cfg, 4.0, seed=5, ext_alpha=alpha)
+    a_hat = np.array(f.rate_disturbance)
+    late = f.t >= 2.0
+    np.testing.assert_allclose(a_hat[late].mean(axis=0), alpha, atol=0.3)
+    np.testing.assert_array_equal(f.estimator.rate_disturbance, a_hat[-1])
+    calm = _fly(cfg, est_cfg, 4.0, seed=5)
+    assert float(np.abs(np.array(calm.rate_disturbance)[late]).mean()) < 0.3
+    # The rates filtered are about as good as the gyro's reset to (within 10%, 0.01 rad/s)...
+    plain = _fly(cfg, EstimatorConfig(kind="kalman"), 4.0, seed=5)
+    rms = [float(np.sqrt(np.mean((g.x_hat - g.x)[late, 10:13] ** 2))) for g in (calm, plain)]
+    assert rms[0] < 1.1 * rms[1], rms
+    # ...and without the rate states the estimator has no d̂_α.
+    assert plain.estimator.rate_disturbance is None
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [
@@ -254,6 +278,9 @@ def test_disturbance_states_converge_to_a_constant_external_acceleration() -> No
         ({"disturbance_walk": -0.1}, "disturbance_walk"),
         ({"disturbance_init": math.nan}, "disturbance_init"),
         ({"disturbance": 1}, "disturbance"),
+        ({"rate_disturbance": "yes"}, "rate_disturbance"),
+        ({"rate_noise": 0.0}, "rate_noise"),
+        ({"rate_disturbance_walk": -1.0}, "rate_disturbance_walk"),
     ],
 )
 def test_bad_settings_raise_config_errors_naming_the_field(kwargs: dict, field: str) -> None:

@@ -55,3 +55,19 @@ def test_after_a_motor_loses_30_percent_the_rate_observer_brings_dob_back() -> N
         errors[rate_gain] = float(np.sqrt(np.mean(err[6 * 48 :] ** 2)))  # from 6 s on
     assert errors[0.0] > 0.15
     assert errors[0.2] < 0.05
+
+
+def test_after_a_motor_loses_30_percent_the_filters_rate_states_bring_offset_free_back() -> None:
+    """The same for offset-free: angular-acceleration states in its Kalman filter."""
+    errors = {}
+    for walk in (0.0, 20.0):
+        log = mp.fly(
+            "square_motor_loss", "offset-free", seed=1, duration_s=8.0,
+            overrides={"offset_free.rate_walk": walk},
+        )  # fmt: skip
+        err = np.linalg.norm(log.x[:, :3] - log.x_ref[:, :3], axis=1)
+        errors[walk] = float(np.sqrt(np.mean(err[6 * 48 :] ** 2)))  # from 6 s on
+        if walk:  # the filter's d̂_α is logged per step
+            assert np.abs(log.info["alpha_hat_x"][6 * 48 :]).mean() > 1.0
+    assert errors[0.0] > 0.15
+    assert errors[20.0] < 0.05, errors

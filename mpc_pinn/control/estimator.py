@@ -29,9 +29,13 @@ Two kinds (:class:`EstimatorConfig` ``kind``):
   d: d̂ ≈ −0.6 × the acceleration with near noise-free position and velocity.) On the
   package's own plant, one semi-implicit Euler step per physics step (``[sim]
   integrator_substeps = 1``), positions differ from this model by ``a h² / 2`` per step.
-  Measured position (and velocity, if the sensor has it) update the filter. Attitude: a Mahony-style
-  complementary filter; between gyro samples the rates are predicted by the nominal rotational
-  dynamics with the commanded torques, at a gyro sample they are reset to gyro − b̂.
+  Measured position (and velocity, if the sensor has it) update the filter. Attitude: a
+  Mahony-style complementary filter; between gyro samples the rates are predicted by the
+  nominal rotational dynamics with the commanded torques, at a gyro sample they are reset to
+  gyro − b̂. With ``rate_disturbance`` the rates are instead a Kalman filter per body axis on
+  (ω, d_α), ω' = ω + (τ/J − ω×Jω/J + d_α) h, d_α a random walk (an unmodelled torque, a motor
+  losing thrust), updated by gyro − b̂; the offset-free MPC holds d̂_α as its angular
+  acceleration disturbance.
 
 A controller with a better model than the nominal one (a learned PINN, an observer) may hand
 its correction to the filter (:meth:`Estimator.set_model_correction`): an acceleration and an
@@ -92,6 +96,8 @@ class EstimatorKind(Word):
 #: still gives a well-posed filter (finite gains, invertible innovation covariance).
 POS_NOISE_FLOOR_M = 1e-4
 VEL_NOISE_FLOOR_MPS = 1e-3
+#: Floor of the gyro noise sd the rate filter assumes, rad/s (``rate_disturbance``).
+GYRO_NOISE_FLOOR_RPS = 1e-3
 #: Fraction of a physics step within which two times count as equal (float time sums drift).
 _TIME_TOL = 1e-6
 
@@ -117,6 +123,13 @@ class EstimatorConfig:
         disturbance_walk: Intensity of d's random walk, m/s² per √s: d's change over t
             seconds has standard deviation ``disturbance_walk · √t``.
         disturbance_init: Standard deviation of d at the start of the run, m/s².
+        rate_disturbance: Filter the body rates with a Kalman filter augmented with an angular
+            acceleration d_α (body, rad/s²) modelled as a random walk (an unmodelled torque, a
+            motor losing thrust), instead of resetting them to the gyro's.
+        rate_noise: Process noise of the rate filter: the square root of the power spectral
+            density of the unmodelled angular acceleration, taken as white, rad/s²/√Hz.
+        rate_disturbance_walk: Intensity of d_α's random walk, rad/s² per √s (its sd at the
+            start of the run is the walk over one second).
     """
 
     kind: EstimatorKind = EstimatorKind.PERFECT
@@ -127,6 +140,9 @@ class EstimatorConfig:
     disturbance: bool = False
     disturbance_walk: float = 0.5
     disturbance_init: float = 1.0
+    rate_disturbance: bool = False
+    rate_noise: float = 5.0
+    rate_disturbance_walk: float = 20.0
 
     def __post_init__(self) -> None:
         check_enums(self)
@@ -135,15 +151,24 @@ class EstimatorConfig:
                 f"EstimatorConfig.accel_noise must be finite and > 0 m/s²/√Hz, "
                 f"got {self.accel_noise!r}"
             )
-        for name in ("attitude_gain", "bias_gain", "disturbance_walk", "disturbance_init"):
+        if not (math.isfinite(self.rate_noise) and 0 < self.rate_noise <= 1e100):
+            raise ConfigError(
+                f"EstimatorConfig.rate_noise must be finite, > 0 and at most 1e100 rad/s²/√Hz, "
+                f"got {self.rate_noise!r}"
+            )
+        for name in (
+            "attitude_gain", "bias_gain", "disturbance_walk", "disturbance_init",
+            "rate_disturbance_walk",
+        ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"EstimatorConfig.{name} must be finite and >= 0, got {value!r}")
-        for name in ("accel_noise", "disturbance_walk", "disturbance_init"):
+        big = ("accel_noise", "disturbance_walk", "disturbance_init", "rate_disturbance_walk")
+        for name in big:
             value = getattr(self, name)
-            if value > 1e100:  # squared (and to the 5th power of h) in the filter's covariances
+            if value > 1e100:  # squared in the filter's covariances
                 raise ConfigError(f"EstimatorConfig.{name} must be at most 1e100, got {value!r}")
-        for name in ("compensate_latency", "disturbance"):
+        for name in ("compensate_latency", "disturbance", "rate_disturbance"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(
                     f"EstimatorConfig.{name} must be true or false, got {getattr(self, name)!r}"
@@ -188,6 +213,11 @@ class Estimator(ABC):
     @property
     def disturbance(self) -> np.ndarray | None:
         """Estimated disturbance acceleration d̂ (world, m/s², (3,)); None without such states."""
+        return None
+
+    @property
+    def rate_disturbance(self) -> np.ndarray | None:
+        """Estimated angular acceleration d̂_α (body, rad/s², (3,)); None without such states."""
         return None
 
     @property
@@ -309,6 +339,8 @@ class _Filter:
     w: np.ndarray  # (3,) body-rate estimate, rad/s
     bias: np.ndarray  # (3,) gyro-bias estimate, rad/s
     thrust: np.ndarray  # (4,) motor thrusts, N
+    alpha: np.ndarray  # (3,) angular-acceleration disturbance d̂_α, rad/s² (zero without)
+    wcov: np.ndarray  # (2, 2) covariance of (ω, d_α), shared by the three body axes
 
     def copy(self) -> _Filter:
         return _Filter(
@@ -319,6 +351,8 @@ class _Filter:
             self.w.copy(),
             self.bias.copy(),
             self.thrust.copy(),
+            self.alpha.copy(),
+            self.wcov.copy(),
         )
 
 
@@ -369,6 +403,14 @@ class KalmanEstimator(Estimator):
         self._Q = (qa / h * np.outer(g_acc, g_acc) + qd * h * np.outer(g_dist, g_dist))[:n, :n]
         self._r_pos = max(sensor.pos_noise_m, POS_NOISE_FLOOR_M) ** 2
         self._r_vel = max(sensor.vel_noise_mps, VEL_NOISE_FLOOR_MPS) ** 2
+        # The rate filter on (ω, d_α) per body axis, held over the step as above.
+        self._rate_states = config.rate_disturbance
+        self._Fw = np.array([[1.0, h], [0.0, 1.0]])
+        g_w, g_a = np.array([h, 0.0]), np.array([h, 1.0])
+        walk = config.rate_disturbance_walk
+        self._Qw = config.rate_noise**2 / h * np.outer(g_w, g_w) + walk**2 * h * np.outer(g_a, g_a)
+        self._r_gyro = max(sensor.gyro_noise_rps, GYRO_NOISE_FLOOR_RPS) ** 2
+        self._wcov0 = np.diag((GYRO_NOISE_FLOOR_RPS**2, walk**2))
         init = [POS_NOISE_FLOOR_M**2, VEL_NOISE_FLOOR_MPS**2, config.disturbance_init**2]
         self._cov0 = np.diag(init[:n])
         self._n = n
@@ -414,6 +456,8 @@ class KalmanEstimator(Estimator):
             w=x0[OMEGA].copy(),
             bias=np.zeros(3),
             thrust=self.params.hover_input(),
+            alpha=np.zeros(3),
+            wcov=self._wcov0.copy(),
         )
         self._present = self._filter.copy()
         # Until the first command (and its delay) the motors are held at hover.
@@ -488,6 +532,13 @@ class KalmanEstimator(Estimator):
         if not self.config.disturbance or self._present is None:
             return None
         return self._present.x[2].copy()
+
+    @property
+    def rate_disturbance(self) -> np.ndarray | None:
+        """d̂_α (body, rad/s², (3,)) with ``rate_disturbance`` on, else None."""
+        if not self._rate_states or self._present is None:
+            return None
+        return self._present.alpha.copy()
 
     @property
     def gyro_bias(self) -> np.ndarray | None:
@@ -567,7 +618,9 @@ class KalmanEstimator(Estimator):
             # Rates by the nominal rotational dynamics, then attitude by the new rates.
             wx, wy, wz = f.w.tolist()
             tx, ty, tz = wrench[1:].tolist()
-            ax, ay, az = alpha.tolist()
+            ax, ay, az = (alpha + f.alpha).tolist() if self._rate_states else alpha.tolist()
+            if with_cov and self._rate_states:
+                f.wcov = self._Fw @ f.wcov @ self._Fw.T + self._Qw
             f.w = np.array(
                 (
                     wx + h * (tx - (jz - jy) * wy * wz) / jx + h * ax,
@@ -619,8 +672,21 @@ class KalmanEstimator(Estimator):
             f.q = q / math.sqrt(float(q @ q))
             # A bias b > b̂ makes the estimate run ahead of the truth, e opposes it.
             f.bias = f.bias - cfg.bias_gain * self._sample_s * e
-        if m.gyro is not None:
-            f.w = np.asarray(m.gyro, dtype=float) - f.bias
+        if m.gyro is None:
+            return
+        measured = np.asarray(m.gyro, dtype=float) - f.bias
+        if not self._rate_states:
+            f.w = measured
+            return
+        # Kalman update of (ω, d_α) per body axis, H = (1, 0); Joseph form as above.
+        s = f.wcov[0, 0] + self._r_gyro
+        gain = f.wcov[:, 0] / s
+        innovation = measured - f.w
+        f.w = f.w + gain[0] * innovation
+        f.alpha = f.alpha + gain[1] * innovation
+        ikh = np.eye(2)
+        ikh[:, 0] -= gain
+        f.wcov = ikh @ f.wcov @ ikh.T + self._r_gyro * np.outer(gain, gain)
 
     def _state(self, f: _Filter) -> np.ndarray:
         x = np.empty(NX)

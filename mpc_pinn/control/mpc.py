@@ -420,7 +420,7 @@ class MPCController(Controller):
             model's change.
         """
         accel = self.disturbance_part.estimator_share()
-        alpha = self.disturbance_part.rate_estimate().copy()
+        alpha = self.disturbance_part.rate_estimator_share().copy()
         if self.learned is None:
             return accel, alpha
         d_accel, d_alpha = self.learned.correction(x, u)

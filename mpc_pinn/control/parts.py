@@ -92,11 +92,19 @@ class OffsetFreeConfig:
     Attributes:
         disturbance_walk: Standard deviation of the disturbance's random walk, m/s² per √s:
             how fast the filter lets the estimated acceleration move.
+        rate_walk: The same of an angular-acceleration disturbance d_α on the body rates
+            (``EstimatorConfig.rate_disturbance_walk``), rad/s² per √s; 0: no such states.
     """
 
     disturbance_walk: float = DEFAULT_DISTURBANCE_WALK
+    rate_walk: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_walk) and 0 <= self.rate_walk <= 1e100):
+            raise ConfigError(
+                "OffsetFreeConfig.rate_walk must be finite and >= 0 (rad/s² per √s), got "
+                f"{self.rate_walk!r}"
+            )
         if not (math.isfinite(self.disturbance_walk) and self.disturbance_walk > 0):
             raise ConfigError(
                 "OffsetFreeConfig.disturbance_walk must be finite and > 0 (m/s² per √s), got "
@@ -152,6 +160,10 @@ class DisturbancePart:
     def estimator_share(self) -> np.ndarray:
         """What of d̂ the estimator is handed to predict with (``estimator_model``), m/s²."""
         return self.estimate()
+
+    def rate_estimator_share(self) -> np.ndarray:
+        """What of d̂_α the estimator is handed to predict with, rad/s² (default: all)."""
+        return self.rate_estimate()
 
     def observe(self, transition: Transition, predict: Predictor) -> None:
         """Move d̂ from the step just flown (``predict``: the model's prediction of its end)."""
@@ -230,12 +242,19 @@ class KalmanDisturbance(DisturbancePart):
 
     def __init__(self, config: OffsetFreeConfig) -> None:
         self.walk = config.disturbance_walk
+        self.rate_walk = config.rate_walk
         self._estimator: Estimator | None = None
 
     def estimator_config(self, config: EstimatorConfig) -> EstimatorConfig:
-        """The scenario's estimator as a Kalman filter with disturbance states."""
+        """The scenario's estimator as a Kalman filter with disturbance states.
+
+        With ``rate_walk`` > 0, also with angular-acceleration states on the body rates.
+        """
+        rates = {}
+        if self.rate_walk > 0:
+            rates = {"rate_disturbance": True, "rate_disturbance_walk": self.rate_walk}
         return dataclasses.replace(
-            config, kind="kalman", disturbance=True, disturbance_walk=self.walk
+            config, kind="kalman", disturbance=True, disturbance_walk=self.walk, **rates
         )
 
     def attach(self, estimator: Estimator, estimator_model: bool, learned: bool = False) -> None:
@@ -264,9 +283,27 @@ class KalmanDisturbance(DisturbancePart):
         d = self._estimator.disturbance
         return np.zeros(3) if d is None else d
 
+    def rate_estimate(self) -> np.ndarray:
+        """The filter's d̂_α, rad/s² (zero without its rate states)."""
+        if self._estimator is None:
+            return np.zeros(3)
+        a = self._estimator.rate_disturbance
+        return np.zeros(3) if a is None else a
+
     def estimator_share(self) -> np.ndarray:
         """None: the filter holds d̂ as a state already (a learned model's change still goes)."""
         return np.zeros(3)
+
+    def rate_estimator_share(self) -> np.ndarray:
+        """None: the filter holds d̂_α as a state already."""
+        return np.zeros(3)
+
+    def info(self) -> dict[str, float]:
+        """d̂_α per body axis, rad/s², where the filter estimates it."""
+        if self.rate_walk <= 0:
+            return {}
+        a = self.rate_estimate()
+        return {"alpha_hat_x": a[0], "alpha_hat_y": a[1], "alpha_hat_z": a[2]}
 
 
 class Oracle(DisturbancePart):

@@ -287,14 +287,18 @@ TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 #: The observer's gain on the body rates (an angular-acceleration estimate), with ``gain`` as
 #: the scenario sets it.
 TUNING_RATE_GAINS = (0.02, 0.05, 0.1, 0.2, 0.3)
+#: Random-walk intensities (rad/s² per √s) tried for ``offset-free``'s angular-acceleration
+#: states on the body rates, with its ``disturbance_walk`` as the scenario sets it.
+TUNING_RATE_WALKS = (5.0, 10.0, 20.0, 40.0, 80.0)
 
 
 def observer_variants(
     gains: Sequence[float] = TUNING_GAINS,
     walks: Sequence[float] = TUNING_WALKS,
     rate_gains: Sequence[float] = TUNING_RATE_GAINS,
+    rate_walks: Sequence[float] = TUNING_RATE_WALKS,
 ) -> list[Variant]:
-    """``dob``'s observer gain and rate gain, ``offset-free``'s random walk, each over its grid.
+    """``dob``'s observer gain and rate gain, ``offset-free``'s random walks, each over its grid.
 
     One setting varies at a time, the others as the scenario sets them.
     """
@@ -311,6 +315,15 @@ def observer_variants(
             {"walk": w},
         )
         for w in walks
+    ]
+    out += [
+        Variant(
+            f"offset-free rate_walk={w:g}",
+            "offset-free",
+            {"offset_free.rate_walk": w},
+            {"rate_walk": w},
+        )
+        for w in rate_walks
     ]
     return out
 
