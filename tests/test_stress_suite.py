@@ -75,3 +75,5 @@ def test_the_stress_suite_changes_only_what_its_names_say() -> None:
         assert sc.sim.motor_tau_s == next((v for k, v in tau.items() if k in name), 0.060), name
         assert sc.model.motor_tau_s == base.model.motor_tau_s
         assert len(sc.events) == (1 if "motor_loss" in name else 0), name
+        substeps = 8 if name.endswith("_fine") else base.sim.integrator_substeps
+        assert sc.sim.integrator_substeps == substeps, name
