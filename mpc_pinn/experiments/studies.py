@@ -286,10 +286,10 @@ TUNING_GAINS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 TUNING_WALKS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 #: The observer's gain on the body rates (an angular-acceleration estimate), with ``gain`` as
 #: the scenario sets it.
-TUNING_RATE_GAINS = (0.02, 0.05, 0.1, 0.2, 0.3)
+TUNING_RATE_GAINS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3)
 #: Random-walk intensities (rad/s² per √s) tried for ``offset-free``'s angular-acceleration
 #: states on the body rates, with its ``disturbance_walk`` as the scenario sets it.
-TUNING_RATE_WALKS = (5.0, 10.0, 20.0, 40.0, 80.0)
+TUNING_RATE_WALKS = (2.0, 5.0, 10.0, 20.0, 40.0, 80.0)
 
 
 def observer_variants(
