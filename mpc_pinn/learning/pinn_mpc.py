@@ -48,6 +48,7 @@ import copy
 import dataclasses
 import logging
 import math
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -70,7 +71,7 @@ from mpc_pinn.learning.checkpoint import (
     vehicle_differences,
 )
 from mpc_pinn.learning.config import HeadConfig, LearnerConfig, PINNSettings
-from mpc_pinn.learning.guard import ModelGuard
+from mpc_pinn.learning.guard import LearningGuard, ModelGuard
 from mpc_pinn.learning.head import KalmanHead
 from mpc_pinn.learning.learner import Learner, make_learner, sample_refusal, set_torch_threads
 from mpc_pinn.learning.network import PINN, RESIDUAL_ROWS, Structure
@@ -87,6 +88,13 @@ log = logging.getLogger(__name__)
 #: on the estimated states (the controller's) and on the true ones (a probe of the runner's).
 _ESTIMATED_ERRORS = ("live_vel_err_mps", "frozen_vel_err_mps")
 _TRUE_ERRORS = ("true_live_vel_err_mps", "true_frozen_vel_err_mps")
+#: Per-step keys of the learning guard (:class:`~mpc_pinn.learning.guard.LearningGuard`): the
+#: live and frozen multi-step velocity errors (m/s) and the loop's RMS step changes over the
+#: recent window (thrust N, body rates rad/s); NaN until known.
+_LEARNING_GUARD = (
+    "rollout_live_err_mps", "rollout_frozen_err_mps", "loop_thrust_change_n",
+    "loop_rate_change_radps",
+)  # fmt: skip
 
 #: Structure of the shipped checkpoint the PINN controllers start from. The residual one starts
 #: as the nominal model plus a small learned drag correction, so the controller starts as good as
@@ -196,6 +204,25 @@ class LearnedModel:
         self._error_counts = dict.fromkeys(_ESTIMATED_ERRORS, 0)
         guard = settings.guard
         self.guard = ModelGuard(guard) if guard.enabled else None
+        #: Watches a learning controller for learning that hurts (None: no learner, or off).
+        self.learning_guard: LearningGuard | None = None
+        #: Flying the frozen starting network for the rest of the flight (the learning guard's
+        #: fallback).
+        self.on_frozen = False
+        self._start_net: Any = None
+        self._start: PINNModel | None = None
+        # The last steps flown, oldest first: [estimated state, the network's input, the
+        # observer's share of the prediction (None if none)], for the multi-step rollouts.
+        self._history: deque[list[Any]] = deque(maxlen=guard.rollout_steps)
+        if learner is not None and guard.enabled and guard.learning:
+            self.learning_guard = LearningGuard(guard, dt)
+            # The network flown before any learning (the learner and a head change copies).
+            self._start_net = copy.deepcopy(self.pinn.net)
+            self._start = self._frozen or PINNModel(
+                self._start_net, mpc.horizon, mpc.jit, settings.pinn.jacobian,
+                self.pinn.nominal, settings.pinn.jacobian_backend,
+            )  # fmt: skip
+            self._info |= dict.fromkeys((*_LEARNING_GUARD, "on_frozen"), math.nan)
         # (x, the network's and the nominal model's next states) of the step just planned.
         self._predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.head: KalmanHead | None = None
@@ -231,11 +258,12 @@ class LearnedModel:
         """Swap in the learner's newest network (between steps only).
 
         A network the guard stopped trusting is replaced by the nominal model until the
-        learner hands over a new one.
+        learner hands over a new one; after the learning guard's fallback the learner's
+        networks are ignored.
         """
         if self.learner is not None:
             net = self.learner.poll()
-            if net is not None:
+            if net is not None and not self.on_frozen:
                 self._apply_network(net)
                 self.applied_updates += 1
                 if self.guard is not None and not self.guard.trusted():
@@ -245,6 +273,8 @@ class LearnedModel:
         self._info["on_nominal"] = float(self.pinn.nominal_only)
         if self.guard is not None and self.pinn.nominal_only:
             self.guard.nominal_steps += 1
+        if self.learning_guard is not None:
+            self._info["on_frozen"] = float(self.on_frozen)
 
     def after_step(self, t: float, failure: str) -> None:
         """A linearisation the MPC refused trips the guard."""
@@ -283,11 +313,76 @@ class LearnedModel:
         return change[VEL] / self.dt, change[OMEGA] / self.dt
 
     def judge(self, transition: Transition) -> None:
-        """The guard's check of the network in use, and the recorded prediction errors."""
+        """The guards' checks of the model in use, and the recorded prediction errors."""
         if self.guard is not None:
             self._guard_check(transition)
         if self._frozen is not None:
             self._record(transition)
+        if self.learning_guard is not None and not self.on_frozen:
+            self._learning_check(transition)
+
+    def _learning_check(self, transition: Transition) -> None:
+        """Learning that hurts (:class:`LearningGuard`): the loop and the multi-step error.
+
+        The rollouts end at this step's start (``transition.x``): the steps before it have
+        their observer's share by now (:meth:`sample` adds it after the check).
+        """
+        lg = self.learning_guard
+        assert lg is not None and self._start is not None
+        lg.loop.push(transition.u, transition.x_next[OMEGA])
+        if len(self._history) == self._history.maxlen:
+            errors = self._rollout(transition.x)
+            lg.push_rollout(*errors)
+            self._info["rollout_live_err_mps"], self._info["rollout_frozen_err_mps"] = errors[:2]
+        levels = lg.loop.levels()
+        if levels is not None:
+            self._info["loop_thrust_change_n"] = levels[0]
+            self._info["loop_rate_change_radps"] = levels[2]
+        thrust = self.owner.effective_thrust(transition)
+        self._history.append([transition.x.copy(), self._network_input(thrust), None])
+        reason = lg.check()
+        if reason:
+            self._fly_frozen(transition.t, reason)
+
+    def _rollout(self, x_now: np.ndarray) -> tuple[float, float, float]:
+        """The live and frozen models rolled open loop over the steps in the history.
+
+        Returns their velocity errors against ``x_now`` and the distance between their
+        predicted velocities, m/s.
+        """
+        assert self._start is not None
+        live = frozen = self._history[0][0]
+        for _, inputs, share in self._history:
+            live, frozen = self.pinn.step(live, inputs), self._start.step(frozen, inputs)
+            if share is not None:
+                live, frozen = live + share, frozen + share
+        v = x_now[VEL]
+        return (
+            float(np.linalg.norm(live[VEL] - v)),
+            float(np.linalg.norm(frozen[VEL] - v)),
+            float(np.linalg.norm(live[VEL] - frozen[VEL])),
+        )
+
+    def _fly_frozen(self, t: float, reason: str) -> None:
+        """Fly the frozen starting network for the rest of the flight; logged once.
+
+        A Kalman head's output layer goes back to the starting one and the head stops; the
+        learner is given no more samples (nothing it learns would be flown). The one-step
+        guard judges the starting network afresh.
+        """
+        assert self.learning_guard is not None
+        if not self.learning_guard.trip(t, reason):
+            return
+        self.on_frozen = True
+        self.pinn.set_network(self._start_net)
+        if self.guard is not None and not self.guard.trusted():
+            self.guard.trust_again()
+            self.pinn.nominal_only = False
+        log.warning(
+            "t = %.3f s: %s stops flying what it learned (%s) and flies its frozen starting "
+            "network for the rest of the flight",
+            t, self.name, reason,
+        )  # fmt: skip
 
     def _guard_check(self, transition: Transition) -> None:
         """Judge the network in use on the step just flown (:class:`ModelGuard`)."""
@@ -342,6 +437,8 @@ class LearnedModel:
         """
         if self.learner is None:
             return None
+        if d_share is not None and self._history:  # this step's, appended by judge
+            self._history[-1][2] = d_share.copy()  # the learning guard's rollouts add it too
         sample = transition
         if self.owner.motor is not None:
             thrust = self.owner.effective_thrust(transition)
@@ -352,7 +449,7 @@ class LearnedModel:
 
     def learn(self, sample: Transition | None) -> None:
         """Push ``sample`` to the learner; then one filter step of the head, if any."""
-        if sample is None or self.learner is None:
+        if sample is None or self.learner is None or self.on_frozen:
             return
         self.learner.push(sample.x, sample.u, sample.x_next)
         if self.head is not None:
@@ -437,6 +534,8 @@ class LearnedModel:
         out: dict[str, Any] = {}
         if self.guard is not None:
             out |= self.guard.summary()
+        if self.learning_guard is not None:
+            out |= self.learning_guard.summary()
         if self._frozen is not None:
             for key, total in self._error_sums.items():
                 n = self._error_counts[key]
