@@ -20,6 +20,11 @@ as a learner beside a real-time controller would deliver them (``emulated``); ``
 trains in parallel in a child process. The model in use changes only at the start of a control
 step, to the newest network the learner has handed out.
 
+The guards (:mod:`mpc_pinn.learning.guard`): a network broken in flight is replaced by the
+nominal model until the learner's next one; a learning controller whose loop oscillates more
+and more, or whose multi-step predictions turn worse than its starting network's, flies that
+frozen starting network for the rest of the flight.
+
 Motor states (``params.motor_tau_s > 0``): the MPC predicts with the PINN inside a
 :class:`~mpc_pinn.control.prediction.MotorStateModel`, so the network is fed the estimated
 mean actual thrust of each period instead of the command, and the learner is given that same
@@ -528,7 +533,9 @@ class LearnedModel:
     def summary(self) -> dict[str, Any]:
         """The guard's counts, the recorded errors' RMS, the learner's and the head's counts.
 
-        With ``record_prediction_error``, the flight's RMS of each recorded velocity error
+        A learning controller's also say whether learning that hurts sent it back to its
+        frozen network (``model_fallbacks_frozen``, 0 or 1), why and when (s). With
+        ``record_prediction_error``, the flight's RMS of each recorded velocity error
         on the estimated states (``<key>_rms``, m/s; NaN if none was recorded).
         """
         out: dict[str, Any] = {}
