@@ -85,24 +85,30 @@ def test_the_watch_waits_for_both_windows_and_skips_non_finite_steps() -> None:
     assert watch.levels() == (0.0, 0.0, 0.0, 0.0)
 
 
-def _growing_guard(divergence: float) -> tuple[LearningGuard, list[str]]:
-    """A learning guard fed a growing oscillation and equal multi-step errors."""
+def _growing_guard(frozen_err: float, divergence: float) -> list[str]:
+    """A learning guard fed a growing oscillation and these multi-step numbers (m/s)."""
     guard = LearningGuard(GuardConfig(), DT)
     amplitude = 0.001 * 2.0 ** (np.arange(N) * DT)
     reasons = []
     for uk in _oscillation(amplitude):
         guard.loop.push(uk, np.zeros(3))
-        guard.push_rollout(0.05, 0.05, divergence)
+        guard.push_rollout(frozen_err, frozen_err, divergence)
         reasons.append(guard.check())
-    return guard, reasons
+    return reasons
 
 
 def test_the_loop_trips_the_learning_guard_only_once_learning_changed_the_model() -> None:
+    c = GuardConfig()
     # The live model still predicts as the frozen one did: the oscillation is not learning's.
-    _, reasons = _growing_guard(divergence=0.0)
-    assert not any(reasons)
-    _, reasons = _growing_guard(divergence=GuardConfig().changed_mps * 2)
+    assert not any(_growing_guard(0.05, 0.0))
+    assert not any(_growing_guard(0.001, 0.9 * c.changed_mps))
+    # Changed by more than the absolute floor and a good part of the frozen network's error.
+    reasons = _growing_guard(0.001, 1.1 * c.changed_mps)
     assert any(r.startswith("growing thrust oscillation") for r in reasons)
+    assert any(_growing_guard(0.1, 1.1 * c.changed_fraction * 0.1))
+    # The starting network itself 1 m/s off the flight, learning moved it by a fifth of that:
+    # the oscillation is the starting network's too.
+    assert not any(_growing_guard(1.0, 0.9 * c.changed_fraction * 1.0))
 
 
 def test_a_multi_step_error_above_the_frozen_networks_trips_the_learning_guard() -> None:
@@ -139,6 +145,7 @@ def test_a_multi_step_error_above_the_frozen_networks_trips_the_learning_guard()
         ("thrust_floor_n", float("inf")),
         ("rate_floor_radps", 0),
         ("changed_mps", -0.01),
+        ("changed_fraction", 0.0),
         ("rollout_steps", 0),
         ("rollout_steps", 2.5),
         ("rollout_window", True),

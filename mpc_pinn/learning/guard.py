@@ -34,10 +34,15 @@ signs, both against what the controller had before it learned:
   and a square's corners) is a growing oscillation. Differencing removes a constant offset and
   slow manoeuvres; the ratio leaves a steady oscillation alone (whatever its cause, it is not
   growing); the floor leaves noise alone. It trips only while learning has changed the model
-  (the live model's multi-step prediction departs from the frozen one's by over
-  :attr:`GuardConfig.changed_mps` on average) and the live model does not predict the flight
-  better than the frozen one: an oscillation the starting network would fly too is not
-  learning's fault, and a frozen controller is never judged by it.
+  materially: the live model's multi-step prediction departs from the frozen one's, on average,
+  by over :attr:`GuardConfig.changed_mps` and over :attr:`GuardConfig.changed_fraction` of the
+  frozen network's own multi-step error. An oscillation the starting network would fly too is
+  not learning's fault: where the starting network is itself far off the flight (a plant whose
+  motors are slower than the model is told: both predict the next 8 steps 1 m/s wrong) and
+  learning has moved the prediction by a fifth of that, flying the starting network would not
+  help; and a frozen controller is never judged by it. (Whether the live model predicts better
+  than the frozen one is no test: a learner that has learnt the steady wind predicts better on
+  average even while its loop goes unstable.)
 * **The multi-step error.** After every step, the live model and the frozen starting network
   are each rolled open loop over the last :attr:`GuardConfig.rollout_steps` steps' thrusts (with
   the observer's share, for a hybrid) from the estimated state that many steps ago, and their
@@ -90,7 +95,9 @@ class GuardConfig:
             rad/s.
         changed_mps: Learning has changed the model when the live and frozen multi-step
             predicted velocities differ by more than this on average over
-            ``rollout_window`` steps, m/s.
+            ``rollout_window`` steps, m/s, ...
+        changed_fraction: ... and by more than this fraction of the frozen network's mean
+            multi-step error (its distance from the flight).
         rollout_steps: Steps the models are rolled open loop over (the multi-step error).
         rollout_window: Steps over which the multi-step errors are averaged.
         rollout_ratio: The live model trips when its mean multi-step error exceeds
@@ -110,6 +117,7 @@ class GuardConfig:
     thrust_floor_n: float = 0.02
     rate_floor_radps: float = 0.8
     changed_mps: float = 0.01
+    changed_fraction: float = 0.5
     rollout_steps: int = 8
     rollout_window: int = 24
     rollout_ratio: float = 2.0
@@ -134,7 +142,7 @@ class GuardConfig:
             )
         for name in (
             "floor_mps", "jump_mps", "loop_window_s", "loop_reference_s", "thrust_floor_n",
-            "rate_floor_radps", "changed_mps", "rollout_floor_mps",
+            "rate_floor_radps", "changed_mps", "changed_fraction", "rollout_floor_mps",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (_real(value) and value > 0):
@@ -341,8 +349,9 @@ class LearningGuard:
                 f"multi-step error above the frozen network's ({1e3 * live:.0f} against "
                 f"{1e3 * frozen:.0f} mm/s over {c.rollout_steps} steps)"
             )
-        # A growing oscillation is learning's fault only once learning has changed the model.
-        if divergence <= c.changed_mps:
+        # A growing oscillation is learning's fault only once learning has changed the model,
+        # and by a good part of what the starting network gets wrong (see the module).
+        if divergence <= max(c.changed_mps, c.changed_fraction * frozen):
             return ""
         return self.loop.check()
 
