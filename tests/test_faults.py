@@ -268,14 +268,21 @@ def test_fault_events_are_read_from_a_scenario_file_and_bad_ones_refused(tmp_pat
 
 def test_a_motor_losing_30_percent_of_its_thrust_is_flown_through_and_reported() -> None:
     sc = _with("square_real", 6.0, events=(MotorFault(3.0, 2, 0.7),))
-    log, s = _fly_scenario("dob", sc)
-    assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
-    err = position_error(log)
-    before, after = err[(log.t > 2.0) & (log.t < 3.0)], err[log.t > 5.0]
-    # No controller here models a torque disturbance: a steady offset of some 25 cm remains,
-    # and the summary says the run lost track rather than that it recovered.
-    assert before.max() < 0.05 and after.min() > RECOVERED_M
-    assert s["outcome"] == "lost track"
+    for rate_gain, outcome in ((0.0, "lost track"), (None, "recovered")):
+        overrides = None if rate_gain is None else {"observer.rate_gain": rate_gain}
+        log = mp.fly(sc, "dob", overrides=overrides)
+        s = log.summary()
+        assert not s["crashed"] and _motors_got_only_valid_thrusts(log.u)
+        err = position_error(log)
+        before, after = err[(log.t > 2.0) & (log.t < 3.0)], err[log.t > 5.0]
+        assert before.max() < 0.05
+        if rate_gain == 0.0:
+            # Without an angular-acceleration estimate the torque the lost thrust leaves is
+            # unmodelled: a steady offset of some 25 cm remains, and the summary says so.
+            assert after.min() > RECOVERED_M
+        else:  # the scenario's rate observer estimates it, and dob comes back to the track
+            assert after.max() < RECOVERED_M
+        assert s["outcome"] == outcome
 
 
 def test_a_gust_beyond_the_thrust_margin_saturates_recovers_or_crashes_with_its_log() -> None:
