@@ -24,26 +24,25 @@ move the model's thrust and attitude response a little at every step, and the MP
 with a thrust oscillation that builds over seconds while every one-step error stays small. Two
 signs, both against what the controller had before it learned:
 
-* **The loop.** High-passed (step-to-step differenced) commanded thrusts, per motor, and estimated
-  body rates, per axis, at the control rate: a quiet flight changes them by a few mN and a few
-  tenths of rad/s per step (noise, corners), a loop going unstable by more and more. The RMS
-  change over the last :attr:`GuardConfig.loop_window_s` is compared with the RMS over the
-  :attr:`GuardConfig.loop_reference_s` before it: growth by :attr:`GuardConfig.loop_growth` (an
-  amplitude ratio) above an absolute floor (:attr:`GuardConfig.thrust_floor_n`,
-  :attr:`GuardConfig.rate_floor_radps`: 20 mN and 0.8 rad/s, some 1.4 times the most that 20 s of
-  ``square_real`` or ``lemniscate_real``, corners and noise, gave the learning controllers: 14 mN
-  and 0.55 rad/s) is a growing oscillation. Differencing removes a constant offset and slow
-  manoeuvres; the ratio leaves a steady oscillation alone (whatever its cause, it is not growing);
-  the floor leaves noise alone. It trips only while learning has changed the model materially: the
-  live model's multi-step prediction departs from the frozen one's, on average, by over
-  :attr:`GuardConfig.changed_mps` and over :attr:`GuardConfig.changed_fraction` of the frozen
-  network's own multi-step error. An oscillation the starting network would fly too is not
-  learning's fault: where the starting network is itself far off the flight (a plant whose motors
-  are slower than the model is told: both predict the next 8 steps 1 m/s wrong) and learning has
-  moved the prediction by a fifth of that, flying the starting network would not help; and a
-  frozen controller is never judged by it. (Whether the live model predicts better than the frozen
-  one is no test: a learner that has learnt the steady wind predicts better on average even while
-  its loop goes unstable.)
+* **The loop.** High-passed (step-to-step differenced) commanded thrusts, per motor, and
+  estimated body rates, per axis, at the control rate: a quiet flight changes them by a few mN
+  and a few tenths of rad/s per step (noise, corners), a loop going unstable by more and more.
+  The RMS change over the last :attr:`GuardConfig.loop_window_s` is compared with the RMS over
+  the :attr:`GuardConfig.loop_reference_s` before it: growth by :attr:`GuardConfig.loop_growth`
+  (an amplitude ratio) above an absolute floor (:attr:`GuardConfig.thrust_floor_n`,
+  :attr:`GuardConfig.rate_floor_radps`, set above what the realistic scenarios' flights reach
+  with corners and noise: ``docs/robustness.md``) is a growing oscillation. Differencing removes
+  a constant offset and slow manoeuvres; the ratio leaves a steady oscillation alone (whatever
+  its cause, it is not growing); the floor leaves noise alone. It trips only while learning has
+  changed the model materially: the live model's multi-step prediction departs from the frozen
+  one's, on average, by over :attr:`GuardConfig.changed_mps` and over
+  :attr:`GuardConfig.changed_fraction` of the frozen network's own multi-step error. An
+  oscillation the starting network would fly too is not learning's fault: where the starting
+  network is itself far off the flight (a plant whose motors are slower than the model is told:
+  both predict the next 8 steps 1 m/s wrong) and learning has moved the prediction by a fifth of
+  that, flying the starting network would not help; and a frozen controller is never judged by
+  it. (Whether the live model predicts better than the frozen one is no test: a learner that has
+  learnt the steady wind predicts better on average even while its loop goes unstable.)
 * **The multi-step error.** After every step, the live model and the frozen starting network
   are each rolled open loop over the last :attr:`GuardConfig.rollout_steps` steps' thrusts (with
   the observer's share, for a hybrid) from the estimated state that many steps ago, and their
