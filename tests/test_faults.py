@@ -276,12 +276,20 @@ def test_a_motor_losing_30_percent_of_its_thrust_is_flown_through_and_reported()
         err = position_error(log)
         before, after = err[(log.t > 2.0) & (log.t < 3.0)], err[log.t > 5.0]
         assert before.max() < 0.05
+        # The summary's tracking from the fault on (it starts at 3 s).
+        since = log.t >= 3.0
+        assert s["fault_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(err[since] ** 2))))
         if rate_gain == 0.0:
             # Without an angular-acceleration estimate the torque the lost thrust leaves is
             # unmodelled: a steady offset of some 25 cm remains, and the summary says so.
             assert after.min() > RECOVERED_M
+            assert np.isnan(s["fault_settle_s"])  # never back under 5 cm
         else:  # the scenario's rate observer estimates it, and dob comes back to the track
             assert after.max() < RECOVERED_M
+            settle = s["fault_settle_s"]
+            assert 0 < settle < 3.0
+            late = log.t >= 3.0 + settle - 1e-9
+            assert err[late].max() <= 0.05 < err[since & ~late].max()
         assert s["outcome"] == outcome
 
 

@@ -62,6 +62,8 @@ class Log:
             the resolved scenario and the controller's resolved settings.
         faults_end_s: When the scenario's last fault was over, s (None: it had none), for
             the summary's ``outcome``.
+        faults_start_s: When its first fault started, s (None: it had none), for the
+            summary's error after it.
         interrupted: The run was stopped by Ctrl-C or SIGTERM before its end.
     """
 
@@ -89,6 +91,7 @@ class Log:
     controller_summary: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     faults_end_s: float | None = None
+    faults_start_s: float | None = None
     interrupted: bool = False
 
     @property
@@ -130,6 +133,7 @@ class Log:
             "controller_summary": self.controller_summary,
             "provenance": self.provenance,
             "faults_end_s": self.faults_end_s,
+            "faults_start_s": self.faults_start_s,
             "interrupted": self.interrupted,
             "info_keys": sorted(self.info),
         }

@@ -11,6 +11,8 @@ from mpc_pinn.experiments.log import ESTIMATE_KEY, OBSERVE_KEY, Log
 #: A run with faults ``recovered`` when, over the flight's last second after the last fault,
 #: its position error stayed under this, m.
 RECOVERED_M = 0.1
+#: After a fault, the error under which the run counts as back on the track, m.
+SETTLED_M = 0.05
 
 
 def position_error(log: Log) -> np.ndarray:
@@ -65,6 +67,7 @@ def summarize(log: Log) -> dict[str, Any]:
         out["qp_iter_p50"] = _pct(log.info["qp_iter"], 50)
         out["qp_iter_max"] = float(log.info["qp_iter"].max()) if log.n_steps else float("nan")
     out["outcome"] = outcome(log, err)
+    out.update(after_fault(log, err))
     out.setdefault("fallbacks", 0)
     out.update(log.controller_summary)
     return out
@@ -87,6 +90,29 @@ def outcome(log: Log, err: np.ndarray | None = None) -> str:
     after = log.t >= max(log.faults_end_s, log.t[-1] - 1.0) - 1e-9
     after[-1] = True
     return "recovered" if float(err[after].max()) < RECOVERED_M else "lost track"
+
+
+def after_fault(log: Log, err: np.ndarray) -> dict[str, float]:
+    """With faults, the tracking from the first one's start on; else nothing.
+
+    ``fault_rmse_m``: the position RMSE from the first fault's start to the end, m.
+    ``fault_settle_s``: how long after that start the error last exceeded :data:`SETTLED_M`
+    (0 if it never did), s; NaN if it ends above it or the run crashed.
+    """
+    start = log.faults_start_s
+    if start is None:
+        return {}
+    after = log.t >= start - 1e-9
+    if not after.any():
+        return {"fault_rmse_m": float("nan"), "fault_settle_s": float("nan")}
+    e, t = err[after], log.t[after]
+    out = {"fault_rmse_m": float(np.sqrt(np.mean(e**2)))}
+    above = np.flatnonzero(e > SETTLED_M)
+    if log.crashed or (above.size and above[-1] == e.size - 1):
+        out["fault_settle_s"] = float("nan")
+    else:
+        out["fault_settle_s"] = float(t[above[-1] + 1] - start) if above.size else 0.0
+    return out
 
 
 def control_period_ms(log: Log) -> np.ndarray:

@@ -267,6 +267,7 @@ def run(
         controller_summary=summary,
         provenance=record,
         faults_end_s=scenario.faults_end_s(),
+        faults_start_s=scenario.faults_start_s(),
         interrupted=interrupted is not None,
     )
     if interrupted is not None:

@@ -446,6 +446,13 @@ class Scenario:
         """The ``[[events]]`` at which the sensor fails."""
         return tuple(e for e in self.events if isinstance(e, SensorFault))
 
+    def faults_start_s(self) -> float | None:
+        """When the first fault starts within the flight, s, or None (as faults_end_s counts)."""
+        starts = [e.at_s for e in self.events if isinstance(e, (MotorFault, SensorFault))]
+        starts += [g.start_s for g in self.wind.gusts]
+        starts = [s for s in starts if s < self.duration_s]
+        return min(starts) if starts else None
+
     def faults_end_s(self) -> float | None:
         """When the last fault is over, s (a motor's at once: it stays), or None if none.
 
