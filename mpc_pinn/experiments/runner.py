@@ -177,16 +177,20 @@ def run(
                 rec.step_time_s[k] = time.perf_counter() - tic
                 estimator.command(t, u)
                 try:
-                    x_next, info = read_step(sim.step(u), scenario.sim.substeps)
+                    raw = sim.step(u)
+                except InputError:
+                    raise  # a part of the scenario gave bad numbers, named: not a flight's end
+                except Exception as err:  # as for the controller: the log so far is kept
+                    crash_reason = f"plant {plant_label} failed: {type(err).__name__}: {err}"
+                    log.exception("t = %.3f s: %s", t, crash_reason)
+                    break
+                try:
+                    x_next, info = read_step(raw, scenario.sim.substeps)
                 except InputError as err:
                     crash_reason = (
                         f"plant {plant_label} returned an invalid step at t = {t:.3f} s: {err}"
                     )
                     log.error("%s", crash_reason)
-                    break
-                except Exception as err:  # as for the controller: the log so far is kept
-                    crash_reason = f"plant {plant_label} failed: {type(err).__name__}: {err}"
-                    log.exception("t = %.3f s: %s", t, crash_reason)
                     break
                 if not info.crashed:  # the scenario's limits, on any plant
                     info.crash_reason = limit_crash(
