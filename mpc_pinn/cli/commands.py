@@ -367,6 +367,17 @@ def results_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def stress_report_command(args: argparse.Namespace) -> int:
+    """``mpc-pinn stress-report``: its exit status."""
+    from mpc_pinn.experiments.stress_report import write_stress_report
+
+    if not str(args.out).endswith(".md"):
+        raise ConfigError(f"--out must name a .md file, got {args.out!r}")
+    path, _ = write_stress_report(args.folder, args.out, args.reference)
+    print(f"wrote {path}")
+    return 0
+
+
 def bench_command(args: argparse.Namespace) -> int:
     """``mpc-pinn bench``: its exit status."""
     from mpc_pinn.experiments.bench import run_bench

@@ -179,6 +179,18 @@ def build_parser() -> argparse.ArgumentParser:
                      "name or the CSV's stem)")  # fmt: skip
     res.set_defaults(func=commands.results_command)
 
+    st = sub.add_parser("stress-report", parents=[common],
+                        help="where each controller breaks: a stress sweep's cells, learners "
+                        "against their frozen counterparts, the best learning controller "
+                        "against the best without one, faults, and each scenario against the "
+                        "one it was made from")  # fmt: skip
+    st.add_argument("folder", help="the stress sweep's --out folder")
+    st.add_argument("--reference", help="a sweep of the scenarios the stress ones were made from "
+                    "(e.g. the 20-seed realistic sweep)")  # fmt: skip
+    st.add_argument("--out", required=True, help="the page, a .md file (e.g. docs/results/"
+                    "stress.md)")  # fmt: skip
+    st.set_defaults(func=commands.stress_report_command)
+
     tune = sub.add_parser("tune-observers", parents=[common],
                           help="dob's observer gain and offset-free's disturbance walk, "
                           "over tuning seeds, on the realistic and ideal wind scenarios",

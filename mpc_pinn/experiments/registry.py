@@ -309,6 +309,27 @@ def wall_clock(settings: Any) -> list[str]:
     return out
 
 
+def frozen_counterpart(name: str) -> str | None:
+    """The shipped controller a learning one is without its learning, or None if not learning.
+
+    The recipe of the same model and disturbance handling with no learner (``pinn-online-dob``:
+    ``pinn-offline-dob``; ``pinn-online``, ``pinn-online-adam``, ``pinn-online-kf``:
+    ``pinn-offline``).
+    """
+    recipe = entry(name)
+    if recipe.learner is LearnerKind.NONE:
+        return None
+    for other in CONTROLLERS.values():
+        if (
+            other.learner is LearnerKind.NONE
+            and other.model == recipe.model
+            and other.disturbance == recipe.disturbance
+            and not other.controller
+        ):
+            return other.name
+    return None
+
+
 def names() -> list[str]:
     """The registered controllers' names, in registry order."""
     return list(CONTROLLERS)

@@ -535,6 +535,12 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return scenario_from_dict(data, source=str(path), default_name=stem)
 
 
+def scenario_base(name_or_path: str | Path) -> str | None:
+    """The ``base`` a scenario file names (as written: a name or a file beside it), or None."""
+    base = _read_toml(resolve_scenario_path(name_or_path)).get("base")
+    return base.removesuffix(".toml") if isinstance(base, str) and base else None
+
+
 def _read_toml(path: Path | Traversable) -> dict[str, Any]:
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))  # TOML is UTF-8, whatever the locale
