@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import mpc_pinn as mp
 from mpc_pinn.control.controller import Transition
@@ -40,34 +41,27 @@ def test_the_rate_observer_finds_a_steady_angular_acceleration() -> None:
     np.testing.assert_array_equal(off.rate_estimate(), 0.0)
 
 
-def test_after_a_motor_loses_30_percent_the_rate_observer_brings_dob_back() -> None:
+@pytest.mark.parametrize(
+    ("controller", "key", "value"),
+    [("dob", "observer.rate_gain", 0.2), ("offset-free", "offset_free.rate_walk", 20.0)],
+)
+def test_after_a_motor_loses_30_percent_an_angular_acceleration_estimate_brings_it_back(
+    controller: str, key: str, value: float
+) -> None:
     """square_motor_loss (motor 0 at 70% from 4 s), seed 1, 8 s: the error after the loss.
 
-    Without the rate observer dob is left some 25 cm off the track; with it, back within cm.
+    Without an angular-acceleration estimate (dob's rate observer, offset-free's rate states in
+    its Kalman filter) the controller is left some 25 cm off the track; with it, back within cm,
+    and the estimate logged per step is the torque's.
     """
     errors = {}
-    for rate_gain in (0.0, 0.2):
+    for setting in (0.0, value):
         log = mp.fly(
-            "square_motor_loss", "dob", seed=1, duration_s=8.0,
-            overrides={"observer.rate_gain": rate_gain},
-        )  # fmt: skip
+            "square_motor_loss", controller, seed=1, duration_s=8.0, overrides={key: setting}
+        )
         err = np.linalg.norm(log.x[:, :3] - log.x_ref[:, :3], axis=1)
-        errors[rate_gain] = float(np.sqrt(np.mean(err[6 * 48 :] ** 2)))  # from 6 s on
-    assert errors[0.0] > 0.15
-    assert errors[0.2] < 0.05
-
-
-def test_after_a_motor_loses_30_percent_the_filters_rate_states_bring_offset_free_back() -> None:
-    """The same for offset-free: angular-acceleration states in its Kalman filter."""
-    errors = {}
-    for walk in (0.0, 20.0):
-        log = mp.fly(
-            "square_motor_loss", "offset-free", seed=1, duration_s=8.0,
-            overrides={"offset_free.rate_walk": walk},
-        )  # fmt: skip
-        err = np.linalg.norm(log.x[:, :3] - log.x_ref[:, :3], axis=1)
-        errors[walk] = float(np.sqrt(np.mean(err[6 * 48 :] ** 2)))  # from 6 s on
-        if walk:  # the filter's d̂_α is logged per step
+        errors[setting] = float(np.sqrt(np.mean(err[6 * 48 :] ** 2)))  # from 6 s on
+        if setting:
             assert np.abs(log.info["alpha_hat_x"][6 * 48 :]).mean() > 1.0
     assert errors[0.0] > 0.15
-    assert errors[20.0] < 0.05, errors
+    assert errors[value] < 0.05, errors
