@@ -50,7 +50,10 @@ signs, both against what the controller had before it learned:
   what the MPC plans on (a wrong thrust or attitude response compounds), and most of the
   estimation noise of one-step differences averages out. It trips when the live mean over
   :attr:`GuardConfig.rollout_window` steps exceeds :attr:`GuardConfig.rollout_ratio` times the
-  frozen one's plus :attr:`GuardConfig.rollout_floor_mps`.
+  frozen one's plus :attr:`GuardConfig.rollout_floor_mps`. By default (1 and 1 mm/s) learning
+  may not make the prediction the MPC plans on worse than the starting network's at all: a
+  network the gate accepted for predicting one step better on fresh data can still predict
+  8 steps worse, and an observer hybrid then tracks worse than its frozen counterpart.
 
 On either, the controller flies its frozen starting network (a Kalman head's starting output
 layer, the head stopped) for the rest of the flight and the learner's later networks are
@@ -120,8 +123,8 @@ class GuardConfig:
     changed_fraction: float = 0.5
     rollout_steps: int = 8
     rollout_window: int = 24
-    rollout_ratio: float = 2.0
-    rollout_floor_mps: float = 0.05
+    rollout_ratio: float = 1.0
+    rollout_floor_mps: float = 0.001
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
