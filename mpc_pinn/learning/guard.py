@@ -117,7 +117,7 @@ class GuardConfig:
     loop_window_s: float = 0.5
     loop_reference_s: float = 1.5
     loop_growth: float = 1.5
-    thrust_floor_n: float = 0.02
+    thrust_floor_n: float = 0.04
     rate_floor_radps: float = 0.8
     changed_mps: float = 0.01
     changed_fraction: float = 0.5
