@@ -333,6 +333,10 @@ class LearningGuard:
         if math.isfinite(live_err) and math.isfinite(frozen_err) and math.isfinite(divergence):
             self._rollouts.append((live_err, frozen_err, divergence))
 
+    def forget_rollouts(self) -> None:
+        """Drop the multi-step errors so far (the model they judged is not flown now)."""
+        self._rollouts.clear()
+
     def means(self) -> tuple[float, float, float] | None:
         """Mean (live, frozen) errors and divergence over the window (m/s); None until full."""
         if len(self._rollouts) < self.config.rollout_window:

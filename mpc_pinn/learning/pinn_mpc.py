@@ -324,7 +324,11 @@ class LearnedModel:
         if self._frozen is not None:
             self._record(transition)
         if self.learning_guard is not None and not self.on_frozen:
-            self._learning_check(transition)
+            if self.pinn.nominal_only:  # the nominal model flies: no learning to judge
+                self._history.clear()
+                self.learning_guard.forget_rollouts()
+            else:
+                self._learning_check(transition)
 
     def _learning_check(self, transition: Transition) -> None:
         """Learning that hurts (:class:`LearningGuard`): the loop and the multi-step error.
