@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.registry import ModelKind, entry, frozen_counterpart
 from mpc_pinn.experiments.stats import _compare, group_stats, ok_mask
 from mpc_pinn.experiments.sweep_report import read_results
@@ -69,7 +70,7 @@ def kind_of(controller: str) -> str:
     """``"learning"`` (learns online), ``"learned"`` (a frozen learned model) or ``"classic"``."""
     try:
         recipe = entry(controller)
-    except Exception:  # a controller of a user's that is not registered here: no learned model
+    except ConfigError:  # a controller of a user's, not registered in this process
         return "classic"
     if frozen_counterpart(controller) is not None:
         return "learning"
