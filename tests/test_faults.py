@@ -250,7 +250,7 @@ def test_fault_events_are_read_from_a_scenario_file_and_bad_ones_refused(tmp_pat
     )
     sc = load_scenario(path)
     assert sc.events == (MotorFault(3.0, 2, 0.7), SensorFault(4.0, 0.2, "frozen"))
-    assert sc.faults_end_s() == pytest.approx(4.2)
+    assert sc.faults_end_s() == pytest.approx(4.2) and sc.faults_start_s() == pytest.approx(3.0)
     for bad, key in (
         ("motor = 4\nthrust_factor = 0.7\nkind = 'motor'", "motor must be 0, 1, 2 or 3"),
         ("motor = 1\nthrust_factor = 1.5\nkind = 'motor'", "thrust_factor must be in [0, 1]"),

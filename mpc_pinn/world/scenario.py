@@ -446,23 +446,23 @@ class Scenario:
         """The ``[[events]]`` at which the sensor fails."""
         return tuple(e for e in self.events if isinstance(e, SensorFault))
 
-    def faults_start_s(self) -> float | None:
-        """When the first fault starts within the flight, s, or None (as faults_end_s counts)."""
-        starts = [e.at_s for e in self.events if isinstance(e, (MotorFault, SensorFault))]
-        starts += [g.start_s for g in self.wind.gusts]
-        starts = [s for s in starts if s < self.duration_s]
-        return min(starts) if starts else None
+    def _fault_spans(self) -> list[tuple[float, float]]:
+        """(start, end) of every fault that starts within the flight, s (a motor's: at once).
 
-    def faults_end_s(self) -> float | None:
-        """When the last fault is over, s (a motor's at once: it stays), or None if none.
-
-        Faults: motor and sensor events, and ``[[wind.gusts]]``, that start within the flight.
+        Faults: motor and sensor events, and ``[[wind.gusts]]``.
         """
         spans = [(e.at_s, e.at_s) for e in self.events if isinstance(e, MotorFault)]
         spans += [(e.at_s, e.at_s + e.duration_s) for e in self.sensor_faults()]
         spans += [(g.start_s, g.start_s + g.duration_s) for g in self.wind.gusts]
-        ends = [end for start, end in spans if start < self.duration_s]
-        return max(ends) if ends else None
+        return [(start, end) for start, end in spans if start < self.duration_s]
+
+    def faults_start_s(self) -> float | None:
+        """When the first fault starts, s, or None if none."""
+        return min((start for start, _ in self._fault_spans()), default=None)
+
+    def faults_end_s(self) -> float | None:
+        """When the last fault is over, s (a motor's at once: it stays), or None if none."""
+        return max((end for _, end in self._fault_spans()), default=None)
 
     def build_sim(self) -> QuadSim:
         """A fresh simulator of this scenario's plant, wind, drag, force and events.
