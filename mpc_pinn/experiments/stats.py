@@ -201,7 +201,7 @@ def paired(
             rows.append(
                 dict(zip(by, key, strict=True))
                 | {"variant": variant, "baseline": baseline}
-                | _compare(v, b)
+                | compare_pair(v, b)
             )
     out = pd.DataFrame(rows, columns=[*by, *PAIRED_COLUMNS])
     tested = out["p_value"].notna()
@@ -212,7 +212,7 @@ def paired(
     return out
 
 
-def _compare(v: np.ndarray, b: np.ndarray) -> dict[str, object]:
+def compare_pair(v: np.ndarray, b: np.ndarray) -> dict[str, object]:
     """Paired statistics of ``v`` against ``b`` (same seeds, same order)."""
     n = v.size
     diff_low = diff_high = p = np.nan

@@ -34,7 +34,7 @@ import pandas as pd
 
 from mpc_pinn.errors import ConfigError
 from mpc_pinn.experiments.registry import ModelKind, entry, frozen_counterpart
-from mpc_pinn.experiments.stats import _compare, group_stats, ok_mask
+from mpc_pinn.experiments.stats import compare_pair, group_stats, ok_mask
 from mpc_pinn.experiments.sweep_report import read_results
 from mpc_pinn.files import write_text
 from mpc_pinn.world.catalog import shipped_scenarios
@@ -108,12 +108,12 @@ def _ratio(r: dict[str, object]) -> str:
 
 
 def _pair(df: pd.DataFrame, scenario: str, a: str, b: str, metric: str = METRIC) -> dict:
-    """``a`` against ``b`` on ``scenario``'s seeds where both ran ok (:func:`stats._compare`)."""
+    """``a`` against ``b`` on the seeds of ``scenario`` both flew ok (``compare_pair``)."""
     ok = df[ok_mask(df, metric) & (df["scenario"] == scenario)]
     va = ok[ok["variant"] == a].set_index("seed")[metric]
     vb = ok[ok["variant"] == b].set_index("seed")[metric]
     seeds = sorted(set(va.index) & set(vb.index))
-    return _compare(va.loc[seeds].to_numpy(float), vb.loc[seeds].to_numpy(float))
+    return compare_pair(va.loc[seeds].to_numpy(float), vb.loc[seeds].to_numpy(float))
 
 
 def _crashed_where_flew(df: pd.DataFrame, scenario: str, a: str, b: str) -> list[int]:
@@ -242,7 +242,7 @@ def _best_section(
         r = (
             _pair(df, s, learning, classic)
             if classic and learning
-            else _compare(np.array([]), np.array([]))
+            else compare_pair(np.array([]), np.array([]))
         )
         rows.append(
             {"scenario": s, "classic": classic, "learning": learning, "learned": learned, **r}
@@ -329,7 +329,7 @@ def _reference_section(
             a = ok_s[(ok_s["scenario"] == s) & (ok_s["variant"] == c)].set_index("seed")[METRIC]
             b = ok_r[(ok_r["scenario"] == base) & (ok_r["variant"] == c)].set_index("seed")[METRIC]
             seeds = sorted(set(a.index) & set(b.index))
-            r = _compare(a.loc[seeds].to_numpy(float), b.loc[seeds].to_numpy(float))
+            r = compare_pair(a.loc[seeds].to_numpy(float), b.loc[seeds].to_numpy(float))
             crashed = int(
                 df[(df["scenario"] == s) & (df["variant"] == c)]["crashed"].astype(bool).sum()
             )
